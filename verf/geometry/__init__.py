@@ -1,0 +1,15 @@
+"""Two-view and absolute-pose geometry on OpenCV and poselib."""
+
+from verf.geometry.epipolar import (
+    EssentialConfig, RelativePose, cheirality_mask, essential_from_pose, estimate_relative_pose,
+    fundamental_from_essential, normalise, points_at_infinity, pose_from_essential, project_onto_epipolar_lines,
+    sampson_distance, triangulate_depths,
+)
+from verf.geometry.pnp import AbsolutePose, PnPConfig, solve_pnp, triangulate_rendered_pair
+
+__all__ = [
+    "EssentialConfig", "RelativePose", "cheirality_mask", "essential_from_pose", "estimate_relative_pose",
+    "fundamental_from_essential", "normalise", "points_at_infinity", "pose_from_essential",
+    "project_onto_epipolar_lines", "sampson_distance", "triangulate_depths", "AbsolutePose", "PnPConfig", "solve_pnp",
+    "triangulate_rendered_pair",
+]

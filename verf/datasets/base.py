@@ -1,0 +1,177 @@
+"""Posed image sets in verf's conventions, and the image reading the loaders share.
+
+Every loader converts its source format once into :class:`PosedImages`:
+
+- ``world_from_cam``: (N, 4, 4) float64, camera frame of OpenCV (x right, y down,
+  z forward), translations in the units named by ``units``;
+- ``intrinsics``: one pinhole :class:`~verf.camera.Intrinsics` per image, with
+  OpenCV pixel coordinates ((0, 0) is the centre of the top-left pixel);
+- ``images``: float32 RGB (H, W, 3) in [0, 1], all the same size.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from verf.camera import Intrinsics
+from verf.errors import DatasetError, InvalidInputError
+from verf.poses import check_pose
+
+HOLD_OUT_EVERY = 8
+"""PROTOCOL.md: every 8th view (index % 8 == 0) is held out of map building."""
+
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".exr")
+"""File name endings taken as images when a folder is listed (case-insensitive)."""
+
+
+@dataclass
+class PosedImages:
+    """Images with one pinhole camera and one ``world_from_cam`` pose each (OpenCV frame)."""
+
+    name: str
+    """Short scene name, e.g. ``"fern"``."""
+    images: list[np.ndarray]
+    """N float32 RGB images (H, W, 3) in [0, 1], all the same size."""
+    intrinsics: list[Intrinsics]
+    """N pinhole cameras, one per image, matching the image size."""
+    world_from_cam: np.ndarray
+    """(N, 4, 4) float64 camera-to-world transforms, OpenCV camera axes."""
+    units: str
+    """What one unit of translation is, e.g. LLFF units after NeRF's scale."""
+    near_far: np.ndarray | None = None
+    """(N, 2) float64 near and far scene depth bounds per view, same units; or None."""
+    image_names: list[str] = field(default_factory=list)
+    """N file names (no folder), in the order of ``images``."""
+    scale: float = 1.0
+    """Factor applied to the source translations and bounds to get ``units``."""
+
+    def __post_init__(self) -> None:
+        n = len(self.images)
+        if n == 0:
+            raise DatasetError(f"{self.name}: a posed image set needs at least one image")
+        self.world_from_cam = np.asarray(self.world_from_cam, dtype=np.float64)
+        if self.world_from_cam.shape != (n, 4, 4):
+            raise DatasetError(f"{self.name}: {n} images but world_from_cam has shape {self.world_from_cam.shape}")
+        if len(self.intrinsics) != n:
+            raise DatasetError(f"{self.name}: {n} images but {len(self.intrinsics)} intrinsics")
+        if self.near_far is not None:
+            self.near_far = np.asarray(self.near_far, dtype=np.float64)
+            if self.near_far.shape != (n, 2):
+                raise DatasetError(f"{self.name}: near_far must have shape ({n}, 2), got {self.near_far.shape}")
+        if not self.image_names:
+            self.image_names = [f"{i:04d}" for i in range(n)]
+        if len(self.image_names) != n:
+            raise DatasetError(f"{self.name}: {n} images but {len(self.image_names)} image names")
+        size = self.images[0].shape
+        for i, (image, K) in enumerate(zip(self.images, self.intrinsics)):
+            if image.dtype != np.float32 or image.ndim != 3 or image.shape[2] != 3:
+                raise DatasetError(f"{self.name}: image {i} must be float32 (H, W, 3), got {image.dtype} {image.shape}")
+            if image.shape != size:
+                raise DatasetError(
+                    f"{self.name}: image {i} ({self.image_names[i]}) is {image.shape[1]}x{image.shape[0]}, "
+                    f"image 0 is {size[1]}x{size[0]}; all images of a set must have one size"
+                )
+            if image.shape[:2] != K.shape:
+                raise DatasetError(
+                    f"{self.name}: image {i} is {image.shape[1]}x{image.shape[0]} but its intrinsics say "
+                    f"{K.width}x{K.height}; scale them with Intrinsics.scaled()"
+                )
+            try:
+                check_pose(self.world_from_cam[i], name=f"{self.name} pose {i}")
+            except InvalidInputError as e:
+                raise DatasetError(str(e)) from None
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    @property
+    def image_size(self) -> tuple[int, int]:
+        """(height, width) shared by all images."""
+        h, w = self.images[0].shape[:2]
+        return int(h), int(w)
+
+    def held_out_indices(self) -> np.ndarray:
+        """Indices of the held-out views (index % 8 == 0), int64 array."""
+        return np.arange(0, len(self), HOLD_OUT_EVERY, dtype=np.int64)
+
+    def train_indices(self) -> np.ndarray:
+        """Indices of the views a map may be built from (all but the held-out ones)."""
+        idx = np.arange(len(self), dtype=np.int64)
+        return idx[idx % HOLD_OUT_EVERY != 0]
+
+
+def list_images(folder: Path) -> list[Path]:
+    """Image files directly in ``folder``, sorted by name. Raises DatasetError if there are none."""
+    if not folder.is_dir():
+        raise DatasetError(f"image folder {folder} does not exist")
+    files = sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if not files:
+        raise DatasetError(f"no image files ({', '.join(IMAGE_SUFFIXES)}) in {folder}")
+    return files
+
+
+def read_image(path: Path) -> np.ndarray:
+    """Read an image file as float32 RGB (H, W, 3) in [0, 1].
+
+    8- and 16-bit files are scaled to [0, 1]; an alpha channel is composited
+    over white (the NeRF convention for RGBA renders). Raises DatasetError when
+    the file is missing or cannot be decoded.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise DatasetError(f"image file {path} does not exist")
+    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    if raw is None or raw.size == 0:
+        raise DatasetError(f"cannot decode image {path}: the file is empty, truncated or not an image")
+    if raw.dtype == np.uint8:
+        img = raw.astype(np.float32) / 255.0
+    elif raw.dtype == np.uint16:
+        img = raw.astype(np.float32) / 65535.0
+    else:
+        img = np.clip(raw.astype(np.float32), 0.0, 1.0)
+    if img.ndim == 2:
+        img = np.repeat(img[:, :, None], 3, axis=2)
+    elif img.shape[2] == 4:
+        alpha = img[:, :, 3:4]
+        img = img[:, :, :3] * alpha + (1.0 - alpha)
+    elif img.shape[2] != 3:
+        raise DatasetError(f"image {path} has {img.shape[2]} channels; expected 1, 3 or 4")
+    return np.ascontiguousarray(img[:, :, ::-1])  # BGR -> RGB
+
+
+def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:
+    """Resize float32 (H, W, 3) to (height, width, 3); area filter when shrinking.
+
+    Matches :meth:`Intrinsics.scaled`: pixel centres map as (u + 0.5) * s - 0.5.
+    """
+    if image.shape[1] == width and image.shape[0] == height:
+        return image
+    shrink = width < image.shape[1] or height < image.shape[0]
+    out = cv2.resize(image, (int(width), int(height)), interpolation=cv2.INTER_AREA if shrink else cv2.INTER_LINEAR)
+    return np.clip(out, 0.0, 1.0).astype(np.float32, copy=False)
+
+
+def require_file(path: Path, what: str) -> Path:
+    """``path`` if it is a file, else DatasetError naming what it should hold."""
+    if not path.is_file():
+        raise DatasetError(f"missing {what}: {path} does not exist")
+    return path
+
+
+def load_npy(path: Path, what: str, columns: int) -> np.ndarray:
+    """A 2-D float64 array with ``columns`` columns from an .npy file (no pickles)."""
+    require_file(path, what)
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as e:
+        raise DatasetError(f"cannot read {what} {path}: {e}") from None
+    arr = np.asarray(arr, dtype=np.float64)
+    if arr.ndim != 2 or arr.shape[1] != columns:
+        raise DatasetError(f"{what} {path} must have shape (N, {columns}), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise DatasetError(f"{what} {path} contains NaN or infinite values")
+    return arr

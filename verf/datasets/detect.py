@@ -1,0 +1,45 @@
+"""Format detection for :func:`load_dataset`."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from verf.datasets.base import PosedImages
+from verf.datasets.llff import load_llff, load_nex
+from verf.datasets.transforms_json import load_transforms_json
+from verf.errors import DatasetError
+
+
+def detect_format(path: str | Path, factor: int = 8) -> str:
+    """``"transforms_json"``, ``"llff"`` or ``"nex"`` for a dataset path; DatasetError if none fits.
+
+    A scene with both the LLFF ``images_{factor}`` and ``images_nex`` is read as LLFF.
+    """
+    p = Path(path)
+    if p.is_file() and p.suffix.lower() == ".json":
+        return "transforms_json"
+    if not p.is_dir():
+        raise DatasetError(f"dataset path {p} does not exist")
+    if (p / "transforms.json").is_file():
+        return "transforms_json"
+    llff_images = p / ("images" if factor in (None, 1) else f"images_{factor}")
+    if (p / "poses_bounds.npy").is_file() and llff_images.is_dir():
+        return "llff"
+    if (p / "nex_poses_bounds_in_llff_frame.npy").is_file() and (p / "images_nex").is_dir():
+        return "nex"
+    found = sorted(q.name for q in p.iterdir())[:10]
+    raise DatasetError(
+        f"cannot tell the dataset format of {p} (found {found}); expected transforms.json, "
+        f"poses_bounds.npy with {llff_images.name}/, or nex_poses_bounds_in_llff_frame.npy with images_nex/"
+    )
+
+
+def load_dataset(path: str | Path, **kwargs: Any) -> PosedImages:
+    """Load any supported dataset; keyword arguments go to the chosen loader."""
+    fmt = detect_format(path, factor=kwargs.get("factor", 8))
+    if fmt == "transforms_json":
+        return load_transforms_json(path, **kwargs)
+    if fmt == "llff":
+        return load_llff(path, **kwargs)
+    return load_nex(path, **kwargs)

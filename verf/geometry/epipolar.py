@@ -1,0 +1,199 @@
+"""Two-view geometry on pixel correspondences: essential matrix, cheirality,
+Sampson distance, epipolar projection, triangulation.
+
+Relative poses are ``cam2_from_cam1`` (R, t): X2 = R X1 + t, the convention of
+OpenCV and poselib. With image 1 the render at the estimate and image 2 the
+sensor image, the sensor camera's centre in the estimate's frame is -R^T t.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+import cv2
+import numpy as np
+
+from verf.camera import Intrinsics
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]], dtype=np.float64)
+
+
+def essential_from_pose(R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """E = [t]x R for cam2_from_cam1 (R, t): x2^T E x1 = 0 in normalised coordinates."""
+    return skew(np.asarray(t, dtype=np.float64).reshape(3)) @ R
+
+
+def fundamental_from_essential(E: np.ndarray, K1: np.ndarray, K2: np.ndarray) -> np.ndarray:
+    return np.linalg.inv(K2).T @ E @ np.linalg.inv(K1)
+
+
+def normalise(points: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Pixels (N, 2) -> homogeneous normalised rays (N, 3) with z = 1."""
+    x = (points[:, 0] - K[0, 2]) / K[0, 0]
+    y = (points[:, 1] - K[1, 2]) / K[1, 1]
+    return np.stack([x, y, np.ones_like(x)], axis=1)
+
+
+def sampson_distance(F: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
+    """First-order geometric distance (pixels) of correspondences p1 <-> p2 (N, 2) to F."""
+    x1 = np.column_stack([p1, np.ones(len(p1))])
+    x2 = np.column_stack([p2, np.ones(len(p2))])
+    Fx1 = x1 @ F.T
+    Ftx2 = x2 @ F
+    num = np.einsum("ij,ij->i", x2, Fx1)
+    den = Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2
+    return np.abs(num) / np.sqrt(np.maximum(den, 1e-300))
+
+
+def project_onto_epipolar_lines(F: np.ndarray, p1: np.ndarray, p2: np.ndarray) -> np.ndarray:
+    """Closest points to p2 (N, 2) on the epipolar lines F p1 in image 2."""
+    x1 = np.column_stack([p1, np.ones(len(p1))])
+    lines = x1 @ F.T  # (a, b, c): a u + b v + c = 0
+    a, b, c = lines[:, 0], lines[:, 1], lines[:, 2]
+    n2 = np.maximum(a * a + b * b, 1e-300)
+    d = (a * p2[:, 0] + b * p2[:, 1] + c) / n2
+    return np.stack([p2[:, 0] - a * d, p2[:, 1] - b * d], axis=1)
+
+
+def triangulate_depths(R: np.ndarray, t: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Depths (lambda1, lambda2) of each ray pair x1 (N, 3), x2 (N, 3) (normalised, z = 1).
+
+    Least squares of lambda2 x2 = lambda1 R x1 + t, vectorised. A point is in
+    front of both cameras (the cheirality condition) when both are positive.
+    """
+    a = x1 @ R.T  # R x1
+    b = -x2
+    # Normal equations of [a b] [l1 l2]^T = -t.
+    aa = np.einsum("ij,ij->i", a, a)
+    bb = np.einsum("ij,ij->i", b, b)
+    ab = np.einsum("ij,ij->i", a, b)
+    at = -(a @ t)
+    bt = -(b @ t)
+    det = aa * bb - ab * ab
+    det = np.where(np.abs(det) < 1e-15, np.nan, det)
+    l1 = (bb * at - ab * bt) / det
+    l2 = (aa * bt - ab * at) / det
+    return l1, l2
+
+
+def cheirality_mask(R: np.ndarray, t: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """True where the triangulated point lies in front of both cameras."""
+    l1, l2 = triangulate_depths(R, t, x1, x2)
+    with np.errstate(invalid="ignore"):
+        return np.isfinite(l1) & np.isfinite(l2) & (l1 > 0) & (l2 > 0)
+
+
+def pose_from_essential(E: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The (R, t) of E's four decompositions with the most points in front of both cameras.
+
+    Our own cheirality vote rather than cv2.recoverPose, whose default
+    distanceThresh of 50 rejects every point of a scene more than 50 baselines away.
+    Returns R, unit t, and the cheirality mask of the winner.
+    """
+    R1, R2, t = cv2.decomposeEssentialMat(E)
+    t = t.reshape(3)
+    best = None
+    for R in (R1, R2):
+        for s in (1.0, -1.0):
+            m = cheirality_mask(R, s * t, x1, x2)
+            if best is None or m.sum() > best[2].sum():
+                best = (R, s * t, m)
+    assert best is not None
+    R, t, m = best
+    return R, t / np.linalg.norm(t), m
+
+
+@dataclass(frozen=True)
+class EssentialConfig:
+    """5-point essential matrix with locally optimised RANSAC."""
+
+    backend: Literal["poselib", "opencv"] = "poselib"
+    """poselib (LO-RANSAC + bundle refinement) or OpenCV USAC_ACCURATE; see benchmarks/geometry_solvers.py."""
+    threshold_px: float = 1.0
+    """Inlier threshold on the epipolar (Sampson) error, pixels; also the paper's delta."""
+    confidence: float = 0.9999
+    max_iterations: int = 1000
+    min_iterations: int = 50
+
+
+@dataclass
+class RelativePose:
+    """cam2_from_cam1 estimated from correspondences."""
+
+    R: np.ndarray  # (3, 3)
+    t: np.ndarray  # (3,), unit length
+    inliers: np.ndarray  # (N,) bool: RANSAC inlier and in front of both cameras
+
+    @property
+    def E(self) -> np.ndarray:
+        return essential_from_pose(self.R, self.t)
+
+    @property
+    def centre2_in_cam1(self) -> np.ndarray:
+        """Unit direction from camera 1's centre to camera 2's, in camera 1's frame."""
+        c = -self.R.T @ self.t
+        return c / np.linalg.norm(c)
+
+
+def _camera_dict(intr: Intrinsics) -> dict:
+    return {"model": "PINHOLE", "width": int(intr.width), "height": int(intr.height),
+            "params": [intr.fx, intr.fy, intr.cx, intr.cy]}
+
+
+def estimate_relative_pose(
+    p1: np.ndarray, p2: np.ndarray, intr1: Intrinsics, intr2: Intrinsics, config: EssentialConfig = EssentialConfig()
+) -> RelativePose | None:
+    """RANSAC 5-point relative pose; None when no model is found (too few points, degenerate data)."""
+    if len(p1) < 5:
+        return None
+    K1, K2 = intr1.K, intr2.K
+    x1, x2 = normalise(p1, K1), normalise(p2, K2)
+    if config.backend == "poselib":
+        import poselib
+
+        ransac = {"max_epipolar_error": config.threshold_px, "success_prob": config.confidence,
+                  "max_iterations": config.max_iterations, "min_iterations": config.min_iterations}
+        try:
+            pose, info = poselib.estimate_relative_pose(
+                p1.astype(np.float64), p2.astype(np.float64), _camera_dict(intr1), _camera_dict(intr2), ransac, {}
+            )
+        except (RuntimeError, ValueError):
+            return None
+        inl = np.asarray(info.get("inliers", []), dtype=bool)
+        if inl.size != len(p1) or inl.sum() < 5:
+            return None
+        R = np.asarray(pose.R, dtype=np.float64)
+        t = np.asarray(pose.t, dtype=np.float64).reshape(3)
+        if not np.all(np.isfinite(R)) or np.linalg.norm(t) < 1e-12:
+            return None
+        t = t / np.linalg.norm(t)
+        inl &= cheirality_mask(R, t, x1, x2)
+        return RelativePose(R, t, inl)
+    # OpenCV USAC on normalised coordinates (identity K), threshold scaled to normalised units.
+    f = 0.5 * (K1[0, 0] + K1[1, 1])
+    try:
+        E, mask = cv2.findEssentialMat(
+            x1[:, :2], x2[:, :2], np.eye(3), method=cv2.USAC_ACCURATE, prob=config.confidence,
+            threshold=config.threshold_px / f, maxIters=config.max_iterations,
+        )
+    except cv2.error:
+        return None
+    if E is None or E.shape[0] < 3 or mask is None:
+        return None
+    E = E[:3]
+    inl = mask.ravel().astype(bool)
+    if inl.sum() < 5:
+        return None
+    R, t, cheir = pose_from_essential(E, x1[inl], x2[inl])
+    full = np.zeros(len(p1), dtype=bool)
+    full[np.nonzero(inl)[0][cheir]] = True
+    return RelativePose(R, t, full)
+
+
+def points_at_infinity(R: np.ndarray, K1: np.ndarray, K2: np.ndarray, p1: np.ndarray) -> np.ndarray:
+    """Where points of image 1 at infinite depth land in image 2: pi(K2 R K1^-1 p1)."""
+    x = normalise(p1, K1) @ R.T @ K2.T
+    return x[:, :2] / x[:, 2:3]

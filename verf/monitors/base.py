@@ -1,0 +1,167 @@
+"""What every monitor shares: the verdict, stage timing and input checks."""
+
+from __future__ import annotations
+
+import math
+import time
+from contextlib import contextmanager
+from dataclasses import asdict, dataclass, field
+from typing import Iterator, Protocol
+
+import numpy as np
+
+from verf.camera import Intrinsics, check_image
+from verf.errors import InvalidInputError, VerfError
+from verf.maps.base import SceneMap
+from verf.poses import check_pose
+
+
+@dataclass
+class StageTimes:
+    """Wall time per stage of one check, seconds."""
+
+    render: float = 0.0
+    flow: float = 0.0
+    geometry: float = 0.0
+    total: float = 0.0
+
+    @property
+    def monitor(self) -> float:
+        """Everything but map rendering: the monitor's own work."""
+        return self.total - self.render
+
+
+class Stopwatch:
+    def __init__(self) -> None:
+        self.times = StageTimes()
+        self._t0 = time.perf_counter()
+
+    @contextmanager
+    def stage(self, name: str) -> Iterator[None]:
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            setattr(self.times, name, getattr(self.times, name) + time.perf_counter() - t)
+
+    def finish(self) -> StageTimes:
+        self.times.total = time.perf_counter() - self._t0
+        return self.times
+
+
+@dataclass
+class Verdict:
+    """A monitor's answer for one pose estimate."""
+
+    method: str
+    """'verf-light', 'verf-pnp' or 'disparity'."""
+    confidence: float
+    """Confidence in [0, 1] that the estimated position is within epsilon of the truth."""
+    accepted: bool
+    """True when confidence >= the cut-off: the estimate is judged within epsilon."""
+    epsilon: float
+    verified: bool = True
+    """False when the check could not be carried out (see reason); confidence is then 0."""
+    reason: str | None = None
+    """Why the check could not verify, or None."""
+    n_features: int = 0
+    """n: good-features-to-track points on the render at the estimate."""
+    n_inliers: int = 0
+    """n': points consistent with the estimated epipolar geometry (Light) / triangulated (PnP)."""
+    n_final: int = 0
+    """n'': points left after all filters, the ones that vote."""
+    direction_world: list[float] | None = None
+    """Estimated unit direction from the estimate towards the true position, world frame."""
+    offset_world: list[float] | None = None
+    """VERF-PnP: estimated offset from the estimate to the true position, world frame and units."""
+    offset_norm: float | None = None
+    """VERF-PnP: its length."""
+    rotation_error_deg: float | None = None
+    """Estimated rotation between the estimate and the sensor camera, degrees."""
+    corrected_world_from_cam: list[list[float]] | None = None
+    """VERF-PnP: the pose corrected by PnP (the paper's appendix); None when not available or rejected."""
+    correction_accepted: bool | None = None
+    """VERF-PnP with validate_correction: whether VERF-Light found the corrected pose within epsilon."""
+    times: StageTimes = field(default_factory=StageTimes)
+    extras: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        d = asdict(self)
+        d["times"]["monitor"] = self.times.monitor
+        return d
+
+    def summary(self) -> str:
+        status = "ACCEPT" if self.accepted else "REJECT"
+        lines = [f"{self.method}: {status}  confidence {self.confidence:.3f} (epsilon {self.epsilon:g})"]
+        if not self.verified:
+            lines.append(f"  cannot verify: {self.reason}")
+        lines.append(f"  points n={self.n_features} n'={self.n_inliers} n''={self.n_final}")
+        if self.rotation_error_deg is not None:
+            lines.append(f"  estimated rotation error {self.rotation_error_deg:.3f} deg")
+        if self.direction_world is not None:
+            lines.append("  direction to truth (world) [" + ", ".join(f"{v:+.3f}" for v in self.direction_world) + "]")
+        if self.offset_norm is not None:
+            lines.append(f"  estimated offset {self.offset_norm:.4g} ({self.offset_norm / self.epsilon:.2f} epsilon)")
+        t = self.times
+        lines.append(
+            f"  time: render {1e3 * t.render:.1f} ms, flow {1e3 * t.flow:.1f} ms, geometry {1e3 * t.geometry:.1f} ms, "
+            f"total {1e3 * t.total:.1f} ms"
+        )
+        return "\n".join(lines)
+
+
+class Monitor(Protocol):
+    name: str
+
+    def check(
+        self, sensor_image: np.ndarray, world_from_est: np.ndarray, intrinsics: Intrinsics, epsilon: float,
+        scene_map: SceneMap,
+    ) -> Verdict:
+        ...
+
+
+def check_epsilon(epsilon: object) -> float:
+    try:
+        e = float(epsilon)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        raise InvalidInputError(f"epsilon must be a number, got {epsilon!r}") from None
+    if not math.isfinite(e) or e <= 0:
+        raise InvalidInputError(f"epsilon must be a positive finite distance in the map's units, got {epsilon!r}")
+    return e
+
+
+def check_inputs(sensor_image, world_from_est, intrinsics, epsilon, scene_map) -> tuple[np.ndarray, np.ndarray, float]:
+    """Validate a check's inputs at the API boundary; returns (image float32, pose float64, epsilon)."""
+    if not isinstance(intrinsics, Intrinsics):
+        raise InvalidInputError(f"intrinsics must be a verf.Intrinsics, got {type(intrinsics).__name__}")
+    pose = check_pose(world_from_est, "world_from_est")
+    eps = check_epsilon(epsilon)
+    image = check_image(sensor_image, "sensor_image", shape=intrinsics.shape)
+    if not callable(getattr(scene_map, "render", None)):
+        raise InvalidInputError(f"scene_map must have render(intrinsics, world_from_cam), got {type(scene_map).__name__}")
+    return image, pose, eps
+
+
+def render_checked(scene_map: SceneMap, intrinsics: Intrinsics, world_from_cam: np.ndarray, what: str) -> np.ndarray:
+    """Render and make sure the map kept its contract."""
+    img = scene_map.render(intrinsics, world_from_cam)
+    if not isinstance(img, np.ndarray) or img.shape != (intrinsics.height, intrinsics.width, 3):
+        raise VerfError(
+            f"the map returned {getattr(img, 'shape', type(img).__name__)} for the {what} render; "
+            f"a map must return ({intrinsics.height}, {intrinsics.width}, 3) RGB"
+        )
+    img = img.astype(np.float32, copy=False)
+    if not np.all(np.isfinite(img)):
+        raise VerfError(f"the map rendered NaN or infinite values for the {what} render")
+    return np.clip(img, 0.0, 1.0)
+
+
+def unverified(method: str, epsilon: float, reason: str, cutoff: float, **kw) -> Verdict:
+    """An honest 'cannot verify': confidence 0, not accepted, with the reason."""
+    return Verdict(method=method, confidence=0.0, accepted=0.0 >= cutoff, epsilon=epsilon, verified=False, reason=reason, **kw)
+
+
+def finite_confidence(q: float) -> float:
+    if not math.isfinite(q):
+        return 0.0
+    return float(min(1.0, max(0.0, q)))
