@@ -1,0 +1,92 @@
+"""The evaluation harness of PROTOCOL.md."""
+
+from __future__ import annotations
+
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Literal
+
+from verf.evaluation.machine import machine_info
+from verf.evaluation.protocol import TestCase, generate_tests
+from verf.evaluation.report import (
+    latency_markdown, plot_confidence, plot_correction, run_folder, summarise_rows, table_markdown, table_text,
+    write_csv, write_json,
+)
+from verf.evaluation.runner import METHODS, MonitorSet, run_tests
+from verf.evaluation.sources import EvalSource, PhotoSource, SceneSource
+
+
+@dataclass(frozen=True)
+class EvaluateConfig:
+    """How many tests, which variants, how to run them."""
+
+    n_tests: int = 1000
+    """Tests per variant."""
+    seed: int = 0
+    """Seed of the test generator and of the sensor noise: a run is reproducible from it."""
+    variants: tuple[Literal["translation", "rotation"], ...] = ("translation", "rotation")
+    """translation: the paper's (position error only); rotation: also up to 1 deg of rotation error."""
+    workers: int = 0
+    """Parallel processes; 0 uses every core."""
+    monitors: MonitorSet = field(default_factory=MonitorSet)
+
+
+def evaluate(source: EvalSource, config: EvaluateConfig, out: str | Path, command: str = "", overwrite: bool = False,
+             progress: bool = True, view_indices: list[int] | None = None) -> dict:
+    """Run the protocol on a source and write the run folder ``out``. Returns the summary per variant."""
+    results: dict = {"command": command, "source": source.describe(), "machine": machine_info(),
+                     "config": asdict(config), "variants": {}}
+    t0 = time.time()
+    with run_folder(out, overwrite=overwrite) as tmp:
+        (tmp / "figures").mkdir()
+        for variant in config.variants:
+            tests = generate_tests(source.views, source.epsilon, config.n_tests, config.seed,
+                                   rotation=(variant == "rotation"), view_indices=view_indices)
+            rows = run_tests(source, tests, config.monitors, config.seed, config.workers, progress,
+                             desc=f"{source.name} {variant}")
+            summary = summarise_rows(rows)
+            write_csv(rows, tmp / f"results_{variant}.csv")
+            plot_confidence(rows, source.epsilon, source.units, tmp / "figures" / f"confidence_{variant}.png",
+                            f"{source.name}, {variant} variant, {len(rows)} tests, epsilon {source.epsilon:g} {source.units}")
+            has_corr = plot_correction(rows, source.epsilon, source.units, tmp / "figures" / f"pnp_correction_{variant}.png")
+            results["variants"][variant] = {"summary": summary, "table_markdown": table_markdown(summary),
+                                            "table_text": table_text(summary), "rows": rows, "has_correction_figure": has_corr}
+        results["wall_seconds"] = time.time() - t0
+        write_json(results, tmp / "results.json")
+        (tmp / "report.md").write_text(report_markdown(results))
+    return results
+
+
+def report_markdown(results: dict) -> str:
+    src, m = results["source"], results["machine"]
+    lines = [f"# verf evaluation: {src['name']}", "", f"Command: `{results['command']}`", "",
+             f"Source: {src.get('description') or src.get('notes') or src['kind']} ({src['views']} views, "
+             f"epsilon {src['epsilon']:g} {src['units']})", "",
+             f"Machine: {m['cpu']}, {m['cores']} cores, GPU: {m['gpu'] or 'none'}; wall time {results['wall_seconds']:.0f} s", ""]
+    cfg = results["config"]
+    lines += [f"Tests per variant: {cfg['n_tests']}, seed {cfg['seed']}. Parameters: see `results.json` (config).", ""]
+    for variant, v in results["variants"].items():
+        s = v["summary"]
+        lines += [f"## Variant: {variant}", "", v["table_markdown"], "",
+                  f"![confidence against error](figures/confidence_{variant}.png)", ""]
+        extra = []
+        for meth, ms in s.items():
+            if "direction_error_deg_median" in ms:
+                extra.append(f"- {meth}: median direction error {ms['direction_error_deg_median']:.2f} deg")
+            if "offset_relative_error_median" in ms:
+                extra.append(f"- {meth}: median relative error of the estimated offset {100 * ms['offset_relative_error_median']:.1f} %")
+            if "corrected_error_median" in ms:
+                extra.append(f"- {meth}: PnP correction: median error {ms['error_before_median']:.4g} -> "
+                             f"{ms['corrected_error_median']:.4g} {src['units']}, closer for "
+                             f"{100 * ms['corrected_closer_fraction']:.1f} % of tests")
+        lines += extra + [""]
+        if v.get("has_correction_figure"):
+            lines += [f"![PnP correction](figures/pnp_correction_{variant}.png)", ""]
+        lines += ["Latency per check (seconds of this machine; 'monitor' is everything but rendering):", "",
+                  latency_markdown(s), ""]
+    return "\n".join(lines)
+
+
+__all__ = ["EvaluateConfig", "evaluate", "generate_tests", "TestCase", "MonitorSet", "run_tests", "SceneSource",
+           "PhotoSource", "EvalSource", "METHODS", "machine_info"]

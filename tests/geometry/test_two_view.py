@@ -1,0 +1,106 @@
+import numpy as np
+import pytest
+
+from verf.camera import Intrinsics
+from verf.geometry import (
+    EssentialConfig, PnPConfig, cheirality_mask, essential_from_pose, estimate_relative_pose,
+    fundamental_from_essential, normalise, points_at_infinity, pose_from_essential, project_onto_epipolar_lines,
+    sampson_distance, solve_pnp, triangulate_rendered_pair,
+)
+from verf.poses import axis_angle
+
+CAM = Intrinsics(400.0, 410.0, 250.3, 190.1, 504, 378)
+K = CAM.K
+
+
+def project(X, R=np.eye(3), t=np.zeros(3)):
+    Xc = X @ R.T + t
+    return (Xc[:, :2] / Xc[:, 2:3]) * [K[0, 0], K[1, 1]] + [K[0, 2], K[1, 2]]
+
+
+def scene(rng, n=300):
+    return np.column_stack([rng.uniform(-2, 2, n), rng.uniform(-1.5, 1.5, n), rng.uniform(3, 8, n)])
+
+
+def relative(rng, angle_deg=0.5, baseline=0.1):
+    R = axis_angle(rng.normal(size=3), np.radians(angle_deg))
+    c = rng.normal(size=3)
+    c = baseline * c / np.linalg.norm(c)  # camera 2 centre in camera 1
+    return R, -R @ c, c
+
+
+@pytest.mark.parametrize("backend", ["poselib", "opencv"])
+def test_relative_pose_direction_with_noise_and_outliers(backend):
+    rng = np.random.default_rng(3)
+    errs = []
+    for _ in range(10):
+        X = scene(rng)
+        R, t, c = relative(rng)
+        p1, p2 = project(X), project(X, R, t)
+        p2 = p2 + rng.normal(0, 0.3, p2.shape)
+        out = rng.random(len(p2)) < 0.25
+        p2[out] += rng.uniform(-30, 30, (out.sum(), 2))
+        rel = estimate_relative_pose(p1, p2, CAM, CAM, EssentialConfig(backend=backend))
+        assert rel is not None
+        d = rel.centre2_in_cam1
+        errs.append(np.degrees(np.arccos(np.clip(d @ c / np.linalg.norm(c), -1, 1))))
+        # Most outliers rejected, most inliers kept.
+        assert rel.inliers[~out].mean() > 0.9 and rel.inliers[out].mean() < 0.1
+    assert np.median(errs) < 6.0  # baseline 0.1 at 3-8 m with 0.3 px noise: a few degrees is the noise floor
+
+
+def test_cheirality_picks_the_right_decomposition():
+    rng = np.random.default_rng(4)
+    X = scene(rng)
+    R, t, c = relative(rng, 2.0, 0.3)
+    x1, x2 = normalise(project(X), K), normalise(project(X, R, t), K)
+    R_hat, t_hat, mask = pose_from_essential(essential_from_pose(R, t), x1, x2)
+    np.testing.assert_allclose(R_hat, R, atol=1e-8)
+    np.testing.assert_allclose(t_hat, t / np.linalg.norm(t), atol=1e-8)
+    assert mask.all()
+    assert not cheirality_mask(R, -t, x1, x2).any()  # the flipped sign puts points behind
+
+
+def test_sampson_epipolar_projection_and_infinity():
+    rng = np.random.default_rng(5)
+    X = scene(rng, 50)
+    R, t, _ = relative(rng, 1.0, 0.2)
+    p1, p2 = project(X), project(X, R, t)
+    F = fundamental_from_essential(essential_from_pose(R, t), K, K)
+    assert sampson_distance(F, p1, p2).max() < 1e-6
+    noisy = p2 + rng.normal(0, 2.0, p2.shape)
+    on_line = project_onto_epipolar_lines(F, p1, noisy)
+    assert sampson_distance(F, p1, on_line).max() < 1e-6
+    # The projection is orthogonal: it moves a point no farther than any point of the line, e.g. the true one.
+    assert np.all(np.linalg.norm(on_line - noisy, axis=1) <= np.linalg.norm(p2 - noisy, axis=1) + 1e-9)
+    # Points at infinity: a very distant point moves only by the rotation.
+    far = np.array([[0.3, -0.2, 1e9]])
+    np.testing.assert_allclose(points_at_infinity(R, K, K, project(far)), project(far, R, t), atol=1e-4)
+
+
+@pytest.mark.parametrize("backend", ["poselib", "opencv"])
+def test_triangulate_then_pnp_recovers_the_pose(backend):
+    rng = np.random.default_rng(6)
+    X = scene(rng)
+    b = 0.1
+    p1, pr = project(X), project(X, np.eye(3), np.array([-b, 0, 0]))
+    X_hat, valid = triangulate_rendered_pair(p1, pr, K, np.eye(3), np.array([-b, 0, 0]))
+    assert valid.all()
+    np.testing.assert_allclose(X_hat, X, rtol=1e-8)
+    R, t, c = relative(rng, 0.8, 0.12)
+    pg = project(X, R, t) + rng.normal(0, 0.3, (len(X), 2))
+    sol = solve_pnp(X_hat, pg, CAM, PnPConfig(backend=backend))
+    assert sol is not None
+    c_hat = -sol.R.T @ sol.t
+    assert np.linalg.norm(c_hat - c) / np.linalg.norm(c) < 0.05
+
+
+def test_too_few_points_is_none_not_an_exception():
+    p = np.zeros((3, 2))
+    assert estimate_relative_pose(p, p, CAM, CAM) is None
+    assert solve_pnp(np.zeros((3, 3)), p, CAM) is None
+    # Degenerate: every point identical.
+    same = np.tile([[100.0, 100.0]], (40, 1))
+    for backend in ("poselib", "opencv"):
+        rel = estimate_relative_pose(same, same, CAM, CAM, EssentialConfig(backend=backend))
+        assert rel is None or np.all(np.isfinite(rel.R))

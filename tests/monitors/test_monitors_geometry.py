@@ -1,0 +1,133 @@
+"""The monitors on exact synthetic geometry: the map renders the very world the sensor sees."""
+
+import numpy as np
+import pytest
+from conftest import offset_pose, random_unit
+
+from verf import DisparityCheck, LightConfig, VerfLight, VerfPnP
+from verf.poses import axis_angle
+
+EPS = 0.05
+
+
+@pytest.fixture(scope="module")
+def monitors():
+    return {"light": VerfLight(), "pnp": VerfPnP(), "disparity": DisparityCheck()}
+
+
+def exact_image(room, T):
+    return room.map.render(room.intrinsics, T)
+
+
+def cases(room, factor, n, seed):
+    rng = np.random.default_rng(seed)
+    for k in range(n):
+        T = room.views[(3 * k + seed) % len(room.views)]
+        d = random_unit(rng)
+        yield T, offset_pose(T, factor * EPS * d), d
+
+
+@pytest.mark.parametrize("name", ["light", "pnp"])
+def test_confidence_high_below_and_low_above_epsilon(room, monitors, name):
+    m = monitors[name]
+    low = [m.check(exact_image(room, T), E, room.intrinsics, EPS, room.map).confidence for T, E, _ in cases(room, 0.4, 6, 1)]
+    high = [m.check(exact_image(room, T), E, room.intrinsics, EPS, room.map).confidence for T, E, _ in cases(room, 2.5, 6, 2)]
+    assert min(low) > 0.8, low
+    assert max(high) < 0.2, high
+
+
+def test_disparity_check_separates_at_room_scale(room, monitors):
+    m = monitors["disparity"]
+    low = [m.check(exact_image(room, T), E, room.intrinsics, EPS, room.map).confidence for T, E, _ in cases(room, 0.1, 4, 1)]
+    high = [m.check(exact_image(room, T), E, room.intrinsics, EPS, room.map).confidence for T, E, _ in cases(room, 3.5, 4, 2)]
+    assert np.mean(low) > np.mean(high)
+
+
+def test_light_direction_matches_the_true_offset(room, monitors):
+    errs = []
+    for T, E, d in cases(room, 1.0, 6, 3):
+        v = monitors["light"].check(exact_image(room, T), E, room.intrinsics, EPS, room.map)
+        errs.append(np.degrees(np.arccos(np.clip(np.dot(v.direction_world, -d), -1, 1))))
+    assert np.median(errs) < 3.0 and max(errs) < 8.0, errs
+
+
+def test_pnp_offset_and_correction(room, monitors):
+    rel_errs, closer = [], []
+    for factor in (0.5, 1.0, 2.0):
+        for T, E, d in cases(room, factor, 3, 4):
+            v = monitors["pnp"].check(exact_image(room, T), E, room.intrinsics, EPS, room.map)
+            rel_errs.append(abs(v.offset_norm - factor * EPS) / (factor * EPS))
+            np.testing.assert_allclose(np.asarray(v.offset_world) / v.offset_norm, -d, atol=0.1)
+            corrected = np.asarray(v.corrected_world_from_cam)
+            closer.append(np.linalg.norm(corrected[:3, 3] - T[:3, 3]) < 0.3 * factor * EPS)
+    assert np.median(rel_errs) < 0.03 and max(rel_errs) < 0.08, rel_errs
+    assert all(closer)
+
+
+def test_light_with_rotation_error_decides_as_well_as_without(room, monitors):
+    rng = np.random.default_rng(7)
+    right = {"none": 0, "rotated": 0}
+    rot_err = []
+    n = 0
+    for factor in (0.3, 0.7, 1.6, 2.5):
+        for k in range(3):
+            T = room.views[(5 * k + int(10 * factor)) % len(room.views)]
+            d = random_unit(rng)
+            angle = rng.uniform(0.5, 1.0)
+            R_err = axis_angle(random_unit(rng), np.radians(angle))
+            img = exact_image(room, T)
+            truth = factor < 1.0
+            for key, R in (("none", None), ("rotated", R_err)):
+                v = monitors["light"].check(img, offset_pose(T, factor * EPS * d, R), room.intrinsics, EPS, room.map)
+                right[key] += v.accepted == truth
+                if R is not None:
+                    rot_err.append(abs(v.rotation_error_deg - angle))
+            n += 1
+    assert right["rotated"] >= right["none"] - 1, right
+    assert right["rotated"] >= n - 1
+    assert np.median(rot_err) < 0.1  # the verdict reports the rotation error it estimated
+
+
+def test_paper_light_without_compensation_suffers_from_rotation(room):
+    """Why we compensate: the paper's method assumes no rotation error."""
+    rng = np.random.default_rng(8)
+    paper, ours = VerfLight(LightConfig(compensate_rotation=False)), VerfLight()
+    wrong_paper = wrong_ours = 0
+    for k in range(6):
+        T = room.views[k]
+        E = offset_pose(T, 0.5 * EPS * random_unit(rng), axis_angle(random_unit(rng), np.radians(1.0)))
+        img = exact_image(room, T)
+        wrong_paper += not paper.check(img, E, room.intrinsics, EPS, room.map).accepted
+        wrong_ours += not ours.check(img, E, room.intrinsics, EPS, room.map).accepted
+    assert wrong_ours == 0 and wrong_paper >= 2
+
+
+def test_scene_scale_changes_the_disparity_check_only(room, room_far, monitors):
+    """Same offset, same epsilon, scene 10x farther: disparity flips, VERF keeps its answer."""
+    rng = np.random.default_rng(9)
+    flips = {"light": 0, "pnp": 0, "disparity": 0}
+    n = 4
+    for k in range(n):
+        d = random_unit(rng)
+        # A wrong estimate (2.5 eps): disparity rejects it up close and accepts it from far away.
+        answers = {}
+        for sc in (room, room_far):
+            T = sc.views[k]
+            E = offset_pose(T, 2.5 * EPS * d)
+            img = exact_image(sc, T)
+            answers[sc.name] = {name: m.check(img, E, sc.intrinsics, EPS, sc.map).accepted for name, m in monitors.items()}
+        for name in flips:
+            flips[name] += answers[room.name][name] != answers[room_far.name][name]
+        assert not answers[room.name]["light"] and not answers[room_far.name]["light"]
+        assert not answers[room.name]["pnp"] and not answers[room_far.name]["pnp"]
+    assert flips["disparity"] >= n - 1 and flips["light"] == 0 and flips["pnp"] == 0, flips
+
+
+def test_true_essential_matrix_path(room):
+    T = room.views[2]
+    E = offset_pose(T, 0.5 * EPS * np.array([0.6, 0.0, 0.8]))
+    gt_from_est = np.linalg.inv(T) @ E
+    v = VerfLight().check(exact_image(room, T), E, room.intrinsics, EPS, room.map,
+                          true_relative=(gt_from_est[:3, :3], gt_from_est[:3, 3]))
+    assert v.accepted and v.confidence > 0.9
+    np.testing.assert_allclose(v.direction_world, -np.array([0.6, 0.0, 0.8]), atol=1e-6)

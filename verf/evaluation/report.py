@@ -1,0 +1,209 @@
+"""Write a run folder: the paper's table, AUROC/ECE/Brier, latency, figures, CSV, JSON, report.md.
+
+The folder is assembled under a temporary name and renamed at the end, so a
+failed run leaves no half-written folder behind.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+import shutil
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from verf.errors import InvalidInputError
+from verf.evaluation.metrics import latency_stats, summarise
+
+PRETTY = {"disparity": "Disparity Check", "verf-pnp": "VERF-PnP", "verf-light": "VERF-Light",
+          "verf-light-true-e": "VERF-Light, true E"}
+COLOURS = {"disparity": "tab:gray", "verf-pnp": "tab:blue", "verf-light": "tab:orange", "verf-light-true-e": "tab:green"}
+
+
+def methods_in(rows: Sequence[dict]) -> list[str]:
+    return [k[: -len(".confidence")] for k in rows[0] if k.endswith(".confidence")]
+
+
+def summarise_rows(rows: Sequence[dict]) -> dict:
+    labels = np.array([r["label"] for r in rows])
+    out = {}
+    for m in methods_in(rows):
+        conf = np.array([r[m + ".confidence"] for r in rows])
+        acc = np.array([r[m + ".accepted"] for r in rows])
+        s = summarise(labels, conf, acc)
+        s["unverified"] = int(sum(not r[m + ".verified"] for r in rows))
+        lat = {st: latency_stats([r[f"{m}.t_{st}"] for r in rows]) for st in ("render", "flow", "geometry", "total")}
+        lat["monitor"] = latency_stats([r[f"{m}.t_total"] - r[f"{m}.t_render"] for r in rows])
+        s["latency"] = lat
+        d = np.array([r[m + ".direction_error_deg"] for r in rows], float)
+        if np.isfinite(d).any():
+            s["direction_error_deg_median"] = float(np.nanmedian(d))
+        if m == "verf-pnp":
+            off = np.array([r[m + ".offset_norm"] for r in rows], float)
+            err = np.array([r["position_error"] for r in rows], float)
+            ok = np.isfinite(off)
+            if ok.any():
+                s["offset_relative_error_median"] = float(np.median(np.abs(off[ok] - err[ok]) / np.maximum(err[ok], 1e-12)))
+            corr = np.array([r[m + ".corrected_error"] for r in rows], float)
+            okc = np.isfinite(corr)
+            if okc.any():
+                s["corrected_error_median"] = float(np.median(corr[okc]))
+                s["error_before_median"] = float(np.median(err[okc]))
+                s["corrected_closer_fraction"] = float(np.mean(corr[okc] < err[okc]))
+        out[m] = s
+    return out
+
+
+def table_markdown(summary: dict) -> str:
+    methods = list(summary)
+    pos = next(iter(summary.values()))["positives"]
+    neg = next(iter(summary.values()))["n"] - pos
+    head = "| | " + " | ".join(PRETTY.get(m, m) for m in methods) + " |"
+    lines = [head, "|---|" + "---|" * len(methods)]
+    rows = [("True Positives (%d)" % pos, "tp"), ("True Negatives (%d)" % neg, "tn"), ("False Positives", "fp"),
+            ("False Negatives", "fn")]
+    for label, k in rows:
+        lines.append(f"| {label} | " + " | ".join(str(summary[m][k]) for m in methods) + " |")
+    lines.append("| **Accuracy** | " + " | ".join(f"**{100 * summary[m]['accuracy']:.1f} %**" for m in methods) + " |")
+    for label, k, fmt in (("AUROC", "auroc", "{:.3f}"), ("ECE (10 bins)", "ece", "{:.3f}"), ("Brier", "brier", "{:.3f}"),
+                          ("cannot verify", "unverified", "{}")):
+        lines.append(f"| {label} | " + " | ".join(fmt.format(summary[m][k]) for m in methods) + " |")
+    return "\n".join(lines)
+
+
+def table_text(summary: dict) -> str:
+    """The same table for a terminal."""
+    methods = list(summary)
+    w = 20
+    pos = next(iter(summary.values()))["positives"]
+    neg = next(iter(summary.values()))["n"] - pos
+    out = ["".ljust(22) + "".join(PRETTY.get(m, m).rjust(w) for m in methods)]
+    for label, k in ((f"True Positives ({pos})", "tp"), (f"True Negatives ({neg})", "tn"), ("False Positives", "fp"),
+                     ("False Negatives", "fn")):
+        out.append(label.ljust(22) + "".join(str(summary[m][k]).rjust(w) for m in methods))
+    out.append("Accuracy".ljust(22) + "".join(f"{100 * summary[m]['accuracy']:.1f} %".rjust(w) for m in methods))
+    out.append("AUROC".ljust(22) + "".join(f"{summary[m]['auroc']:.3f}".rjust(w) for m in methods))
+    return "\n".join(out)
+
+
+def latency_markdown(summary: dict) -> str:
+    lines = ["| method | stage | median (ms) | p95 (ms) |", "|---|---|---|---|"]
+    for m, s in summary.items():
+        for st in ("render", "flow", "geometry", "monitor", "total"):
+            l = s["latency"][st]
+            lines.append(f"| {PRETTY.get(m, m)} | {st} | {l['median_ms']:.1f} | {l['p95_ms']:.1f} |")
+    return "\n".join(lines)
+
+
+def plot_confidence(rows: Sequence[dict], epsilon: float, units: str, path: Path, title: str) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    methods = methods_in(rows)
+    err = np.array([r["position_error"] for r in rows])
+    fig, axes = plt.subplots(1, len(methods), figsize=(4.2 * len(methods), 3.6), sharey=True, squeeze=False)
+    for ax, m in zip(axes[0], methods):
+        conf = np.array([r[m + ".confidence"] for r in rows])
+        acc = np.array([r[m + ".accepted"] for r in rows])
+        lab = np.array([r["label"] for r in rows])
+        wrong = acc != lab
+        ax.scatter(err[~wrong], conf[~wrong], s=6, alpha=0.6, color=COLOURS.get(m, "k"), label="correct decision")
+        ax.scatter(err[wrong], conf[wrong], s=12, marker="x", color="tab:red", label="wrong decision")
+        ax.axvline(epsilon, color="k", ls="--", lw=1, label=f"epsilon = {epsilon:g} {units}")
+        ax.axhline(0.5, color="k", ls=":", lw=0.8)
+        accuracy = 100 * np.mean(~wrong)
+        ax.set_title(f"{PRETTY.get(m, m)}  ({accuracy:.1f} %)")
+        ax.set_xlabel(f"true position error ({units})")
+        ax.set_ylim(-0.03, 1.03)
+        ax.grid(alpha=0.3)
+    axes[0][0].set_ylabel("confidence that error < epsilon")
+    axes[0][0].legend(loc="center right", fontsize=7)
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_correction(rows: Sequence[dict], epsilon: float, units: str, path: Path) -> bool:
+    """The paper's appendix: position error before and after VERF-PnP's correction."""
+    if not rows or "verf-pnp.corrected_error" not in rows[0]:
+        return False
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    before = np.array([r["position_error"] for r in rows])
+    after = np.array([r["verf-pnp.corrected_error"] for r in rows], float)
+    ok = np.isfinite(after)
+    if not ok.any():
+        return False
+    fig, ax = plt.subplots(figsize=(5, 3.8))
+    order = np.argsort(before[ok])
+    ax.scatter(np.arange(ok.sum()), before[ok][order], s=5, label="before (estimate)", color="tab:red")
+    ax.scatter(np.arange(ok.sum()), after[ok][order], s=5, label="after VERF-PnP correction", color="tab:blue")
+    ax.axhline(epsilon, color="k", ls="--", lw=1, label="epsilon")
+    ax.set_yscale("log")
+    ax.set_xlabel("test (sorted by error before)")
+    ax.set_ylabel(f"position error ({units})")
+    ax.set_title(f"PnP correction: {int((~ok).sum())} of {len(rows)} not corrected (PnP failed)", fontsize=9)
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3, which="both")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return True
+
+
+def write_csv(rows: Sequence[dict], path: Path) -> None:
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+
+def _jsonable(x):
+    if isinstance(x, dict):
+        return {k: _jsonable(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [_jsonable(v) for v in x]
+    if isinstance(x, (np.floating, float)):
+        return None if not math.isfinite(float(x)) else float(x)
+    if isinstance(x, (np.integer,)):
+        return int(x)
+    if isinstance(x, np.bool_):
+        return bool(x)
+    return x
+
+
+def write_json(obj, path: Path) -> None:
+    with open(path, "w") as f:
+        json.dump(_jsonable(obj), f, indent=2)
+
+
+@contextmanager
+def run_folder(out: str | os.PathLike, overwrite: bool = False) -> Iterator[Path]:
+    """A temporary folder that becomes ``out`` only if the block succeeds."""
+    out = Path(out)
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise InvalidInputError(f"run folder {out} exists and is not empty; choose another --out or pass --overwrite")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir()
+    try:
+        yield tmp
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)

@@ -1,0 +1,343 @@
+"""A multiplane image (MPI): a learned map for forward-facing captures that renders fast on a CPU.
+
+Representation
+--------------
+``D`` planes fronto-parallel to a reference camera (``ref_world_from_cam``,
+OpenCV axes), at depths ``z_ref = depths[i]`` spaced uniformly in disparity and
+stored back to front (``depths`` decreasing). Every plane is a texture on the
+reference camera's pixel grid (``ref_intrinsics``, a slightly wider field of
+view than the training cameras so that off-reference views stay on the planes):
+texel (u, v) of plane i is the point ``depths[i] * K_ref^-1 [u, v, 1]``.
+Each plane has its own alpha; colour lives in ``G`` textures shared by groups of
+``D / G`` consecutive planes (``G = 1`` shares one colour per texel between all
+planes, as NeX does; ``G = D`` gives every plane its own RGBA). The farthest plane is
+opaque. Textures are stored as a pyramid of logits (level l has
+``(W - 1) / 2^l + 1`` texels across, knots on every 2^l-th fine texel), summed
+then squashed by a sigmoid: the coarse levels make the fit coarse-to-fine, and
+because their knots lie on the fine grid, sampling the sum of bilinearly
+interpolated levels equals sampling the collapsed full-resolution texture.
+
+Why an MPI (and not a radiance field) on this machine: rendering an image is
+``D`` bilinear texture look-ups per pixel (no network, no ray marching), which
+takes about 0.2 s for 32 planes at 504x378 on one CPU thread, and training on
+random ray batches needs only the same look-ups and their gradients.
+
+Rendering (PROTOCOL.md pixel convention)
+----------------------------------------
+For a target camera ``K_t`` at ``world_from_cam``, let ``[R | t]`` be
+``tgt_from_ref``. A point on plane i (``n^T X_ref = d`` with ``n = e_z``) seen
+at reference pixel ``x_ref`` appears at target pixel
+``x_t ~ H x_ref``, ``H = K_t (R + t n^T / d) K_ref^-1`` (:func:`plane_homography`;
+the same as ``K_t (R - t n^T / d) K_ref^-1`` written for the plane ``n^T X + d = 0``).
+Each target pixel centre (integer u, v) is pulled back with ``H^-1``; the third
+homogeneous coordinate of ``H^-1 x_t`` is ``1 / z_t``, so a non-positive value marks a
+plane point behind the target camera. Reference pixel u maps to the normalised
+``grid_sample`` coordinate ``2 u / (W_ref - 1) - 1`` with ``align_corners=True``,
+so texel centres sit exactly on OpenCV's integer pixel centres. Planes are then
+composited back to front with the over operator.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import pickle
+import zipfile
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from verf.camera import Intrinsics
+from verf.errors import InvalidInputError, MapLoadError
+from verf.poses import check_pose, invert, make_pose
+
+FORMAT = "verf-mpi"
+"""The ``format`` tag of an MPI file."""
+VERSION = 1
+"""The newest file version this code reads and the one it writes."""
+
+
+def default_device() -> torch.device:
+    """CUDA when torch sees a GPU, else the CPU."""
+    return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def plane_homography(K_src: np.ndarray, K_dst: np.ndarray, dst_from_src: np.ndarray, depth: float) -> np.ndarray:
+    """3x3 homography taking src pixels to dst pixels for the plane ``z_src = depth``.
+
+    ``x_dst ~ K_dst (R + t n^T / depth) K_src^-1 x_src`` with ``[R | t] = dst_from_src``
+    and ``n = (0, 0, 1)`` (the plane ``n^T X_src = depth``). Scaled so that a src
+    pixel maps to homogeneous coordinates whose last entry is ``z_dst / depth``.
+    """
+    T = np.asarray(dst_from_src, dtype=np.float64)
+    R, t = T[:3, :3], T[:3, 3]
+    n = np.array([0.0, 0.0, 1.0])
+    return K_dst @ (R + np.outer(t, n) / depth) @ np.linalg.inv(K_src)
+
+
+def mean_pose(world_from_cam: np.ndarray) -> np.ndarray:
+    """An average camera (OpenCV axes): mean centre, mean viewing direction, mean image-down vector."""
+    T = np.asarray(world_from_cam, dtype=np.float64)
+    z = T[:, :3, 2].mean(axis=0)
+    z /= np.linalg.norm(z)
+    x = np.cross(T[:, :3, 1].mean(axis=0), z)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    return make_pose(np.stack([x, y, z], axis=1), T[:, :3, 3].mean(axis=0))
+
+
+def disparity_depths(near: float, far: float, planes: int) -> np.ndarray:
+    """``planes`` depths uniform in 1/z from far to near, back to front (decreasing), float64."""
+    if not (0 < near < far) or planes < 2:
+        raise InvalidInputError(f"need 0 < near < far and >= 2 planes, got near={near}, far={far}, planes={planes}")
+    return 1.0 / np.linspace(1.0 / far, 1.0 / near, planes)
+
+
+def level_sizes(width: int, height: int, levels: int) -> list[tuple[int, int]]:
+    """(w, h) of each pyramid level; ``width - 1`` and ``height - 1`` must divide by ``2^(levels-1)``."""
+    step = 2 ** (levels - 1)
+    if (width - 1) % step or (height - 1) % step:
+        raise InvalidInputError(f"texture {width}x{height}: width-1 and height-1 must be multiples of {step}")
+    return [((width - 1) // 2**l + 1, (height - 1) // 2**l + 1) for l in range(levels)]
+
+
+def texture_size(extent: float, levels: int) -> int:
+    """The smallest texel count >= extent with (count - 1) a multiple of 2^(levels-1)."""
+    step = 2 ** (levels - 1)
+    return int(np.ceil(max(extent - 1.0, step) / step)) * step + 1
+
+
+def pull_back(Hinv: torch.Tensor, uv: torch.Tensor, ref: Intrinsics) -> tuple[torch.Tensor, torch.Tensor]:
+    """Map target pixels to normalised reference-texture coordinates.
+
+    Hinv: (..., D, 3, 3) target->reference homographies; uv: (..., M, 2) target
+    pixels (OpenCV centres). Returns grid (..., D, M, 2) in ``grid_sample``'s
+    align_corners=True units and valid (..., D, M) bool (in front of the target
+    camera and inside the texture).
+    """
+    uv1 = torch.cat([uv, torch.ones_like(uv[..., :1])], dim=-1)
+    x = torch.einsum("...dij,...mj->...dmi", Hinv[..., :2, :], uv1)
+    w = torch.einsum("...dj,...mj->...dm", Hinv[..., 2, :], uv1)
+    ok = w > 1e-8
+    ref_uv = x / torch.where(ok, w, torch.ones_like(w)).unsqueeze(-1)
+    scale = torch.tensor([2.0 / (ref.width - 1), 2.0 / (ref.height - 1)], dtype=uv.dtype, device=uv.device)
+    grid = ref_uv * scale - 1.0
+    inside = (grid.abs() <= 1.0).all(dim=-1)
+    return torch.where(ok.unsqueeze(-1), grid, torch.full_like(grid, 2.0)), ok & inside
+
+
+# --------------------------------------------------------------------------- the map
+
+
+def upsample(logits: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Resample (P, C, h, w) logits to size = (H, W) with knots kept on the same reference pixels.
+
+    With align_corners=True, texel j of a texture w wide sits at reference pixel
+    ``j * (W_ref - 1) / (w - 1)``; when ``(W - 1)`` is a multiple of ``(w - 1)`` the
+    coarse knots are fine knots and the result is exactly the coarse bilinear surface.
+    """
+    return F.interpolate(logits, size=size, mode="bilinear", align_corners=True)
+
+
+@dataclass
+class MPIGeometry:
+    """Where the planes are: the reference camera and the plane depths (back to front)."""
+
+    ref_world_from_cam: np.ndarray
+    """(4, 4) float64, OpenCV axes."""
+    ref_intrinsics: Intrinsics
+    """The texture extent: texel (u, v) at full resolution is the ray K_ref^-1 [u, v, 1] of the reference camera."""
+    depths: np.ndarray
+    """(D,) float64 plane depths along the reference z axis, decreasing (back to front)."""
+
+    def homographies_to_ref(self, intrinsics: Intrinsics, world_from_cam: np.ndarray) -> np.ndarray:
+        """(D, 3, 3) float64: target pixels -> reference pixels, one homography per plane."""
+        tgt_from_ref = invert(world_from_cam) @ self.ref_world_from_cam
+        Ks, Kt = self.ref_intrinsics.K, intrinsics.K
+        return np.stack([np.linalg.inv(plane_homography(Ks, Kt, tgt_from_ref, d)) for d in self.depths])
+
+
+class MPIMap:
+    """A multiplane image map; implements :class:`verf.maps.base.SceneMap`.
+
+    ``alpha``: (D, 1, h, w) alpha logits; ``color``: (G, 3, h, w) colour logits,
+    plane i (0 = farthest) using colour group ``i * G // D``. The textures span the
+    reference image ``ref_intrinsics`` (texel 0 at pixel 0, texel w-1 at pixel
+    width-1); h and w may be smaller than its size while a fit runs coarse to fine.
+    """
+
+    def __init__(
+        self,
+        geometry: MPIGeometry,
+        alpha: torch.Tensor,
+        color: torch.Tensor,
+        meta: dict[str, Any] | None = None,
+        device: torch.device | str | None = None,
+    ) -> None:
+        self.geometry = geometry
+        self.device = torch.device(device) if device is not None else default_device()
+        self.alpha = alpha.detach().to(self.device, torch.float32).contiguous()
+        self.color = color.detach().to(self.device, torch.float32).contiguous()
+        self.meta = dict(meta or {})
+        D = len(geometry.depths)
+        if D < 2 or not np.all(np.diff(geometry.depths) < 0) or geometry.depths[-1] <= 0:
+            raise InvalidInputError("MPI depths must be positive, at least 2 and decreasing (back to front)")
+        if self.alpha.ndim != 4 or self.alpha.shape[:2] != (D, 1) or min(self.alpha.shape[2:]) < 2:
+            raise InvalidInputError(f"alpha must be ({D}, 1, h, w) with h, w >= 2, got {tuple(self.alpha.shape)}")
+        G = self.color.shape[0] if self.color.ndim == 4 else 0
+        if G < 1 or D % G or self.color.shape[1:] != (3, *self.alpha.shape[2:]):
+            raise InvalidInputError(f"color must be (G, 3, h, w) with G dividing {D}, got {tuple(self.color.shape)}")
+
+    @property
+    def planes(self) -> int:
+        return len(self.geometry.depths)
+
+    @property
+    def color_groups(self) -> int:
+        return int(self.color.shape[0])
+
+    # ------------------------------------------------------------------ sampling (differentiable)
+
+    def sample(self, grid: torch.Tensor, valid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Alpha (D, M) and rgb (D, 3, M) at grid (D, M, 2) (normalised texture coordinates).
+
+        Invalid samples (off the texture, behind the camera) get alpha 0, except
+        on the farthest plane (index 0), which is opaque and clamps to its border.
+        """
+        D, M = grid.shape[:2]
+        G = self.color_groups
+        g = grid.unsqueeze(2)
+        logit_a = F.grid_sample(self.alpha, g, mode="bilinear", padding_mode="border", align_corners=True)
+        gc = g.reshape(G, (D // G) * M, 1, 2)
+        logit_c = F.grid_sample(self.color, gc, mode="bilinear", padding_mode="border", align_corners=True)
+        rgb = torch.sigmoid(logit_c.reshape(G, 3, D // G, M).transpose(1, 2).reshape(D, 3, M))
+        return _alpha(logit_a.reshape(D, M), valid), rgb
+
+    # ------------------------------------------------------------------ rendering
+
+    def render(self, intrinsics: Intrinsics, world_from_cam: np.ndarray) -> np.ndarray:
+        """RGB float32 (intrinsics.height, intrinsics.width, 3) in [0, 1] of the camera at world_from_cam."""
+        if not isinstance(intrinsics, Intrinsics):
+            raise InvalidInputError(f"intrinsics must be an Intrinsics, got {type(intrinsics).__name__}")
+        T = check_pose(world_from_cam, "world_from_cam")
+        h, w = intrinsics.shape
+        ref = self.geometry.ref_intrinsics
+        Hinv = self.geometry.homographies_to_ref(intrinsics, T)
+        dev = self.device
+        u = torch.arange(w, dtype=torch.float64, device=dev).reshape(1, w)
+        v = torch.arange(h, dtype=torch.float64, device=dev).reshape(h, 1)
+        D, G = self.planes, self.color_groups
+        out = torch.zeros(3, h, w, dtype=torch.float32, device=dev)
+        with torch.no_grad():
+            for i in range(D):  # back to front
+                Hi = torch.as_tensor(Hinv[i], device=dev)
+                z = Hi[2, 0] * u + Hi[2, 1] * v + Hi[2, 2]
+                ok = z > 1e-8
+                z = torch.where(ok, z, torch.ones_like(z))
+                gx = (Hi[0, 0] * u + Hi[0, 1] * v + Hi[0, 2]) / z * (2.0 / (ref.width - 1)) - 1.0
+                gy = (Hi[1, 0] * u + Hi[1, 1] * v + Hi[1, 2]) / z * (2.0 / (ref.height - 1)) - 1.0
+                grid = torch.stack([gx, gy], dim=-1).to(torch.float32).unsqueeze(0)  # (1, h, w, 2)
+                g = i * G // D
+                rgb = torch.sigmoid(
+                    F.grid_sample(self.color[g : g + 1], grid, mode="bilinear", padding_mode="border", align_corners=True)[0]
+                )
+                if i == 0:
+                    out = rgb
+                    continue
+                la = F.grid_sample(self.alpha[i : i + 1], grid, mode="bilinear", padding_mode="border", align_corners=True)
+                inside = ok & (gx.abs() <= 1.0) & (gy.abs() <= 1.0)
+                a = torch.sigmoid(la[0]) * inside.to(torch.float32)
+                out = out + a * (rgb - out)
+        return out.permute(1, 2, 0).clamp(0.0, 1.0).cpu().numpy().astype(np.float32)
+
+    # ------------------------------------------------------------------ files
+
+    def to_payload(self) -> dict[str, Any]:
+        """A dict of tensors and a JSON string that :func:`torch.load` reads with ``weights_only=True``."""
+        g = self.geometry
+        meta = {
+            **self.meta,
+            "ref_world_from_cam": g.ref_world_from_cam.tolist(),
+            "ref_intrinsics": {k: float(v) for k, v in g.ref_intrinsics.to_dict().items()},
+            "depths": [float(d) for d in g.depths],
+        }
+        tensors = {"alpha": self.alpha.detach().cpu().contiguous(), "color": self.color.detach().cpu().contiguous()}
+        return {"format": FORMAT, "version": VERSION, "tensors": tensors, "meta": json.dumps(meta)}
+
+    def save(self, path: str | Path) -> Path:
+        """Write the map atomically (temporary file in the same folder, then os.replace)."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
+        try:
+            torch.save(self.to_payload(), tmp)
+            os.replace(tmp, path)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+        return path
+
+
+def _alpha(logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
+    """Alpha (D, M) from logits: zero where invalid, one on the farthest plane (index 0)."""
+    alpha = torch.sigmoid(logits) * valid
+    return torch.cat([torch.ones_like(alpha[:1]), alpha[1:]], dim=0)
+
+
+def composite(alpha: torch.Tensor, rgb: torch.Tensor) -> torch.Tensor:
+    """Over-composite back to front. alpha (D, M), rgb (D, 3, M), plane 0 farthest -> (3, M)."""
+    # transmittance in front of plane i: product of (1 - alpha_j) over the nearer planes j > i
+    one_minus = torch.flip(1.0 - alpha, dims=[0])
+    trans = torch.cumprod(torch.cat([torch.ones_like(one_minus[:1]), one_minus[:-1]], dim=0), dim=0)
+    weights = alpha * torch.flip(trans, dims=[0])
+    return (weights.unsqueeze(1) * rgb).sum(dim=0)
+
+
+# --------------------------------------------------------------------------- loading
+
+
+def _fail(path: Path, why: str) -> MapLoadError:
+    return MapLoadError(f"cannot load MPI map {path}: {why}")
+
+
+def load_mpi(path: str | Path, device: torch.device | str | None = None) -> MPIMap:
+    """Read a map written by :meth:`MPIMap.save` (no code is unpickled: ``weights_only=True``).
+
+    Raises MapLoadError for a missing, truncated, corrupt or foreign file.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise _fail(path, "the file does not exist")
+    try:
+        payload = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile) as e:
+        raise _fail(path, f"the file is truncated, corrupt or not a torch file ({type(e).__name__}: {e})") from None
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        raise _fail(path, f"not a {FORMAT} file (format tag {found!r}); was it written by MPIMap.save?")
+    version = payload.get("version")
+    if not isinstance(version, int) or version > VERSION or version < 1:
+        raise _fail(path, f"file version {version!r}; this verf reads versions 1..{VERSION} (upgrade verf)")
+    try:
+        meta = json.loads(payload["meta"])
+        tensors = payload["tensors"]
+        geometry = MPIGeometry(
+            ref_world_from_cam=check_pose(np.asarray(meta["ref_world_from_cam"]), "ref_world_from_cam"),
+            ref_intrinsics=Intrinsics.from_dict(meta["ref_intrinsics"]),
+            depths=np.asarray(meta["depths"], dtype=np.float64),
+        )
+        alpha, color = tensors["alpha"], tensors["color"]
+        if not (isinstance(alpha, torch.Tensor) and isinstance(color, torch.Tensor)):
+            raise TypeError("alpha and color must be tensors")
+        if not (torch.isfinite(alpha).all() and torch.isfinite(color).all()):
+            raise ValueError("the textures hold NaN or infinite values")
+        return MPIMap(geometry, alpha, color, meta=meta, device=device)
+    except (KeyError, TypeError, ValueError, json.JSONDecodeError, InvalidInputError) as e:
+        raise _fail(path, f"the contents are inconsistent ({type(e).__name__}: {e})") from None
