@@ -172,7 +172,7 @@ class MeshMap:
             footprint = depth[idx] * np.linalg.norm(d[idx], axis=1) / intrinsics.fx  # world units per pixel
             # Foreshortening: a grazing surface has a larger footprint along one axis.
             cos_inc = np.abs(np.einsum("ij,ij->i", self._normals[f], d[idx])) / np.linalg.norm(d[idx], axis=1)
-            footprint = footprint / np.maximum(cos_inc, 0.2)
+            footprint = np.maximum(footprint / np.maximum(cos_inc, 0.2), 1e-12)
             detail = np.zeros((idx.size, 3), dtype=np.float32)
             off = m.face_texture_offset[f]
             for layer in m.layers:

@@ -1,0 +1,222 @@
+"""MPIMap: plane homographies, the pixel-centre convention, fitting, files."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from verf.camera import Intrinsics
+from verf.datasets.base import PosedImages
+from verf.errors import InvalidInputError, MapLoadError
+from verf.maps.base import SceneMap
+from verf.maps.mpi import MPIGeometry, MPIMap, composite, load_mpi, plane_homography, pull_back
+from verf.maps.mpi_fit import MPIFitConfig, fit_mpi
+from verf.poses import axis_angle, invert, look_at, make_pose, project
+
+torch.set_num_threads(1)
+
+REF_K = Intrinsics(60.0, 62.0, 40.3, 30.6, 81, 61)  # texture grid, principal point off centre
+REF_POSE = look_at(np.array([0.2, -0.1, 0.0]), np.array([0.5, 0.3, 10.0]), up=np.array([0.0, -1.0, 0.0]))
+FRONT, BACK = 4.0, 10.0
+BLOB = (47.3, 28.8)  # reference pixel of the pattern's centre
+
+
+def logit(p):
+    return np.log(p / (1 - p))
+
+
+def blob_map(front_alpha_logit: float = 30.0) -> MPIMap:
+    """Two planes: an opaque back plane and a front plane (opaque by default), one shared colour texture.
+
+    The colour logits are a Gaussian around BLOB, so logit(render) is the bilinear
+    interpolation of the pattern and its centroid can be read to a few 0.01 px.
+    """
+    u, v = np.meshgrid(np.arange(REF_K.width), np.arange(REF_K.height))
+    pattern = -3.0 + 6.0 * np.exp(-((u - BLOB[0]) ** 2 + (v - BLOB[1]) ** 2) / (2 * 3.0**2))
+    color = torch.as_tensor(np.stack([pattern, pattern, -pattern]), dtype=torch.float32)[None]
+    alpha = torch.full((2, 1, REF_K.height, REF_K.width), front_alpha_logit)
+    geometry = MPIGeometry(REF_POSE, REF_K, np.array([BACK, FRONT]))
+    return MPIMap(geometry, alpha, color, device="cpu")
+
+
+def centroid_of_blob(image: np.ndarray) -> np.ndarray:
+    """Centroid (u, v) of the Gaussian in logit(red) - background."""
+    red = np.clip(image[:, :, 0].astype(np.float64), 1e-6, 1 - 1e-6)
+    m = np.clip(logit(red) + 3.0, 0.0, None)
+    u, v = np.meshgrid(np.arange(image.shape[1]), np.arange(image.shape[0]))
+    return np.array([(m * u).sum(), (m * v).sum()]) / m.sum()
+
+
+def blob_world_point(depth: float) -> np.ndarray:
+    ray = np.linalg.solve(REF_K.K, np.array([BLOB[0], BLOB[1], 1.0]))
+    return (REF_POSE @ np.append(depth * ray, 1.0))[:3]
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def test_plane_homography_maps_points_on_the_plane():
+    rng = np.random.default_rng(0)
+    Ks, Kt = REF_K.K, Intrinsics(50.0, 51.0, 31.2, 22.7, 64, 48).K
+    tgt_from_src = make_pose(axis_angle(rng.normal(size=3), 0.1), rng.normal(size=3) * 0.3)
+    for depth in (2.0, 7.5):
+        uv = rng.uniform(0, 60, size=(5, 2))
+        X = depth * (np.linalg.inv(Ks) @ np.c_[uv, np.ones(5)].T).T  # on the plane z_src = depth
+        expected, _ = project(Kt, invert(tgt_from_src), X)
+        x = plane_homography(Ks, Kt, tgt_from_src, depth) @ np.c_[uv, np.ones(5)].T
+        np.testing.assert_allclose((x[:2] / x[2]).T, expected, atol=1e-9)
+
+
+def test_render_at_the_reference_reproduces_the_texture():
+    mpi = blob_map()
+    assert isinstance(mpi, SceneMap)
+    image = mpi.render(REF_K, REF_POSE)
+    assert image.dtype == np.float32 and image.shape == (REF_K.height, REF_K.width, 3)
+    expected = torch.sigmoid(mpi.color[0]).permute(1, 2, 0).numpy()
+    np.testing.assert_allclose(image, expected, atol=1e-5)
+
+
+@pytest.mark.parametrize("dx, dy", [(0.23, 0.0), (0.0, -0.17), (0.11, 0.07)])
+def test_translation_shifts_the_pattern_by_f_dx_over_depth(dx, dy):
+    mpi = blob_map()
+    T = REF_POSE.copy()
+    T[:3, 3] += REF_POSE[:3, :3] @ np.array([dx, dy, 0.0])  # move along the camera's own x / y
+    shift = centroid_of_blob(mpi.render(REF_K, T)) - centroid_of_blob(mpi.render(REF_K, REF_POSE))
+    expected = -np.array([REF_K.fx * dx / FRONT, REF_K.fy * dy / FRONT])
+    np.testing.assert_allclose(shift, expected, atol=0.05)
+
+
+def test_pattern_lands_where_project_says_in_another_camera():
+    mpi = blob_map()
+    K = Intrinsics(50.0, 48.0, 28.7, 27.1, 64, 52)
+    T = REF_POSE @ make_pose(axis_angle(np.array([0.3, 1.0, 0.2]), 0.05), np.array([0.15, -0.1, 0.3]))
+    expected, _ = project(K.K, T, blob_world_point(FRONT)[None])
+    np.testing.assert_allclose(centroid_of_blob(mpi.render(K, T)), expected[0], atol=0.05)
+    # with the front plane transparent the pattern is on the back plane
+    back = blob_map(front_alpha_logit=-30.0)
+    expected, _ = project(K.K, T, blob_world_point(BACK)[None])
+    np.testing.assert_allclose(centroid_of_blob(back.render(K, T)), expected[0], atol=0.05)
+
+
+def test_training_path_matches_render():
+    rng = np.random.default_rng(1)
+    geometry = MPIGeometry(REF_POSE, REF_K, np.array([10.0, 6.0, 4.0, 3.0]))
+    mpi = MPIMap(geometry, torch.randn(4, 1, 16, 21), torch.randn(2, 3, 16, 21), device="cpu")
+    K = Intrinsics(50.0, 48.0, 28.7, 27.1, 64, 52)
+    T = REF_POSE @ make_pose(axis_angle(np.array([0.3, 1.0, 0.2]), 0.05), np.array([0.2, -0.1, 0.3]))
+    image = mpi.render(K, T)
+    uv = np.stack([rng.integers(0, 64, 50), rng.integers(0, 52, 50)], axis=1)
+    Hinv = torch.as_tensor(geometry.homographies_to_ref(K, T), dtype=torch.float32)
+    grid, valid = pull_back(Hinv, torch.as_tensor(uv, dtype=torch.float32), REF_K)
+    rgb = composite(*mpi.sample(grid, valid)).T.numpy()
+    np.testing.assert_allclose(rgb, image[uv[:, 1], uv[:, 0]], atol=1e-5)
+
+
+# --------------------------------------------------------------------------- fitting
+
+
+def two_plane_scene(n_views: int = 6, w: int = 32, h: int = 24) -> PosedImages:
+    """A textured back plane (z = 8) and a square occluder (z = 3), rendered exactly at a few translations."""
+    K = Intrinsics(30.0, 30.0, 15.3, 11.7, w, h)
+    rng = np.random.default_rng(0)
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy], axis=-1)
+    images, poses = [], []
+    for _ in range(n_views):
+        c = np.array([*rng.uniform(-0.3, 0.3, 2), 0.0])
+        back = c[:2] + 8.0 * rays
+        front = c[:2] + 3.0 * rays
+        img = np.stack([0.5 + 0.4 * np.sin(1.7 * back[..., 0] + k) * np.cos(1.3 * back[..., 1]) for k in range(3)], -1)
+        occluder = (np.abs(front[..., 0] - 0.1) < 0.5) & (np.abs(front[..., 1]) < 0.4)
+        img[occluder] = (0.9, 0.3, 0.1)
+        images.append(img.astype(np.float32))
+        poses.append(make_pose(np.eye(3), c))
+    return PosedImages("planes", images, [K] * n_views, np.stack(poses), "m", near_far=np.tile([[2.5, 10.0]], (n_views, 1)))
+
+
+def tiny_config(**kw) -> MPIFitConfig:
+    base = dict(planes=4, steps=60, minutes=None, batch_rays=512, lr=0.1, upsample_at=(0.3,),
+                checkpoint_every_s=1e9, device="cpu")
+    return MPIFitConfig(**{**base, **kw})
+
+
+def test_fit_on_a_tiny_scene_lowers_the_loss_and_round_trips(tmp_path):
+    ds = two_plane_scene()
+    path = tmp_path / "tiny.pt"
+    report = fit_mpi(ds, tiny_config(), path, train_indices=[1, 2, 3, 4, 5], progress=False)
+    assert report.steps == 60 and path.is_file()
+    assert np.mean(report.history[-10:]) < 0.5 * np.mean(report.history[:10])
+    mpi = load_mpi(path, device="cpu")
+    assert mpi.alpha.shape[-2:] == (mpi.geometry.ref_intrinsics.height, mpi.geometry.ref_intrinsics.width)
+    for i in (0, 3):  # held-out view 0 and a training view
+        a = mpi.render(ds.intrinsics[i], ds.world_from_cam[i])
+        b = load_mpi(path, device="cpu").render(ds.intrinsics[i], ds.world_from_cam[i])
+        np.testing.assert_array_equal(a, b)
+        assert -10 * math.log10(np.mean((a - ds.images[i]) ** 2)) > 12.0
+    assert mpi.meta["steps"] == 60 and mpi.meta["config"]["planes"] == 4
+
+
+def test_interrupt_keeps_the_last_file_and_resume_continues(tmp_path, monkeypatch):
+    import verf.maps.mpi_fit as fit_module
+
+    ds = two_plane_scene()
+    path = tmp_path / "run.pt"
+    calls = {"n": 0}
+    real = fit_module._add_tv_grad
+
+    def interrupt_at_step_25(*args):
+        calls["n"] += 1
+        if calls["n"] == 25:
+            raise KeyboardInterrupt
+        return real(*args)
+
+    monkeypatch.setattr(fit_module, "_add_tv_grad", interrupt_at_step_25)
+    with pytest.raises(KeyboardInterrupt):
+        fit_mpi(ds, tiny_config(), path, progress=False)
+    monkeypatch.setattr(fit_module, "_add_tv_grad", real)
+    assert load_mpi(path).meta["steps"] == 24
+    assert not list(tmp_path.glob(".*tmp*"))  # no temporary file left behind
+    report = fit_mpi(ds, tiny_config(), path, progress=False, resume=True)
+    assert report.resumed_from_step == 24 and report.steps == 60 and len(report.history) == 36
+
+
+def test_config_is_checked():
+    with pytest.raises(InvalidInputError):
+        MPIFitConfig(planes=6, color_groups=4)
+    with pytest.raises(InvalidInputError):
+        MPIFitConfig(steps=None, minutes=None)
+
+
+# --------------------------------------------------------------------------- files
+
+
+def test_bad_files_raise_map_load_error(tmp_path):
+    mpi = blob_map()
+    good = mpi.save(tmp_path / "good.pt")
+    np.testing.assert_array_equal(load_mpi(good).render(REF_K, REF_POSE), mpi.render(REF_K, REF_POSE))
+    data = good.read_bytes()
+    cases = {
+        "missing.pt": None,
+        "truncated.pt": data[: len(data) // 2],
+        "garbage.pt": b"\x00garbage, not a map" * 50,
+        "empty.pt": b"",
+    }
+    for name, content in cases.items():
+        if content is not None:
+            (tmp_path / name).write_bytes(content)
+        with pytest.raises(MapLoadError, match="cannot load MPI map"):
+            load_mpi(tmp_path / name)
+    torch.save({"format": "something-else", "version": 1}, tmp_path / "foreign.pt")
+    with pytest.raises(MapLoadError, match="not a verf-mpi file"):
+        load_mpi(tmp_path / "foreign.pt")
+    payload = mpi.to_payload()
+    payload["version"] = 99
+    torch.save(payload, tmp_path / "future.pt")
+    with pytest.raises(MapLoadError, match="version"):
+        load_mpi(tmp_path / "future.pt")
+    torch.save(Intrinsics(1.0, 1.0, 0.0, 0.0, 8, 8), tmp_path / "code.pt")  # needs unpickling code
+    with pytest.raises(MapLoadError):
+        load_mpi(tmp_path / "code.pt")

@@ -1,0 +1,66 @@
+"""The command line as a user runs it: one check from files, text and JSON, and clear errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from verf.cli import main
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    out = tmp_path_factory.mktemp("tiny")
+    assert main(["scene-export", "tiny", str(out), "--n-images", "1"]) == 0
+    return out
+
+
+def test_check_text_and_json(exported, capsys):
+    d = exported
+    rc = main(["check", str(d / "sensor_0.png"), str(d / "pose_true_0.json"), str(d / "intrinsics.json"), "0.05",
+               str(d / "map.npz"), "--method", "verf-pnp"])
+    out = capsys.readouterr().out
+    assert "verf-pnp" in out and "confidence" in out
+    assert rc in (0, 2)
+    rc = main(["check", str(d / "sensor_0.png"), str(d / "pose_far_0.json"), str(d / "intrinsics.json"), "0.05",
+               str(d / "map.npz"), "--json"])
+    verdicts = json.loads(capsys.readouterr().out)
+    assert {v["method"] for v in verdicts} == {"verf-light", "verf-pnp", "disparity"}
+    for v in verdicts:
+        assert 0.0 <= v["confidence"] <= 1.0 and "times" in v
+    assert rc == 2  # a 3-epsilon error is not accepted by every monitor
+
+
+def test_true_pose_is_accepted_by_verf(exported, capsys):
+    d = exported
+    rc = main(["check", str(d / "sensor_0.png"), str(d / "pose_near_0.json"), str(d / "intrinsics.json"), "0.05",
+               str(d / "map.npz"), "--method", "verf-light", "--json"])
+    v = json.loads(capsys.readouterr().out)[0]
+    assert v["accepted"] and rc == 0
+
+
+@pytest.mark.parametrize(
+    "mutate, message",
+    [
+        (lambda d: ["missing.png", d / "pose_true_0.json", d / "intrinsics.json", "0.05", d / "map.npz"], "image file not found"),
+        (lambda d: [d / "sensor_0.png", d / "pose_true_0.json", d / "intrinsics.json", "0", d / "map.npz"], "epsilon"),
+        (lambda d: [d / "sensor_0.png", d / "pose_true_0.json", d / "intrinsics.json", "0.05", d / "nope.npz"], "map file not found"),
+        (lambda d: [d / "sensor_0.png", d / "pose_true_0.json", "1,2,3", "0.05", d / "map.npz"], "fx,fy,cx,cy"),
+        (lambda d: [d / "sensor_0.png", d / "corrupt.npz", d / "intrinsics.json", "0.05", d / "corrupt.npz"], "pose"),
+        (lambda d: [d / "sensor_0.png", d / "pose_true_0.json", d / "intrinsics.json", "0.05", d / "corrupt.npz"], "corrupt"),
+    ],
+)
+def test_errors_are_one_clear_line(exported, capsys, mutate, message):
+    (exported / "corrupt.npz").write_bytes(b"PK\x03\x04 definitely not a zip")
+    rc = main(["check", *map(str, mutate(exported))])
+    err = capsys.readouterr().err
+    assert rc == 1
+    assert message in err and "Traceback" not in err
+
+
+def test_help_explains_every_option(capsys):
+    with pytest.raises(SystemExit):
+        main(["evaluate", "--help"])
+    out = capsys.readouterr().out
+    for opt in ("--n-tests", "--seed", "--variants", "--methods", "--workers", "--flow", "--dataset", "--map"):
+        assert opt in out
