@@ -85,6 +85,7 @@ def evaluate(
     dataset: Path | None = None,
     map: Path | None = None,
     sensor_views: Literal["train", "held-out"] = "held-out",
+    epsilon: float = 0.05,
     n_tests: int = 1000,
     seed: int = 0,
     variants: tuple[Literal["translation", "rotation"], ...] = ("translation", "rotation"),
@@ -102,6 +103,7 @@ def evaluate(
         dataset: A photo dataset (LLFF scene folder, NeX scene folder or transforms.json) to evaluate instead of a built-in scene.
         map: The learned map of the dataset (from `verf map fit`); required with --dataset.
         sensor_views: With --dataset: draw sensor images from the views the map was trained on (train) or from the held-out views (every 8th).
+        epsilon: With --dataset: position tolerance in the dataset's units (0.05 is the paper's 5 cm in LLFF's NeRF units). Built-in scenes use their own.
         n_tests: Tests per variant.
         seed: Seed of the test generator and sensor noise.
         variants: translation (the paper's), rotation (adds up to 1 deg of rotation error), or both.
@@ -124,7 +126,7 @@ def evaluate(
 
         if map is None:
             raise VerfError("--dataset needs --map (a learned map made with `verf map fit`)")
-        source, view_indices = photo_source(dataset, map, sensor_views)
+        source, view_indices = photo_source(dataset, map, sensor_views, epsilon)
     else:
         from verf.scenes import build_scene
 
@@ -234,7 +236,7 @@ def map_fit(dataset: Annotated[Path, tyro.conf.arg(metavar="DATASET")], out: Ann
         resume: Continue from an existing file at OUT.
     """
     from verf.datasets import load_dataset
-    from verf.maps.mpi import MPIFitConfig, fit_mpi
+    from verf.maps.mpi_fit import MPIFitConfig, fit_mpi
 
     ds = load_dataset(dataset)
     train = ds.train_indices() if held_out else list(range(len(ds.world_from_cam)))

@@ -1,0 +1,51 @@
+"""The paper's tables on the built-in scenes: 1000 tests per scene and variant, all three
+methods, one parameter set. Writes each run folder under runs/bench/ and the summaries
+(tables, AUROC, ECE, Brier, latency, machine, command) to benchmarks/results/scene_<name>.json.
+
+    .venv/bin/python benchmarks/scene_tables.py [--scenes room room-far terrain] [--n-tests 1000]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+RESULTS = Path(__file__).parent / "results"
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", nargs="+", default=["room", "room-far", "terrain"])
+    ap.add_argument("--n-tests", type=int, default=1000)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--workers", type=int, default=0)
+    ap.add_argument("--methods", nargs="+", default=["disparity", "verf-pnp", "verf-light"])
+    ap.add_argument("--runs", type=Path, default=Path("runs/bench"))
+    args = ap.parse_args()
+
+    from verf.evaluation import EvaluateConfig, MonitorSet, SceneSource, evaluate
+    from verf.evaluation.report import _jsonable
+    from verf.scenes import build_scene
+
+    for name in args.scenes:
+        t0 = time.time()
+        source = SceneSource(build_scene(name))
+        cfg = EvaluateConfig(n_tests=args.n_tests, seed=args.seed, workers=args.workers,
+                             monitors=MonitorSet(methods=tuple(args.methods)))
+        cmd = "python " + " ".join(sys.argv)
+        res = evaluate(source, cfg, args.runs / name, command=cmd, overwrite=True)
+        slim = {k: v for k, v in res.items() if k != "variants"}
+        slim["variants"] = {var: {"summary": v["summary"], "table_markdown": v["table_markdown"]}
+                            for var, v in res["variants"].items()}
+        RESULTS.mkdir(parents=True, exist_ok=True)
+        (RESULTS / f"scene_{name}.json").write_text(json.dumps(_jsonable(slim), indent=2))
+        for var, v in res["variants"].items():
+            print(f"\n{name} / {var}:\n{v['table_text']}")
+        print(f"{name}: {time.time() - t0:.0f} s")
+
+
+if __name__ == "__main__":
+    main()
