@@ -64,3 +64,17 @@ def test_help_explains_every_option(capsys):
     out = capsys.readouterr().out
     for opt in ("--n-tests", "--seed", "--variants", "--methods", "--workers", "--flow", "--dataset", "--map"):
         assert opt in out
+
+
+def test_demo_prints_the_table_of_its_report(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "--n-tests", "4", "--workers", "1"]) == 0
+    printed = capsys.readouterr().out
+    report = (out / "report.md").read_text()
+    from verf.evaluation.report import table_text
+    import json
+
+    summary = json.loads((out / "results.json").read_text())["variants"]["translation"]["summary"]
+    assert table_text(summary) in printed and table_text(summary) in report
+    assert (out / "figures" / "confidence_translation.png").is_file()
+    assert (out / "rotation" / "report.md").is_file()

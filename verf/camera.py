@@ -116,7 +116,8 @@ def check_image(image: object, name: str = "image", shape: tuple[int, int] | Non
             raise InvalidImageError(
                 f"{name} values must lie in [0, 1] (float) or be uint8; got range [{out.min():.3g}, {out.max():.3g}]"
             )
-        out = np.clip(out, 0.0, 1.0)
+        if out.min() < 0.0 or out.max() > 1.0:
+            out = np.clip(out, 0.0, 1.0)
     else:
         raise InvalidImageError(f"{name} must be float32 in [0, 1] or uint8, got dtype {image.dtype}")
     if shape is not None and out.shape[:2] != tuple(shape):

@@ -81,6 +81,7 @@ def make_llff(root: Path, W=320, H=240, f=300.0, near=(2.0, 3.0, 4.0)) -> Path:
 
 def make_transforms(root: Path, missing: int = 1, **camera) -> Path:
     """A transforms.json from known_cameras(), OpenGL columns [right, up, back] written by hand."""
+    root.mkdir(parents=True, exist_ok=True)
     cam = {"fl_x": 50.0, "fl_y": 55.0, "cx": 30.0, "cy": 17.0, "w": 64, "h": 48, **camera}
     frames = []
     for i, (R, C) in enumerate(known_cameras()):

@@ -131,3 +131,14 @@ def test_true_essential_matrix_path(room):
                           true_relative=(gt_from_est[:3, :3], gt_from_est[:3, 3]))
     assert v.accepted and v.confidence > 0.9
     np.testing.assert_allclose(v.direction_world, -np.array([0.6, 0.0, 0.8]), atol=1e-6)
+
+
+def test_pnp_correction_validated_by_light(room):
+    from verf import PnPMonitorConfig
+
+    T = room.views[4]
+    E = offset_pose(T, 1.5 * EPS * np.array([0.0, 0.6, 0.8]))
+    v = VerfPnP(PnPMonitorConfig(validate_correction=True)).check(exact_image(room, T), E, room.intrinsics, EPS, room.map)
+    assert not v.accepted  # the estimate is 1.5 eps off
+    assert v.correction_accepted  # but its correction is within eps, and VERF-Light confirms it
+    assert np.linalg.norm(np.asarray(v.corrected_world_from_cam)[:3, 3] - T[:3, 3]) < 0.2 * EPS

@@ -68,7 +68,8 @@ def report_markdown(results: dict) -> str:
     lines += [f"Tests per variant: {cfg['n_tests']}, seed {cfg['seed']}. Parameters: see `results.json` (config).", ""]
     for variant, v in results["variants"].items():
         s = v["summary"]
-        lines += [f"## Variant: {variant}", "", v["table_markdown"], "",
+        lines += [f"## Variant: {variant}", "", v["table_markdown"], "", "As printed by the command:", "", "```text",
+                  v["table_text"], "```", "",
                   f"![confidence against error](figures/confidence_{variant}.png)", ""]
         extra = []
         for meth, ms in s.items():
@@ -83,7 +84,10 @@ def report_markdown(results: dict) -> str:
         lines += extra + [""]
         if v.get("has_correction_figure"):
             lines += [f"![PnP correction](figures/pnp_correction_{variant}.png)", ""]
-        lines += ["Latency per check (seconds of this machine; 'monitor' is everything but rendering):", "",
+        lines += ["Latency per check on this machine, with every core busy running tests; 'monitor' is everything but "
+                  "rendering. Within a test the monitors share the render at the estimate and its flow to the sensor "
+                  "image (computed by the first monitor that needs it, in the order of the table), so the later ones "
+                  "show less; the latency of a standalone check is measured by benchmarks/latency.py.", "",
                   latency_markdown(s), ""]
     return "\n".join(lines)
 

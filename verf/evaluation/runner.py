@@ -27,15 +27,15 @@ class MonitorSet:
     methods: tuple[str, ...] = METHODS
     """Which monitors to run, of disparity, verf-pnp, verf-light and verf-light-true-e (the paper's true-E study)."""
 
-    def build(self) -> dict:
+    def build(self, flow=None) -> dict:
         out = {}
         for m in self.methods:
             if m == "disparity":
-                out[m] = DisparityCheck(self.disparity)
+                out[m] = DisparityCheck(self.disparity, flow=flow)
             elif m == "verf-pnp":
-                out[m] = VerfPnP(self.pnp)
+                out[m] = VerfPnP(self.pnp, flow=flow)
             elif m in ("verf-light", "verf-light-true-e"):
-                out[m] = VerfLight(self.light)
+                out[m] = VerfLight(self.light, flow=flow)
             else:
                 from verf.errors import InvalidInputError
 
@@ -46,11 +46,52 @@ class MonitorSet:
 _STATE: dict = {}
 
 
+class _SharedRenders:
+    """Within one test the monitors render the same estimate: render it once.
+
+    Keyed by the exact pose bytes and intrinsics; cleared for every test. A monitor's
+    render time then counts a shared render only for the first monitor that asks.
+    """
+
+    def __init__(self, scene_map):
+        self.map = scene_map
+        self.cache: dict = {}
+
+    def render(self, intrinsics, world_from_cam):
+        key = (intrinsics, np.asarray(world_from_cam, dtype=np.float64).tobytes())
+        if key not in self.cache:
+            self.cache[key] = self.map.render(intrinsics, world_from_cam)
+        return self.cache[key]
+
+
+class _SharedFlow:
+    """Within one test, the flow from the shared estimate render to the sensor image is computed once."""
+
+    def __init__(self, backend):
+        self.backend = backend
+        self.name = backend.name
+        self.cache: dict = {}
+
+    def flow(self, image0, image1):
+        key = (id(image0), id(image1))
+        if key not in self.cache:
+            self.cache[key] = (image0, image1, self.backend.flow(image0, image1))  # keep the arrays alive
+        return self.cache[key][2]
+
+
+def _build_state(source, monitors: "MonitorSet", seed: int) -> None:
+    flows = {m.flow.backend for m in (monitors.light, monitors.pnp, monitors.disparity)}
+    shared = None
+    if len(flows) == 1:  # one backend for all: share its results within a test
+        shared = _SharedFlow(monitors.light.flow.build())
+    _STATE.update(source=source, monitors=monitors.build(flow=shared), seed=seed, shared_flow=shared)
+
+
 def _init_worker(source: EvalSource | None = None, monitors: MonitorSet | None = None, seed: int = 0) -> None:
     import cv2
 
     if source is not None and monitors is not None:
-        _STATE.update(source=source, monitors=monitors.build(), seed=seed)
+        _build_state(source, monitors, seed)
 
     cv2.setNumThreads(1)
     try:
@@ -76,6 +117,9 @@ def run_one(test: TestCase) -> dict:
     rng = np.random.default_rng([seed, test.index])
     intr = source.intrinsics_of(test.view)
     image = source.sensor_image(test.view, rng)
+    scene_map = _SharedRenders(source.map)
+    if _STATE.get("shared_flow") is not None:
+        _STATE["shared_flow"].cache.clear()
     x_gt, x_est = test.world_from_gt[:3, 3], test.world_from_est[:3, 3]
     row: dict = {
         "test": test.index, "view": test.view, "regime": test.regime, "position_error": test.position_error,
@@ -87,7 +131,7 @@ def run_one(test: TestCase) -> dict:
         if name == "verf-light-true-e":
             gt_from_est = np.linalg.inv(test.world_from_gt) @ test.world_from_est
             kw["true_relative"] = (gt_from_est[:3, :3], gt_from_est[:3, 3])
-        v = monitor.check(image, test.world_from_est, intr, test.epsilon, source.map, **kw)
+        v = monitor.check(image, test.world_from_est, intr, test.epsilon, scene_map, **kw)
         p = name + "."
         row[p + "confidence"] = v.confidence
         row[p + "accepted"] = bool(v.accepted)
@@ -110,7 +154,7 @@ def run_tests(source: EvalSource, tests: Sequence[TestCase], monitors: MonitorSe
               progress: bool = True, desc: str = "tests") -> list[dict]:
     """Every test with every monitor; rows in test order. workers=0 uses every core, 1 runs in this process."""
     workers = workers or os.cpu_count() or 1
-    _STATE.update(source=source, monitors=monitors.build(), seed=seed)
+    _build_state(source, monitors, seed)
     bar = tqdm(total=len(tests), desc=desc, disable=not progress, unit="test", dynamic_ncols=True)
     rows: list[dict] = []
     try:

@@ -153,7 +153,9 @@ def render_checked(scene_map: SceneMap, intrinsics: Intrinsics, world_from_cam: 
     img = img.astype(np.float32, copy=False)
     if not np.all(np.isfinite(img)):
         raise VerfError(f"the map rendered NaN or infinite values for the {what} render")
-    return np.clip(img, 0.0, 1.0)
+    if img.min() < 0.0 or img.max() > 1.0:
+        img = np.clip(img, 0.0, 1.0)
+    return img
 
 
 def unverified(method: str, epsilon: float, reason: str, cutoff: float, **kw) -> Verdict:

@@ -37,6 +37,9 @@ class PnPMonitorConfig:
     """Fewer triangulated points or PnP inliers than this: cannot verify."""
     max_triangulation_error_px: float = 1.0
     """Reprojection bound for a triangulated point in the two renders."""
+    baseline_retries: int = 2
+    """If fewer than a quarter of the points triangulate (stereo flow failed on a near scene), retry with the
+    baseline divided by 4, at most this many times."""
     validate_correction: bool = False
     """Accept the corrected pose only when VERF-Light finds it within epsilon (two more renders)."""
     flow: FlowSettings = field(default_factory=FlowSettings)
@@ -58,12 +61,8 @@ class VerfPnP:
     ) -> Verdict:
         image, T_est, eps = check_inputs(sensor_image, world_from_est, intrinsics, epsilon, scene_map)
         cfg, sw, K = self.config, Stopwatch(), intrinsics.K
-        baseline = cfg.baseline_factor * eps
-        world_from_right = T_est.copy()
-        world_from_right[:3, 3] += baseline * T_est[:3, 0]  # camera x axis = right
         with sw.stage("render"):
             I_est = render_checked(scene_map, intrinsics, T_est, "estimate")
-            I_right = render_checked(scene_map, intrinsics, world_from_right, "stereo right")
         with sw.stage("geometry"):
             pts = features(I_est, cfg.flow.features)
         n = len(pts)
@@ -71,13 +70,27 @@ class VerfPnP:
             return unverified(self.name, eps, f"too few features on the render at the estimate ({n} < {cfg.min_features}); "
                               "the map shows no texture here", cfg.cutoff, n_features=n, times=sw.finish())
         with sw.stage("flow"):
-            p_right, in_r = track(self.flow, I_est, I_right, pts, intrinsics)
             p_gt, in_g = track(self.flow, I_est, image, pts, intrinsics)
+        # The paper's baseline is 2 epsilon. When the scene is so close that the stereo flow fails
+        # (hundreds of pixels of disparity, e.g. 80 m of baseline at 200 m altitude), retry with a
+        # shorter one: the baseline sets triangulation precision, not the answer's scale.
+        baseline = cfg.baseline_factor * eps
+        for attempt in range(cfg.baseline_retries + 1):
+            world_from_right = T_est.copy()
+            world_from_right[:3, 3] += baseline * T_est[:3, 0]  # camera x axis = right
+            with sw.stage("render"):
+                I_right = render_checked(scene_map, intrinsics, world_from_right, "stereo right")
+            with sw.stage("flow"):
+                p_right, in_r = track(self.flow, I_est, I_right, pts, intrinsics)
+            with sw.stage("geometry"):
+                X_est, valid = triangulate_rendered_pair(pts, p_right, K, np.eye(3), np.array([-baseline, 0.0, 0.0]),
+                                                         cfg.max_triangulation_error_px)
+                valid &= in_r & in_g
+                n1 = int(valid.sum())
+            if n1 >= max(cfg.min_points, 0.25 * n) or attempt == cfg.baseline_retries:
+                break
+            baseline /= 4.0
         with sw.stage("geometry"):
-            X_est, valid = triangulate_rendered_pair(pts, p_right, K, np.eye(3), np.array([-baseline, 0.0, 0.0]),
-                                                     cfg.max_triangulation_error_px)
-            valid &= in_r & in_g
-            n1 = int(valid.sum())
             if n1 < cfg.min_points:
                 return unverified(self.name, eps, f"too few points triangulated from the rendered stereo pair "
                                   f"({n1} < {cfg.min_points})", cfg.cutoff, n_features=n, n_inliers=n1, times=sw.finish())
@@ -97,6 +110,7 @@ class VerfPnP:
             n_final=int(sol.inliers.sum()), direction_world=(offset_world / max(d, 1e-300)).tolist(),
             offset_world=offset_world.tolist(), offset_norm=d, rotation_error_deg=rotation_angle_deg(sol.R),
             corrected_world_from_cam=corrected.tolist(), times=sw.finish(),
+            extras={"stereo_baseline": baseline},
         )
         if cfg.validate_correction:
             from verf.monitors.light import LightConfig, VerfLight
