@@ -23,6 +23,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=0)
     ap.add_argument("--methods", nargs="+", default=["disparity", "verf-pnp", "verf-light"])
+    ap.add_argument("--variants", nargs="+", default=["translation", "rotation"])
     ap.add_argument("--runs", type=Path, default=Path("runs/bench"))
     args = ap.parse_args()
 
@@ -33,7 +34,7 @@ def main() -> None:
     for name in args.scenes:
         t0 = time.time()
         source = SceneSource(build_scene(name))
-        cfg = EvaluateConfig(n_tests=args.n_tests, seed=args.seed, workers=args.workers,
+        cfg = EvaluateConfig(n_tests=args.n_tests, seed=args.seed, workers=args.workers, variants=tuple(args.variants),
                              monitors=MonitorSet(methods=tuple(args.methods)))
         cmd = "python " + " ".join(sys.argv)
         res = evaluate(source, cfg, args.runs / name, command=cmd, overwrite=True)

@@ -78,3 +78,19 @@ def test_demo_prints_the_table_of_its_report(tmp_path, capsys):
     assert table_text(summary) in printed and table_text(summary) in report
     assert (out / "figures" / "confidence_translation.png").is_file()
     assert (out / "rotation" / "report.md").is_file()
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["--dataset", "/nonexistent/scene", "--map", "/nonexistent/map.pt"], "does not exist"),
+        (["--dataset", "/nonexistent/scene"], "--map"),
+        (["--scene", "atlantis"], "unknown scene"),
+    ],
+)
+def test_evaluate_bad_paths_fail_clearly_and_leave_no_folder(tmp_path, capsys, args, message):
+    out = tmp_path / "run"
+    rc = main(["evaluate", str(out), "--n-tests", "2", *args])
+    err = capsys.readouterr().err
+    assert rc == 1 and message in err and "Traceback" not in err
+    assert not out.exists() and not list(tmp_path.iterdir())
