@@ -43,6 +43,11 @@ def main() -> None:
                             for var, v in res["variants"].items()}
         RESULTS.mkdir(parents=True, exist_ok=True)
         (RESULTS / f"scene_{name}.json").write_text(json.dumps(_jsonable(slim), indent=2))
+        import shutil
+
+        (RESULTS / "figures").mkdir(exist_ok=True)
+        for png in (args.runs / name / "figures").glob("*.png"):
+            shutil.copy(png, RESULTS / "figures" / f"{name}_{png.name}")
         for var, v in res["variants"].items():
             print(f"\n{name} / {var}:\n{v['table_text']}")
         print(f"{name}: {time.time() - t0:.0f} s")
