@@ -41,6 +41,9 @@ def main() -> None:
             out += [f"The paper ({PAPER[base]}).", ""]
         for var, v in r["variants"].items():
             out += [f"### {var}", "", v["table_markdown"], ""]
+            for fig in (f"{scene}_confidence_{var}.png", f"{scene}_pnp_correction_{var}.png"):
+                if (RESULTS / "figures" / fig).is_file():
+                    out += [f"![{fig}](results/figures/{fig})", ""]
             s = v["summary"]
             notes = []
             for m, ms in s.items():

@@ -282,6 +282,8 @@ def test_real_nex_agrees_with_llff_poses(scene, n):
     c2w, hwf, bounds = read_poses_bounds(root / "poses_bounds.npy")
     s = nerf_scale(bounds)
     assert ds.scale == pytest.approx(s)
+    np.testing.assert_allclose(ds.near_far, bounds * s)  # LLFF's robust bounds of the same photos
+    assert ds.near_far[:, 0].min() == pytest.approx(1 / 0.75)
     hwf_nex = np.load(root / "nex_hwf_cxcy.npy")
     K = ds.intrinsics[0]
     assert K.fx == pytest.approx(hwf_nex[2] * 504 / hwf_nex[1])

@@ -138,7 +138,7 @@ def two_plane_scene(n_views: int = 6, w: int = 32, h: int = 24) -> PosedImages:
 
 
 def tiny_config(**kw) -> MPIFitConfig:
-    base = dict(planes=4, steps=60, minutes=None, batch_rays=512, lr=0.1, upsample_at=(0.3,),
+    base = dict(planes=4, color_groups=2, steps=60, minutes=None, batch_rays=512, lr=0.1, upsample_at=(0.3,),
                 checkpoint_every_s=1e9, device="cpu")
     return MPIFitConfig(**{**base, **kw})
 

@@ -153,6 +153,12 @@ def load_nex(scene_dir: str | Path, target_width: int | None = 504) -> PosedImag
     fix the NeRF scale so that units match :func:`load_llff` (data README).
     Images are resized to ``target_width`` (height keeps the aspect ratio;
     None keeps the NeX size) and the intrinsics are scaled with them.
+
+    ``near_far`` are the original LLFF bounds of the same photos (row i is the
+    same photo in both files), in the same units. The NeX file's own bounds come
+    from its own sparse points without LLFF's percentile clipping and can be far
+    too close (horns: 0.30 instead of 1.33 units), which would waste the planes
+    of a map placed between them.
     """
     scene_dir = _check_scene_dir(scene_dir)
     poses_file = scene_dir / "nex_poses_bounds_in_llff_frame.npy"
@@ -170,6 +176,11 @@ def load_nex(scene_dir: str | Path, target_width: int | None = 504) -> PosedImag
     image_dir = scene_dir / "images_nex"
     files = list_images(image_dir)
     _check_count(len(files), len(arr), image_dir, poses_file)
+    if len(llff_bounds) != len(arr):
+        raise DatasetError(
+            f"{scene_dir / 'poses_bounds.npy'} has {len(llff_bounds)} rows but {poses_file.name} has {len(arr)}; "
+            "both must list the same photos in the same order"
+        )
     H, W, fx, fy, cx, cy = (float(v) for v in hwf)
     try:
         nex_cam = Intrinsics(fx, fy, cx + COLMAP_TO_OPENCV_PIXEL, cy + COLMAP_TO_OPENCV_PIXEL, int(W), int(H))
@@ -187,7 +198,7 @@ def load_nex(scene_dir: str | Path, target_width: int | None = 504) -> PosedImag
         intrinsics=[nex_cam.scaled(w, h)] * len(images),
         world_from_cam=_poses_to_opencv(arr[:, :12].reshape(-1, 3, 4), s),
         units=f"LLFF/NeRF-normalised units (x {s:.6g} = 1/(0.75 min near of poses_bounds.npy))",
-        near_far=arr[:, 12:14] * s,
+        near_far=llff_bounds * s,
         image_names=[f.name for f in files],
         scale=s,
     )

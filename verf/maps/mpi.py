@@ -10,12 +10,11 @@ view than the training cameras so that off-reference views stay on the planes):
 texel (u, v) of plane i is the point ``depths[i] * K_ref^-1 [u, v, 1]``.
 Each plane has its own alpha; colour lives in ``G`` textures shared by groups of
 ``D / G`` consecutive planes (``G = 1`` shares one colour per texel between all
-planes, as NeX does; ``G = D`` gives every plane its own RGBA). The farthest plane is
-opaque. Textures are stored as a pyramid of logits (level l has
-``(W - 1) / 2^l + 1`` texels across, knots on every 2^l-th fine texel), summed
-then squashed by a sigmoid: the coarse levels make the fit coarse-to-fine, and
-because their knots lie on the fine grid, sampling the sum of bilinearly
-interpolated levels equals sampling the collapsed full-resolution texture.
+planes, as NeX does; ``G = D`` gives every plane its own RGBA). Textures hold
+logits squashed by a sigmoid. The farthest plane is opaque, so every ray ends on
+something. Fitting runs coarse to fine: the textures start at 1/2^k of full size
+with their knots on every 2^k-th reference pixel (``level_sizes``), so doubling
+them is exact and the geometry never changes.
 
 Why an MPI (and not a radiance field) on this machine: rendering an image is
 ``D`` bilinear texture look-ups per pixel (no network, no ray marching), which
@@ -30,8 +29,8 @@ at reference pixel ``x_ref`` appears at target pixel
 ``x_t ~ H x_ref``, ``H = K_t (R + t n^T / d) K_ref^-1`` (:func:`plane_homography`;
 the same as ``K_t (R - t n^T / d) K_ref^-1`` written for the plane ``n^T X + d = 0``).
 Each target pixel centre (integer u, v) is pulled back with ``H^-1``; the third
-homogeneous coordinate of ``H^-1 x_t`` is ``1 / z_t``, so a non-positive value marks a
-plane point behind the target camera. Reference pixel u maps to the normalised
+homogeneous coordinate of ``H^-1 [u, v, 1]`` is ``d / z_t``, so a non-positive value
+marks a plane point behind the target camera. Reference pixel u maps to the normalised
 ``grid_sample`` coordinate ``2 u / (W_ref - 1) - 1`` with ``align_corners=True``,
 so texel centres sit exactly on OpenCV's integer pixel centres. Planes are then
 composited back to front with the over operator.
