@@ -79,7 +79,17 @@ def main() -> None:
                     f"Setup: {r['setup']}", "", "```json", json.dumps(r["results"], indent=2), "```", ""]
     mq = load("map_quality.json")
     if mq:
-        out += ["## Learned maps (MPI) on LLFF", "", "```json", json.dumps(mq, indent=2)[:6000], "```", ""]
+        rt = load("map_render_time.json")
+        out += ["## Learned maps (MPI) on LLFF, held-out views (index % 8 == 0)", "", f"Command: `python benchmarks/{mq['command']}`  ",
+                f"Machine: {mq['machine']['cpu']}, torch threads {mq['machine']['torch_threads']}, device {mq['machine']['device']}", "",
+                "| scene | views (train) | fit | held-out PSNR | render (fit run) | render (quiet) | flow photo->render median | p90 |",
+                "|---|---|---|---|---|---|---|---|"]
+        for name, v in mq["scenes"].items():
+            quiet = f"{rt['render'][name]['median_s']:.2f} s" if rt and name in rt["render"] else "-"
+            out.append(f"| {name} | {v['views']} ({v['train_views']}) | {v['fit_s'] / 60:.1f} min | {v['heldout_psnr']:.2f} dB | "
+                       f"{v['render_s_median']:.2f} s | {quiet} | {v['flow_px_median']:.2f} px | {v['flow_px_p90']:.2f} px |")
+        out += ["", f"Mean held-out PSNR: {mq['mean_heldout_psnr']:.2f} dB. 'render (fit run)' was timed while other benchmark "
+                "jobs shared the two cores; 'render (quiet)' is `benchmarks/map_render_time.py`." if rt else "", ""]
     for name in sorted(RESULTS.glob("llff_*.json")):
         r = json.loads(name.read_text())
         out += [f"## {name.stem}", "", f"Command: `{r['command']}`  ", f"Machine: {machine_line(r['machine'])}", ""]
