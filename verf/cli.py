@@ -140,10 +140,10 @@ def evaluate(
     return 0
 
 
-def demo(out: Path = Path("runs/demo"), n_tests: int = 300, seed: int = 0, workers: int = 0) -> int:
+def demo(out: Path = Path("runs/demo"), n_tests: int = 220, seed: int = 0, workers: int = 0) -> int:
     """The main job on a built-in default: build the room scene, run the protocol's tests with all three monitors, print the table.
 
-    Needs no data download and no GPU. About two minutes on two cores.
+    Needs no data download and no GPU. About two and a half minutes on two cores.
 
     Args:
         out: Run folder (replaced if it exists).
