@@ -8,6 +8,7 @@ import numpy as np
 
 from verf.camera import Intrinsics
 from verf.flow import FeatureConfig, FlowBackend, good_features, make_flow, sample_flow
+from verf.monitors.base import Stopwatch, render_checked, unverified
 
 
 @dataclass(frozen=True)
@@ -38,3 +39,22 @@ def track(flow: FlowBackend, image0: np.ndarray, image1: np.ndarray, points: np.
 
 def features(image: np.ndarray, config: FeatureConfig) -> np.ndarray:
     return good_features(image, config)
+
+
+def render_estimate_points(monitor: str, scene_map, intrinsics: Intrinsics, world_from_est: np.ndarray, epsilon: float,
+                           config: FeatureConfig, min_features: int, cutoff: float, sw: Stopwatch):
+    """Every monitor's first step: render at the estimate and pick good features on it.
+
+    Returns (render, points, None), or (render, points, a 'cannot verify' verdict) when the
+    render has too little texture to check anything.
+    """
+    with sw.stage("render"):
+        I_est = render_checked(scene_map, intrinsics, world_from_est, "estimate")
+    with sw.stage("geometry"):
+        pts = features(I_est, config)
+    n = len(pts)
+    if n < min_features:
+        return I_est, pts, unverified(monitor, epsilon, f"too few features on the render at the estimate ({n} < "
+                                      f"{min_features}); the map shows no texture here", cutoff, n_features=n,
+                                      times=sw.finish())
+    return I_est, pts, None

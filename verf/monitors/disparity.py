@@ -12,8 +12,8 @@ from verf.camera import Intrinsics
 from verf.flow import FlowBackend
 from verf.geometry import EssentialConfig, estimate_relative_pose
 from verf.maps.base import SceneMap
-from verf.monitors.base import Stopwatch, Verdict, check_inputs, finite_confidence, render_checked, unverified
-from verf.monitors.common import FlowSettings, features, track
+from verf.monitors.base import Stopwatch, Verdict, check_inputs, finite_confidence
+from verf.monitors.common import FlowSettings, render_estimate_points, track
 from verf.poses import rotation_angle_deg
 
 
@@ -42,14 +42,11 @@ class DisparityCheck:
     ) -> Verdict:
         image, T_est, eps = check_inputs(sensor_image, world_from_est, intrinsics, epsilon, scene_map)
         cfg, sw = self.config, Stopwatch()
-        with sw.stage("render"):
-            I_est = render_checked(scene_map, intrinsics, T_est, "estimate")
-        with sw.stage("geometry"):
-            pts = features(I_est, cfg.flow.features)
+        I_est, pts, failed = render_estimate_points(self.name, scene_map, intrinsics, T_est, eps, cfg.flow.features,
+                                                    cfg.min_features, cfg.cutoff, sw)
+        if failed is not None:
+            return failed
         n = len(pts)
-        if n < cfg.min_features:
-            return unverified(self.name, eps, f"too few features on the render at the estimate ({n} < {cfg.min_features})",
-                              cfg.cutoff, n_features=n, times=sw.finish())
         with sw.stage("flow"):
             p_gt, inside = track(self.flow, I_est, image, pts, intrinsics)
         with sw.stage("geometry"):

@@ -19,7 +19,7 @@ from verf.flow import FlowBackend
 from verf.geometry import PnPConfig, solve_pnp, triangulate_rendered_pair
 from verf.maps.base import SceneMap
 from verf.monitors.base import Stopwatch, Verdict, check_inputs, finite_confidence, render_checked, unverified
-from verf.monitors.common import FlowSettings, features, track
+from verf.monitors.common import FlowSettings, render_estimate_points, track
 from verf.poses import invert, make_pose, rotation_angle_deg
 
 
@@ -61,14 +61,11 @@ class VerfPnP:
     ) -> Verdict:
         image, T_est, eps = check_inputs(sensor_image, world_from_est, intrinsics, epsilon, scene_map)
         cfg, sw, K = self.config, Stopwatch(), intrinsics.K
-        with sw.stage("render"):
-            I_est = render_checked(scene_map, intrinsics, T_est, "estimate")
-        with sw.stage("geometry"):
-            pts = features(I_est, cfg.flow.features)
+        I_est, pts, failed = render_estimate_points(self.name, scene_map, intrinsics, T_est, eps, cfg.flow.features,
+                                                    cfg.min_features, cfg.cutoff, sw)
+        if failed is not None:
+            return failed
         n = len(pts)
-        if n < cfg.min_features:
-            return unverified(self.name, eps, f"too few features on the render at the estimate ({n} < {cfg.min_features}); "
-                              "the map shows no texture here", cfg.cutoff, n_features=n, times=sw.finish())
         with sw.stage("flow"):
             p_gt, in_g = track(self.flow, I_est, image, pts, intrinsics)
         # The paper's baseline is 2 epsilon. When the scene is so close that the stereo flow fails
