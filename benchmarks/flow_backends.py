@@ -28,7 +28,7 @@ def main() -> None:
 
     from verf.evaluation.machine import machine_info
     from verf.flow import DISConfig, DISFlow, FarnebackFlow, FeatureConfig, good_features, sample_flow
-    from verf.poses import invert, project
+    from verf.poses import project
     from verf.scenes import build_scene
 
     backends = {"dis-ultrafast": DISFlow(DISConfig("ultrafast")), "dis-fast": DISFlow(DISConfig("fast")),

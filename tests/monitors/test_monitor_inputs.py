@@ -10,7 +10,6 @@ from hypothesis import strategies as st
 from verf import (
     DisparityCheck, InvalidImageError, InvalidInputError, InvalidPoseError, Intrinsics, VerfError, VerfLight, VerfPnP,
 )
-from verf.maps.mesh import MeshMap, TexturedMesh
 from verf.poses import axis_angle, make_pose
 
 CAM = Intrinsics(120.0, 120.0, 63.5, 47.5, 128, 96)

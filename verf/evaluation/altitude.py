@@ -69,7 +69,7 @@ def altitude_experiment(out: str | Path, error_m: float = 15.0, seed: int = 0, w
             summary[m]["all"] = float(acc.mean())
         write_json({"command": command, "machine": machine_info(), "error_m": error_m, "epsilon": scene.epsilon,
                     "accept_rate_by_altitude": summary, "rows": rows}, tmp / "results.json")
-        lines = [f"# Altitude experiment (terrain scene)", "", f"Command: `{command}`", "",
+        lines = ["# Altitude experiment (terrain scene)", "", f"Command: `{command}`", "",
                  f"Every one of the {len(rows)} ascent views, estimate displaced {error_m:g} m in a random direction, "
                  f"epsilon {scene.epsilon:g} m: every estimate is correct, so the right answer is always 'accept'.", "",
                  "| method | " + " | ".join(summary[next(iter(summary))].keys()) + " |",

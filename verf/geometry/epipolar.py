@@ -8,7 +8,7 @@ sensor image, the sensor camera's centre in the estimate's frame is -R^T t.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import cv2
@@ -138,7 +138,8 @@ class RelativePose:
         return c / np.linalg.norm(c)
 
 
-def _camera_dict(intr: Intrinsics) -> dict:
+def poselib_camera(intr: Intrinsics) -> dict:
+    """The poselib camera dictionary of a pinhole camera."""
     return {"model": "PINHOLE", "width": int(intr.width), "height": int(intr.height),
             "params": [intr.fx, intr.fy, intr.cx, intr.cy]}
 
@@ -158,7 +159,7 @@ def estimate_relative_pose(
                   "max_iterations": config.max_iterations, "min_iterations": config.min_iterations}
         try:
             pose, info = poselib.estimate_relative_pose(
-                p1.astype(np.float64), p2.astype(np.float64), _camera_dict(intr1), _camera_dict(intr2), ransac, {}
+                p1.astype(np.float64), p2.astype(np.float64), poselib_camera(intr1), poselib_camera(intr2), ransac, {}
             )
         except (RuntimeError, ValueError):
             return None

@@ -9,7 +9,7 @@ import cv2
 import numpy as np
 
 from verf.camera import Intrinsics
-from verf.geometry.epipolar import normalise, triangulate_depths
+from verf.geometry.epipolar import normalise, poselib_camera, triangulate_depths
 
 
 def triangulate_rendered_pair(
@@ -65,8 +65,7 @@ def solve_pnp(points3d: np.ndarray, points2d: np.ndarray, intr: Intrinsics, conf
     if config.backend == "poselib":
         import poselib
 
-        cam = {"model": "PINHOLE", "width": int(intr.width), "height": int(intr.height),
-               "params": [intr.fx, intr.fy, intr.cx, intr.cy]}
+        cam = poselib_camera(intr)
         ransac = {"max_reproj_error": config.threshold_px, "success_prob": config.confidence,
                   "max_iterations": config.max_iterations, "min_iterations": config.min_iterations}
         try:

@@ -17,7 +17,7 @@ from every pose, as a static real scene does.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
