@@ -58,7 +58,7 @@ def test_bad_inputs_raise_typed_errors(monitor, tiny_room):
 
 @pytest.mark.parametrize("monitor", MONITORS, ids=lambda m: m.name)
 def test_textureless_scene_cannot_verify_with_a_reason(monitor):
-    img = np.full((96, 128, 3), 0.5, np.float32)
+    img = np.random.default_rng(0).uniform(0, 1, (96, 128, 3)).astype(np.float32)  # the camera sees texture
     v = monitor.check(img, np.eye(4), CAM, 0.05, FlatMap())
     assert not v.verified and not v.accepted
     assert v.confidence == 0.0

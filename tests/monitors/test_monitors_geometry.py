@@ -127,8 +127,10 @@ def test_true_essential_matrix_path(room):
     T = room.views[2]
     E = offset_pose(T, 0.5 * EPS * np.array([0.6, 0.0, 0.8]))
     gt_from_est = np.linalg.inv(T) @ E
-    v = VerfLight().check(exact_image(room, T), E, room.intrinsics, EPS, room.map,
-                          true_relative=(gt_from_est[:3, :3], gt_from_est[:3, 3]))
+    from verf.monitors.light import known_relative_pose
+
+    light = VerfLight(relative_pose=known_relative_pose(gt_from_est, 1.0))
+    v = light.check(exact_image(room, T), E, room.intrinsics, EPS, room.map)
     assert v.accepted and v.confidence > 0.9
     np.testing.assert_allclose(v.direction_world, -np.array([0.6, 0.0, 0.8]), atol=1e-6)
 

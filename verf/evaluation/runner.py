@@ -12,7 +12,7 @@ from tqdm import tqdm
 
 from verf.evaluation.protocol import TestCase
 from verf.evaluation.sources import EvalSource
-from verf.monitors import DisparityCheck, DisparityConfig, LightConfig, PnPMonitorConfig, VerfLight, VerfPnP
+from verf.monitors import DisparityCheck, DisparityConfig, LightConfig, PnPMonitorConfig, VerfLight, VerfPnP, check_frame
 
 METHODS = ("disparity", "verf-pnp", "verf-light")
 
@@ -44,47 +44,13 @@ class MonitorSet:
 
 
 _STATE: dict = {}
-
-
-class _SharedRenders:
-    """Within one test the monitors render the same estimate: render it once.
-
-    Keyed by the exact pose bytes and intrinsics; cleared for every test. A monitor's
-    render time then counts a shared render only for the first monitor that asks.
-    """
-
-    def __init__(self, scene_map):
-        self.map = scene_map
-        self.cache: dict = {}
-
-    def render(self, intrinsics, world_from_cam):
-        key = (intrinsics, np.asarray(world_from_cam, dtype=np.float64).tobytes())
-        if key not in self.cache:
-            self.cache[key] = self.map.render(intrinsics, world_from_cam)
-        return self.cache[key]
-
-
-class _SharedFlow:
-    """Within one test, the flow from the shared estimate render to the sensor image is computed once."""
-
-    def __init__(self, backend):
-        self.backend = backend
-        self.name = backend.name
-        self.cache: dict = {}
-
-    def flow(self, image0, image1):
-        key = (id(image0), id(image1))
-        if key not in self.cache:
-            self.cache[key] = (image0, image1, self.backend.flow(image0, image1))  # keep the arrays alive
-        return self.cache[key][2]
+"""Per-process state of the workers: the source, the monitors and the seed (set by the pool initializer)."""
 
 
 def _build_state(source, monitors: "MonitorSet", seed: int) -> None:
-    flows = {m.flow.backend for m in (monitors.light, monitors.pnp, monitors.disparity)}
-    shared = None
-    if len(flows) == 1:  # one backend for all: share its results within a test
-        shared = _SharedFlow(monitors.light.flow.build())
-    _STATE.update(source=source, monitors=monitors.build(flow=shared), seed=seed, shared_flow=shared)
+    flows = {m.flow for m in (monitors.light, monitors.pnp, monitors.disparity)}
+    shared = monitors.light.flow.build() if len(flows) == 1 else None  # one backend object for all monitors
+    _STATE.update(source=source, monitors=monitors.build(flow=shared), seed=seed)
 
 
 def _init_worker(source: EvalSource | None = None, monitors: MonitorSet | None = None, seed: int = 0) -> None:
@@ -117,21 +83,23 @@ def run_one(test: TestCase) -> dict:
     rng = np.random.default_rng([seed, test.index])
     intr = source.intrinsics_of(test.view)
     image = source.sensor_image(test.view, rng)
-    scene_map = _SharedRenders(source.map)
-    if _STATE.get("shared_flow") is not None:
-        _STATE["shared_flow"].cache.clear()
     x_gt, x_est = test.world_from_gt[:3, 3], test.world_from_est[:3, 3]
     row: dict = {
         "test": test.index, "view": test.view, "regime": test.regime, "position_error": test.position_error,
         "error_over_epsilon": test.position_error / test.epsilon, "rotation_error_deg": test.rotation_error_deg,
         "label": bool(test.label), "altitude": source.altitude_of(test.view),
     }
-    for name, monitor in monitors.items():
-        kw = {}
-        if name == "verf-light-true-e":
-            gt_from_est = np.linalg.inv(test.world_from_gt) @ test.world_from_est
-            kw["true_relative"] = (gt_from_est[:3, :3], gt_from_est[:3, 3])
-        v = monitor.check(image, test.world_from_est, intr, test.epsilon, scene_map, **kw)
+    names = list(monitors)
+    frame_monitors = [monitors[m] for m in names]
+    if "verf-light-true-e" in monitors:  # the paper's true-E study: the same monitor, given the exact gt_from_est
+        from verf.monitors.light import VerfLight, known_relative_pose
+
+        m = monitors["verf-light-true-e"]
+        gt_from_est = np.linalg.inv(test.world_from_gt) @ test.world_from_est
+        frame_monitors[names.index("verf-light-true-e")] = VerfLight(
+            m.config, flow=m.flow, relative_pose=known_relative_pose(gt_from_est, m.config.essential.threshold_px))
+    verdicts = check_frame(frame_monitors, image, test.world_from_est, intr, test.epsilon, source.map)
+    for name, v in zip(names, verdicts):
         p = name + "."
         row[p + "confidence"] = v.confidence
         row[p + "accepted"] = bool(v.accepted)
@@ -145,6 +113,8 @@ def run_one(test: TestCase) -> dict:
         if v.corrected_world_from_cam is not None:
             corrected = float(np.linalg.norm(np.asarray(v.corrected_world_from_cam)[:3, 3] - x_gt))
         row[p + "corrected_error"] = corrected
+        for key in ("median_flow_test_px", "offset_std", "n_flow_consistent"):
+            row[p + key] = float(v.extras.get(key, np.nan))
         for stage in ("render", "flow", "geometry", "total"):
             row[p + "t_" + stage] = getattr(v.times, stage)
     return row

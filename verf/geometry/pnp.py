@@ -91,3 +91,42 @@ def solve_pnp(points3d: np.ndarray, points2d: np.ndarray, intr: Intrinsics, conf
     mask = np.zeros(len(points3d), dtype=bool)
     mask[idx] = True
     return AbsolutePose(cv2.Rodrigues(rvec)[0], tvec.reshape(3), mask)
+
+
+def centre_covariance(sol: AbsolutePose, points3d: np.ndarray, points2d: np.ndarray, K: np.ndarray,
+                      min_sigma_px: float = 0.1) -> tuple[np.ndarray, float]:
+    """First-order covariance (3, 3) of the camera centre c = -R^T t of a PnP solution, and the pixel noise used.
+
+    The pixel noise sigma is the RMS reprojection residual of the inliers (n - 6 degrees of
+    freedom), at least ``min_sigma_px``. Each inlier contributes J^T J / sigma^2, with J the
+    2x6 Jacobian of its projection with respect to a small rotation (left-multiplied) and the
+    centre: p = R (X - c), dp/dw = -[p]x, dp/dc = -R. Flow errors are spatially correlated, so
+    this is a lower bound on the true spread.
+    """
+    inl = sol.inliers
+    X, x = points3d[inl], points2d[inl]
+    c = -sol.R.T @ sol.t
+    p = (X - c) @ sol.R.T
+    z = p[:, 2]
+    fx, fy = K[0, 0], K[1, 1]
+    proj = np.stack([fx * p[:, 0] / z + K[0, 2], fy * p[:, 1] / z + K[1, 2]], axis=1)
+    dof = max(len(X) - 6, 1)
+    sigma = max(float(np.sqrt(np.sum((proj - x) ** 2) / (2 * dof))), min_sigma_px)
+    du_dp = np.zeros((len(X), 2, 3))
+    du_dp[:, 0, 0] = fx / z
+    du_dp[:, 0, 2] = -fx * p[:, 0] / z**2
+    du_dp[:, 1, 1] = fy / z
+    du_dp[:, 1, 2] = -fy * p[:, 1] / z**2
+    skew_p = np.zeros((len(X), 3, 3))
+    skew_p[:, 0, 1], skew_p[:, 0, 2], skew_p[:, 1, 2] = -p[:, 2], p[:, 1], -p[:, 0]
+    skew_p[:, 1, 0], skew_p[:, 2, 0], skew_p[:, 2, 1] = p[:, 2], -p[:, 1], p[:, 0]
+    dp = np.concatenate([-skew_p, np.broadcast_to(-sol.R, (len(X), 3, 3))], axis=2)  # (N, 3, 6)
+    J = (du_dp @ dp).reshape(-1, 6)
+    info = J.T @ J / sigma**2
+    try:
+        cov = np.linalg.inv(info)[3:, 3:]
+    except np.linalg.LinAlgError:
+        cov = np.full((3, 3), np.inf)
+    if not np.all(np.isfinite(cov)):
+        cov = np.full((3, 3), np.inf)
+    return cov, sigma

@@ -32,8 +32,11 @@ class StageTimes:
 
 
 class Stopwatch:
-    def __init__(self) -> None:
-        self.times = StageTimes()
+    """Adds wall time to named stages; ``start`` carries the times of work done before (a shared observation)."""
+
+    def __init__(self, start: StageTimes | None = None) -> None:
+        self.times = StageTimes(**vars(start)) if start is not None else StageTimes()
+        self._before = self.times.total
         self._t0 = time.perf_counter()
 
     @contextmanager
@@ -45,7 +48,7 @@ class Stopwatch:
             setattr(self.times, name, getattr(self.times, name) + time.perf_counter() - t)
 
     def finish(self) -> StageTimes:
-        self.times.total = time.perf_counter() - self._t0
+        self.times.total = self._before + time.perf_counter() - self._t0
         return self.times
 
 
@@ -85,16 +88,23 @@ class Verdict:
     times: StageTimes = field(default_factory=StageTimes)
     extras: dict = field(default_factory=dict)
 
+    def __post_init__(self) -> None:
+        # A verdict never accepts what it could not verify, and never carries a non-finite confidence.
+        if not self.verified or not math.isfinite(self.confidence):
+            self.verified, self.accepted, self.confidence = False, False, 0.0
+            self.reason = self.reason or "cannot verify: the confidence came out as a non-finite number"
+
     def to_dict(self) -> dict:
+        """Every field as strict JSON values (non-finite numbers become null)."""
         d = asdict(self)
         d["times"]["monitor"] = self.times.monitor
-        return d
+        return strict_jsonable(d)
 
     def summary(self) -> str:
-        status = "ACCEPT" if self.accepted else "REJECT"
+        status = "ACCEPT" if self.accepted else ("REJECT" if self.verified else "CANNOT VERIFY")
         lines = [f"{self.method}: {status}  confidence {self.confidence:.3f} (epsilon {self.epsilon:g})"]
         if not self.verified:
-            lines.append(f"  cannot verify: {self.reason}")
+            lines.append(f"  {self.reason}")
         lines.append(f"  points n={self.n_features} n'={self.n_inliers} n''={self.n_final}")
         if self.rotation_error_deg is not None:
             lines.append(f"  estimated rotation error {self.rotation_error_deg:.3f} deg")
@@ -159,11 +169,33 @@ def render_checked(scene_map: SceneMap, intrinsics: Intrinsics, world_from_cam: 
 
 
 def unverified(method: str, epsilon: float, reason: str, cutoff: float, **kw) -> Verdict:
-    """An honest 'cannot verify': confidence 0, not accepted, with the reason."""
-    return Verdict(method=method, confidence=0.0, accepted=0.0 >= cutoff, epsilon=epsilon, verified=False, reason=reason, **kw)
+    """An honest 'cannot verify': confidence 0, never accepted, with the reason."""
+    if not reason.startswith("cannot verify"):
+        reason = "cannot verify: " + reason
+    return Verdict(method=method, confidence=0.0, accepted=False, epsilon=epsilon, verified=False, reason=reason, **kw)
 
 
-def finite_confidence(q: float) -> float:
+def decided(method: str, confidence: float, cutoff: float, epsilon: float, **kw) -> Verdict:
+    """A verdict from a confidence; a confidence that is not a finite number is a 'cannot verify', not a 0."""
+    q = float(confidence)
     if not math.isfinite(q):
-        return 0.0
-    return float(min(1.0, max(0.0, q)))
+        return unverified(method, epsilon, "the confidence came out as a non-finite number", cutoff, **kw)
+    q = min(1.0, max(0.0, q))
+    return Verdict(method=method, confidence=q, accepted=q >= cutoff, epsilon=epsilon, **kw)
+
+
+def strict_jsonable(obj):
+    """obj with every non-finite float replaced by None and numpy values made plain, for strict JSON."""
+    if isinstance(obj, dict):
+        return {str(k): strict_jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [strict_jsonable(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return strict_jsonable(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        return float(obj) if math.isfinite(obj) else None
+    return obj

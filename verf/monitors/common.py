@@ -1,60 +1,240 @@
-"""Configuration and steps that the three monitors share."""
+"""The first step every monitor shares: look at the sensor image and the render at the estimate.
+
+``observe`` renders the map at the estimate, checks that the sensor image itself can be
+used (the sensor gate: a dead, covered, dazzled or blurred camera cannot verify anything),
+picks good features on the render and tracks them into the sensor image by dense flow,
+keeping only the points whose forward and backward flow agree. The result, an
+:class:`Observation`, is what the three monitors decide on; ``verf.monitors.check_frame``
+computes it once per frame and hands it to every monitor that shares its settings.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from verf.camera import Intrinsics
 from verf.flow import FeatureConfig, FlowBackend, good_features, make_flow, sample_flow
-from verf.monitors.base import Stopwatch, render_checked, unverified
+from verf.flow.classical import to_gray_u8
+from verf.monitors.base import StageTimes, Stopwatch, Verdict, render_checked, unverified
 
 
 @dataclass(frozen=True)
 class FlowSettings:
-    """Which dense flow the monitor uses, and the sparse points it samples."""
+    """Which dense flow the monitor uses, the sparse points it samples, and the flow consistency check."""
 
     backend: str = "dis"
     """Dense flow: dis (OpenCV DIS medium), dis-fast, dis-ultrafast, farneback, raft, raft-small."""
     raft_weights: str | None = None
     """Local path of torchvision RAFT weights (.pth); needed only for backend raft."""
     features: FeatureConfig = field(default_factory=FeatureConfig)
+    forward_backward_px: float | None = 1.0
+    """Drop a point whose flow render -> sensor -> render does not return within this many pixels
+    (None: no backward flow). Occlusions, specular spots and mismatched texture fail it."""
+    min_consistent_fraction: float = 0.2
+    """Fewer forward-backward-consistent points than this fraction of the features: cannot verify
+    (the image does not show what the map shows at the estimate)."""
 
     def build(self) -> FlowBackend:
         return make_flow(self.backend, self.raft_weights)
 
 
-def track(flow: FlowBackend, image0: np.ndarray, image1: np.ndarray, points: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """Where points of image0 went in image1 by dense flow; (points1 (N, 2), inside-image mask (N,))."""
-    field_ = flow.flow(image0, image1)
-    p1 = points + sample_flow(field_, points)
-    inside = (
+@dataclass(frozen=True)
+class SensorGateConfig:
+    """What a sensor image must show before any verdict is given on it.
+
+    Every bound is far from what a working camera gives (measured on the built-in
+    scenes and LLFF photos: contrast >= 18 grey levels, textured fraction >= 0.05,
+    saturated fraction <= 0.07) and close to what a failed one gives.
+    """
+
+    min_contrast: float = 3.0
+    """Standard deviation of the grey image, 8-bit levels. Below: a constant (dead, capped) frame."""
+    max_dark_fraction: float = 0.9
+    """Most pixels at grey level <= 5 (under-exposed, lens covered)."""
+    max_saturated_fraction: float = 0.5
+    """Most pixels at grey level >= 250 (over-exposed, dazzled by the sun)."""
+    min_textured_fraction: float = 0.01
+    """Fewest pixels with a Sobel gradient above 40 levels (blurred, defocused, fogged)."""
+    min_corners: int = 8
+    """Fewest FAST corners (threshold 12 levels) on the sensor image itself."""
+
+
+def sensor_gate(image: np.ndarray, config: SensorGateConfig) -> str | None:
+    """Why the sensor image cannot be used, or None when it can."""
+    gray = to_gray_u8(image)
+    contrast = float(gray.std())
+    if contrast < config.min_contrast:
+        return (f"the sensor image is nearly uniform (contrast {contrast:.1f} grey levels < {config.min_contrast:g}): "
+                "a dead, covered or badly exposed camera")
+    dark = float(np.mean(gray <= 5))
+    if dark > config.max_dark_fraction:
+        return f"the sensor image is under-exposed ({100 * dark:.0f} % of pixels black)"
+    bright = float(np.mean(gray >= 250))
+    if bright > config.max_saturated_fraction:
+        return f"the sensor image is over-exposed ({100 * bright:.0f} % of pixels saturated)"
+    gx = cv2.Sobel(gray, cv2.CV_16S, 1, 0)
+    gy = cv2.Sobel(gray, cv2.CV_16S, 0, 1)
+    textured = float(np.mean(np.abs(gx).astype(np.int32) + np.abs(gy) > 48))
+    if textured < config.min_textured_fraction:
+        return (f"the sensor image shows almost no texture ({100 * textured:.2f} % of pixels with an edge): "
+                "blurred, defocused or fogged")
+    corners = len(cv2.FastFeatureDetector_create(threshold=12).detect(gray))
+    if corners < config.min_corners:
+        return f"too few corners on the sensor image ({corners} < {config.min_corners})"
+    return None
+
+
+@dataclass
+class Observation:
+    """The render at the estimate and the good features tracked from it into the sensor image."""
+
+    sensor_image: np.ndarray
+    """float32 RGB (H, W, 3) in [0, 1]."""
+    world_from_est: np.ndarray
+    intrinsics: Intrinsics
+    epsilon: float
+    render: np.ndarray
+    """The map rendered at the estimate."""
+    points: np.ndarray
+    """(N, 2) forward-backward-consistent points on the render."""
+    points_sensor: np.ndarray
+    """(N, 2) where they are in the sensor image."""
+    n_features: int
+    """n: good features on the render, before the consistency check."""
+    times: StageTimes
+    failure: str | None = None
+    """Why no verdict can be given on this frame, or None."""
+    extras: dict = field(default_factory=dict)
+
+    def fail(self, method: str, cutoff: float) -> Verdict:
+        assert self.failure is not None
+        return unverified(method, self.epsilon, self.failure, cutoff, n_features=self.n_features,
+                          times=StageTimes(**vars(self.times)), extras=dict(self.extras))
+
+
+def track(flow: FlowBackend, image0: np.ndarray, image1: np.ndarray, points: np.ndarray, intr: Intrinsics,
+          forward_backward_px: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Where points of image0 went in image1 by dense flow; (points1 (N, 2), kept mask (N,)).
+
+    A point is kept when it lands inside the image and, with ``forward_backward_px``, when the
+    flow from image1 back to image0 returns it within that many pixels.
+    """
+    p1 = points + sample_flow(flow.flow(image0, image1), points)
+    keep = (
         np.all(np.isfinite(p1), axis=1)
         & (p1[:, 0] >= 0) & (p1[:, 0] <= intr.width - 1)
         & (p1[:, 1] >= 0) & (p1[:, 1] <= intr.height - 1)
     )
-    return p1, inside
+    if forward_backward_px is not None and keep.any():
+        back = p1 + sample_flow(flow.flow(image1, image0), p1)
+        keep &= np.linalg.norm(back - points, axis=1) <= forward_backward_px
+    return p1, keep
 
 
-def features(image: np.ndarray, config: FeatureConfig) -> np.ndarray:
-    return good_features(image, config)
+def observe(scene_map, sensor_image: np.ndarray, world_from_est: np.ndarray, intrinsics: Intrinsics, epsilon: float,
+            flow: FlowBackend, settings: FlowSettings, gate: SensorGateConfig, min_features: int) -> Observation:
+    """Render at the estimate, gate the sensor image, and track good features into it.
 
-
-def render_estimate_points(monitor: str, scene_map, intrinsics: Intrinsics, world_from_est: np.ndarray, epsilon: float,
-                           config: FeatureConfig, min_features: int, cutoff: float, sw: Stopwatch):
-    """Every monitor's first step: render at the estimate and pick good features on it.
-
-    Returns (render, points, None), or (render, points, a 'cannot verify' verdict) when the
-    render has too little texture to check anything.
+    Inputs are already validated (``check_inputs``). The observation's ``failure`` says why
+    no monitor can decide on this frame.
     """
-    with sw.stage("render"):
-        I_est = render_checked(scene_map, intrinsics, world_from_est, "estimate")
+    sw = Stopwatch()
+    empty = np.zeros((0, 2))
+    obs = Observation(sensor_image, world_from_est, intrinsics, epsilon, render=np.zeros(0), points=empty,
+                      points_sensor=empty, n_features=0, times=sw.times)
     with sw.stage("geometry"):
-        pts = features(I_est, config)
-    n = len(pts)
+        obs.failure = sensor_gate(sensor_image, gate)
+    if obs.failure is not None:
+        obs.failure = "cannot verify: " + obs.failure
+        sw.finish()
+        return obs
+    with sw.stage("render"):
+        obs.render = render_checked(scene_map, intrinsics, world_from_est, "estimate")
+    with sw.stage("geometry"):
+        pts = good_features(obs.render, settings.features)
+    obs.n_features = n = len(pts)
     if n < min_features:
-        return I_est, pts, unverified(monitor, epsilon, f"too few features on the render at the estimate ({n} < "
-                                      f"{min_features}); the map shows no texture here", cutoff, n_features=n,
-                                      times=sw.finish())
-    return I_est, pts, None
+        obs.failure = (f"cannot verify: too few features on the render at the estimate ({n} < {min_features}); "
+                       "the map shows no texture here")
+        sw.finish()
+        return obs
+    with sw.stage("flow"):
+        p_sensor, keep = track(flow, obs.render, sensor_image, pts, intrinsics, settings.forward_backward_px)
+    obs.points, obs.points_sensor = pts[keep], p_sensor[keep]
+    k = int(keep.sum())
+    obs.extras["n_flow_consistent"] = k
+    if k < max(min_features, settings.min_consistent_fraction * n):
+        obs.failure = (f"cannot verify: the sensor image does not match the map at the estimate (only {k} of {n} "
+                       "points have consistent flow); a wrong place, an occluded or faulty camera, or an estimate "
+                       "far off")
+    sw.finish()
+    return obs
+
+
+class ObservingMonitor:
+    """What the three monitors share: validate, observe (shared per frame), then decide.
+
+    A subclass sets ``name`` and ``config`` (with ``flow``, ``gate``, ``min_features`` and
+    ``cutoff``) and implements ``decide(observation, scene_map, stopwatch)``.
+    """
+
+    name: str = "monitor"
+
+    def __init__(self, config, flow: FlowBackend | None = None):
+        self.config = config
+        self.flow = flow if flow is not None else config.flow.build()
+
+    def check(self, sensor_image: np.ndarray, world_from_est: np.ndarray, intrinsics: Intrinsics, epsilon: float,
+              scene_map) -> Verdict:
+        """Is the estimate's position within epsilon of the truth?
+
+        sensor_image: (H, W, 3) RGB in [0, 1] taken at the unknown true pose; world_from_est:
+        the 4x4 estimate (OpenCV camera frame); epsilon in the map's units; scene_map: anything
+        with ``render(intrinsics, world_from_cam)``.
+        """
+        from verf.monitors.base import check_inputs
+
+        image, T_est, eps = check_inputs(sensor_image, world_from_est, intrinsics, epsilon, scene_map)
+        return self.assess(self.observe(image, T_est, intrinsics, eps, scene_map), scene_map)
+
+    @property
+    def observation_key(self) -> tuple:
+        """Monitors with equal keys can share one observation of a frame."""
+        c = self.config
+        return (c.flow, c.gate, c.min_features)
+
+    def observe(self, image: np.ndarray, world_from_est: np.ndarray, intrinsics: Intrinsics, epsilon: float,
+                scene_map) -> Observation:
+        c = self.config
+        return observe(scene_map, image, world_from_est, intrinsics, epsilon, self.flow, c.flow, c.gate, c.min_features)
+
+    def assess(self, observation: Observation, scene_map) -> Verdict:
+        """The verdict on an observation (made by ``observe``, possibly shared with other monitors)."""
+        if observation.failure is not None:
+            return observation.fail(self.name, self.config.cutoff)
+        return self.decide(observation, scene_map, Stopwatch(start=observation.times))
+
+    def decide(self, observation: Observation, scene_map, sw: Stopwatch) -> Verdict:
+        raise NotImplementedError
+
+
+def check_frame(monitors, sensor_image: np.ndarray, world_from_est: np.ndarray, intrinsics: Intrinsics, epsilon: float,
+                scene_map) -> list[Verdict]:
+    """Every monitor's verdict on one frame, rendering, gating and tracking once per shared setting.
+
+    Each verdict's times include the shared observation's, as if that monitor had run alone.
+    """
+    from verf.monitors.base import check_inputs
+
+    image, T_est, eps = check_inputs(sensor_image, world_from_est, intrinsics, epsilon, scene_map)
+    observations: dict = {}
+    out = []
+    for m in monitors:
+        key = m.observation_key
+        if key not in observations:
+            observations[key] = m.observe(image, T_est, intrinsics, eps, scene_map)
+        out.append(m.assess(observations[key], scene_map))
+    return out

@@ -10,11 +10,15 @@
    correspondences onto the epipolar lines of E_est,gt, and compare how far each
    moved from the point at infinity pi(K R K^-1 r) (with R = I this is the
    paper's flow magnitude). Confidence = mean Phi((|v_test| - |v_gt|) / sigma).
+4. Beyond the paper: when an epsilon move shifts the image by less than
+   ``min_epsilon_shift_px`` the flow cannot tell inside from outside, and the answer
+   is "cannot verify at this epsilon", with the shift that was measured.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Callable
 
 import numpy as np
 from scipy.special import ndtr
@@ -22,13 +26,15 @@ from scipy.special import ndtr
 from verf.camera import Intrinsics
 from verf.flow import FlowBackend
 from verf.geometry import (
-    EssentialConfig, cheirality_mask, essential_from_pose, estimate_relative_pose, fundamental_from_essential, normalise,
-    points_at_infinity, project_onto_epipolar_lines, sampson_distance,
+    EssentialConfig, RelativePose, cheirality_mask, essential_from_pose, estimate_relative_pose,
+    fundamental_from_essential, normalise, points_at_infinity, project_onto_epipolar_lines, sampson_distance,
 )
-from verf.maps.base import SceneMap
-from verf.monitors.base import Stopwatch, Verdict, check_inputs, finite_confidence, render_checked, unverified
-from verf.monitors.common import FlowSettings, render_estimate_points, track
+from verf.monitors.base import Stopwatch, Verdict, decided, render_checked, unverified
+from verf.monitors.common import FlowSettings, ObservingMonitor, Observation, SensorGateConfig, track
 from verf.poses import invert, make_pose, rotation_angle_deg
+
+RelativePoseEstimator = Callable[[np.ndarray, np.ndarray, Intrinsics], "RelativePose | None"]
+"""(points on the render, points in the sensor image, intrinsics) -> gt_from_est, or None."""
 
 
 @dataclass(frozen=True)
@@ -46,95 +52,96 @@ class LightConfig:
     """Fewer good features than this on the render: cannot verify."""
     min_inliers: int = 12
     """Fewer epipolar inliers (n') or final points (n'') than this: cannot verify."""
+    min_inlier_fraction: float = 0.25
+    """Fewer epipolar inliers than this fraction of the consistently tracked points: cannot verify
+    (the sensor image does not show the mapped scene from anywhere near the estimate)."""
+    min_epsilon_shift_px: float = 1.0
+    """An epsilon move must shift the image by at least this much (median over the points, pixels), or the
+    answer is "cannot verify at this epsilon". 2 sigma_px: below it the flow noise decides, not the geometry."""
     flow: FlowSettings = field(default_factory=FlowSettings)
+    gate: SensorGateConfig = field(default_factory=SensorGateConfig)
     essential: EssentialConfig = field(default_factory=EssentialConfig)
 
 
-class VerfLight:
+def known_relative_pose(gt_from_est: np.ndarray, threshold_px: float) -> RelativePoseEstimator:
+    """An estimator that returns a known gt_from_est (the paper's "true E" study), with the inliers it implies."""
+    R = np.asarray(gt_from_est, float)[:3, :3]
+    t = np.asarray(gt_from_est, float)[:3, 3]
+    t = t / max(float(np.linalg.norm(t)), 1e-300)
+
+    def estimate(p1: np.ndarray, p2: np.ndarray, intr: Intrinsics) -> RelativePose | None:
+        if len(p1) < 5:
+            return None
+        K = intr.K
+        keep = sampson_distance(fundamental_from_essential(essential_from_pose(R, t), K, K), p1, p2) < threshold_px
+        keep &= cheirality_mask(R, t, normalise(p1, K), normalise(p2, K))
+        return RelativePose(R, t, keep)
+
+    return estimate
+
+
+class VerfLight(ObservingMonitor):
     """VERF-Light monitor. ``check`` returns a :class:`Verdict`."""
 
     name = "verf-light"
 
-    def __init__(self, config: LightConfig = LightConfig(), flow: FlowBackend | None = None):
-        self.config = config
-        self.flow = flow if flow is not None else config.flow.build()
+    def __init__(self, config: LightConfig = LightConfig(), flow: FlowBackend | None = None,
+                 relative_pose: RelativePoseEstimator | None = None):
+        super().__init__(config, flow)
+        self.config: LightConfig = config
+        self.relative_pose = relative_pose or (
+            lambda p1, p2, intr: estimate_relative_pose(p1, p2, intr, intr, config.essential))
 
-    def check(
-        self, sensor_image: np.ndarray, world_from_est: np.ndarray, intrinsics: Intrinsics, epsilon: float,
-        scene_map: SceneMap, true_relative: tuple[np.ndarray, np.ndarray] | None = None,
-    ) -> Verdict:
-        """Is the estimate's position within epsilon of the truth?
-
-        sensor_image: (H, W, 3) float32 RGB in [0, 1] taken at the unknown true pose.
-        world_from_est: 4x4 pose estimate (OpenCV camera frame).
-        true_relative: optional exact gt_from_est (R, t) to replace the RANSAC
-        estimate (the paper's "true E" study); never used at run time.
-        """
-        image, T_est, eps = check_inputs(sensor_image, world_from_est, intrinsics, epsilon, scene_map)
-        cfg, sw = self.config, Stopwatch()
-        K = intrinsics.K
-
-        I_est, pts, failed = render_estimate_points(self.name, scene_map, intrinsics, T_est, eps, cfg.flow.features,
-                                                    cfg.min_features, cfg.cutoff, sw)
-        if failed is not None:
-            return failed
-        n = len(pts)
-        with sw.stage("flow"):
-            p_gt, inside = track(self.flow, I_est, image, pts, intrinsics)
-        pts, p_gt = pts[inside], p_gt[inside]
+    def decide(self, obs: Observation, scene_map, sw: Stopwatch) -> Verdict:
+        cfg, eps = self.config, obs.epsilon
         with sw.stage("geometry"):
-            if true_relative is not None:
-                from verf.geometry import RelativePose
-
-                R, t = np.asarray(true_relative[0], float), np.asarray(true_relative[1], float)
-                t = t / max(np.linalg.norm(t), 1e-300)
-                F = fundamental_from_essential(essential_from_pose(R, t), K, K)
-                keep = sampson_distance(F, pts, p_gt) < cfg.essential.threshold_px
-                keep &= cheirality_mask(R, t, normalise(pts, K), normalise(p_gt, K))
-                rel = RelativePose(R, t, keep) if len(pts) >= 5 else None
-            else:
-                rel = estimate_relative_pose(pts, p_gt, intrinsics, intrinsics, cfg.essential)
+            rel = self.relative_pose(obs.points, obs.points_sensor, obs.intrinsics)
         if rel is None:
             return unverified(self.name, eps, "RANSAC found no essential matrix between the render and the sensor image "
-                              "(no consistent matches: the estimate may be far off)", cfg.cutoff, n_features=n, times=sw.finish())
+                              "(no consistent matches: the estimate may be far off)", cfg.cutoff,
+                              n_features=obs.n_features, times=sw.finish())
         n1 = int(rel.inliers.sum())
-        rot_err = rotation_angle_deg(rel.R)
-        dir_est = rel.centre2_in_cam1
-        dir_world = T_est[:3, :3] @ dir_est
-        common = dict(n_features=n, n_inliers=n1, rotation_error_deg=rot_err, direction_world=dir_world.tolist())
-        if n1 < cfg.min_inliers:
-            return unverified(self.name, eps, f"no consistent epipolar geometry: {n1} inliers < {cfg.min_inliers}",
-                              cfg.cutoff, times=sw.finish(), **common)
-        pts, p_gt = pts[rel.inliers], p_gt[rel.inliers]
+        dir_world = obs.world_from_est[:3, :3] @ rel.centre2_in_cam1
+        common = dict(n_features=obs.n_features, n_inliers=n1, rotation_error_deg=rotation_angle_deg(rel.R),
+                      direction_world=dir_world.tolist())
+        need = max(cfg.min_inliers, cfg.min_inlier_fraction * len(obs.points))
+        if n1 < need:
+            return unverified(self.name, eps, f"no consistent epipolar geometry: {n1} of {len(obs.points)} tracked "
+                              f"points are inliers (at least {need:.0f} needed)", cfg.cutoff, times=sw.finish(), **common)
+        return self._test_image_vote(obs, scene_map, rel, dir_world, sw, common)
 
-        # The test camera: epsilon along the direction, oriented like the sensor camera (if compensating).
+    def _test_image_vote(self, obs: Observation, scene_map, rel: RelativePose, dir_world: np.ndarray, sw: Stopwatch,
+                         common: dict) -> Verdict:
+        """Render epsilon along the direction, track the inliers into it, and vote point by point."""
+        cfg, eps, K, T_est = self.config, obs.epsilon, obs.intrinsics.K, obs.world_from_est
+        pts, p_gt = obs.points[rel.inliers], obs.points_sensor[rel.inliers]
         R_rel = rel.R if cfg.compensate_rotation else np.eye(3)
         world_from_test = make_pose(T_est[:3, :3] @ R_rel.T, T_est[:3, 3] + eps * dir_world)
         with sw.stage("render"):
-            I_test = render_checked(scene_map, intrinsics, world_from_test, "test")
+            I_test = render_checked(scene_map, obs.intrinsics, world_from_test, "test")
         with sw.stage("flow"):
-            p_test, inside = track(self.flow, I_est, I_test, pts, intrinsics)
+            p_test, inside = track(self.flow, obs.render, I_test, pts, obs.intrinsics)
         with sw.stage("geometry"):
             test_from_est = invert(world_from_test) @ T_est
             R_t, t_t = test_from_est[:3, :3], test_from_est[:3, 3]
             # E_est,test is known exactly from the two rendered poses; it equals E_est,gt up to scale.
             F = fundamental_from_essential(essential_from_pose(R_t, t_t / np.linalg.norm(t_t)), K, K)
-            F_gt = fundamental_from_essential(rel.E, K, K)
             keep = inside & (sampson_distance(F, pts, p_test) < cfg.essential.threshold_px)
             keep &= cheirality_mask(R_t, t_t, normalise(pts, K), normalise(p_test, K))
             n2 = int(keep.sum())
             if n2 < cfg.min_inliers:
-                return unverified(self.name, eps, f"too few points survive the test-image filters ({n2} < {cfg.min_inliers})",
-                                  cfg.cutoff, n_final=n2, times=sw.finish(), **common)
-            r, r_gt, r_test = pts[keep], p_gt[keep], p_test[keep]
-            r_gt = project_onto_epipolar_lines(F_gt, r, r_gt)
-            r_test = project_onto_epipolar_lines(F, r, r_test)
+                return unverified(self.name, eps, f"too few points survive the test-image filters ({n2} < "
+                                  f"{cfg.min_inliers})", cfg.cutoff, n_final=n2, times=sw.finish(), **common)
+            r = pts[keep]
             r_inf = points_at_infinity(R_rel, K, K, r)
-            v_gt = np.linalg.norm(r_gt - r_inf, axis=1)
-            v_test = np.linalg.norm(r_test - r_inf, axis=1)
-            q = finite_confidence(float(np.mean(ndtr((v_test - v_gt) / cfg.sigma_px))))
-        return Verdict(
-            method=self.name, confidence=q, accepted=q >= cfg.cutoff, epsilon=eps, n_final=n2, times=sw.finish(),
-            extras={"median_flow_gt_px": float(np.median(v_gt)), "median_flow_test_px": float(np.median(v_test))},
-            **common,
-        )
+            v_gt = np.linalg.norm(project_onto_epipolar_lines(fundamental_from_essential(rel.E, K, K), r, p_gt[keep])
+                                  - r_inf, axis=1)
+            v_test = np.linalg.norm(project_onto_epipolar_lines(F, r, p_test[keep]) - r_inf, axis=1)
+            shift = float(np.median(v_test))
+            extras = {"median_flow_gt_px": float(np.median(v_gt)), "median_flow_test_px": shift}
+            if shift < cfg.min_epsilon_shift_px:
+                return unverified(self.name, eps, f"cannot verify at this epsilon: an epsilon move shifts the image by "
+                                  f"{shift:.2f} px; at least {cfg.min_epsilon_shift_px:g} px is needed", cfg.cutoff,
+                                  n_final=n2, times=sw.finish(), extras=extras, **common)
+            q = float(np.mean(ndtr((v_test - v_gt) / cfg.sigma_px)))
+        return decided(self.name, q, cfg.cutoff, eps, n_final=n2, times=sw.finish(), extras=extras, **common)

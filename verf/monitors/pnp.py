@@ -3,23 +3,25 @@
 Render a stereo pair at the estimate and 2 epsilon to its right, triangulate the
 good features from the flow between the two renders, track the same points into
 the sensor image, and solve PnP with RANSAC. The sensor camera's centre in the
-estimate's frame is the estimated offset; confidence = P(|offset| < epsilon)
-with |offset| ~ N(estimate, (sigma_rel * epsilon)^2), scale-free by construction.
+estimate's frame is the estimated offset; confidence = P(|offset| < epsilon) with
+|offset| ~ N(estimate, sigma^2), where sigma combines the paper's scale-free
+sigma_rel * epsilon with the offset's own first-order uncertainty (the PnP Jacobian
+and the reprojection residuals). When that uncertainty is too large for epsilon to be
+resolved, the answer is "cannot verify at this epsilon".
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.special import ndtr
 
-from verf.camera import Intrinsics
 from verf.flow import FlowBackend
-from verf.geometry import PnPConfig, solve_pnp, triangulate_rendered_pair
-from verf.maps.base import SceneMap
-from verf.monitors.base import Stopwatch, Verdict, check_inputs, finite_confidence, render_checked, unverified
-from verf.monitors.common import FlowSettings, render_estimate_points, track
+from verf.geometry import PnPConfig, centre_covariance, solve_pnp, triangulate_rendered_pair
+from verf.monitors.base import Stopwatch, Verdict, decided, render_checked, unverified
+from verf.monitors.common import FlowSettings, ObservingMonitor, Observation, SensorGateConfig, track
 from verf.poses import invert, make_pose, rotation_angle_deg
 
 
@@ -28,13 +30,20 @@ class PnPMonitorConfig:
     """VERF-PnP parameters (one set for every scene)."""
 
     sigma_rel: float = 0.1
-    """Standard deviation of the estimated offset length, as a fraction of epsilon."""
+    """Standard deviation of the estimated offset length, as a fraction of epsilon (added in quadrature to the
+    offset's own first-order uncertainty)."""
+    max_offset_std_rel: float = 0.5
+    """When the offset's own standard deviation along its direction exceeds this fraction of epsilon, epsilon
+    cannot be resolved: cannot verify at this epsilon."""
     baseline_factor: float = 2.0
     """Stereo baseline in units of epsilon (the paper's 2 epsilon, to the camera's right)."""
     cutoff: float = 0.5
     min_features: int = 20
     min_points: int = 12
     """Fewer triangulated points or PnP inliers than this: cannot verify."""
+    min_inlier_fraction: float = 0.25
+    """Fewer PnP inliers than this fraction of the triangulated points: cannot verify (the sensor image does
+    not show the mapped scene from anywhere near the estimate)."""
     max_triangulation_error_px: float = 1.0
     """Reprojection bound for a triangulated point in the two renders."""
     baseline_retries: int = 2
@@ -43,82 +52,104 @@ class PnPMonitorConfig:
     validate_correction: bool = False
     """Accept the corrected pose only when VERF-Light finds it within epsilon (two more renders)."""
     flow: FlowSettings = field(default_factory=FlowSettings)
+    gate: SensorGateConfig = field(default_factory=SensorGateConfig)
     pnp: PnPConfig = field(default_factory=PnPConfig)
 
 
-class VerfPnP:
+class VerfPnP(ObservingMonitor):
     """VERF-PnP monitor; its verdict also carries the PnP-corrected pose."""
 
     name = "verf-pnp"
 
     def __init__(self, config: PnPMonitorConfig = PnPMonitorConfig(), flow: FlowBackend | None = None):
-        self.config = config
-        self.flow = flow if flow is not None else config.flow.build()
+        super().__init__(config, flow)
+        self.config: PnPMonitorConfig = config
 
-    def check(
-        self, sensor_image: np.ndarray, world_from_est: np.ndarray, intrinsics: Intrinsics, epsilon: float,
-        scene_map: SceneMap,
-    ) -> Verdict:
-        image, T_est, eps = check_inputs(sensor_image, world_from_est, intrinsics, epsilon, scene_map)
-        cfg, sw, K = self.config, Stopwatch(), intrinsics.K
-        I_est, pts, failed = render_estimate_points(self.name, scene_map, intrinsics, T_est, eps, cfg.flow.features,
-                                                    cfg.min_features, cfg.cutoff, sw)
-        if failed is not None:
-            return failed
-        n = len(pts)
-        with sw.stage("flow"):
-            p_gt, in_g = track(self.flow, I_est, image, pts, intrinsics)
-        # The paper's baseline is 2 epsilon. When the scene is so close that the stereo flow fails
-        # (hundreds of pixels of disparity, e.g. 80 m of baseline at 200 m altitude), retry with a
-        # shorter one: the baseline sets triangulation precision, not the answer's scale.
-        baseline = cfg.baseline_factor * eps
+    def decide(self, obs: Observation, scene_map, sw: Stopwatch) -> Verdict:
+        cfg, eps = self.config, obs.epsilon
+        if not math.isfinite(cfg.baseline_factor * eps) or not np.all(np.isfinite(obs.world_from_est[:3, 3] + 
+                                                                                    cfg.baseline_factor * eps)):
+            return unverified(self.name, eps, f"epsilon {eps:g} is too large for a stereo baseline in this map's units",
+                              cfg.cutoff, n_features=obs.n_features, times=sw.finish())
+        X, valid, baseline = self._triangulate(obs, scene_map, sw)
+        n1 = int(valid.sum())
+        if n1 < cfg.min_points:
+            return unverified(self.name, eps, f"too few points triangulated from the rendered stereo pair "
+                              f"({n1} < {cfg.min_points})", cfg.cutoff, n_features=obs.n_features, n_inliers=n1,
+                              times=sw.finish())
+        with sw.stage("geometry"):
+            X, x = X[valid], obs.points_sensor[valid]
+            sol = solve_pnp(X, x, obs.intrinsics, cfg.pnp)
+        n2 = 0 if sol is None else int(sol.inliers.sum())
+        need = max(cfg.min_points, cfg.min_inlier_fraction * n1)
+        if sol is None or n2 < need:
+            return unverified(self.name, eps, f"PnP RANSAC found no pose consistent with the sensor image ({n2} of {n1} "
+                              f"points are inliers, at least {need:.0f} needed)", cfg.cutoff,
+                              n_features=obs.n_features, n_inliers=n1, n_final=n2, times=sw.finish())
+        with sw.stage("geometry"):
+            verdict = self._verdict(obs, sol, X, x, n1, baseline, sw)
+        if cfg.validate_correction and verdict.corrected_world_from_cam is not None:
+            self._validate_correction(obs, scene_map, verdict)
+        return verdict
+
+    def _triangulate(self, obs: Observation, scene_map, sw: Stopwatch) -> tuple[np.ndarray, np.ndarray, float]:
+        """3-D points in the estimate's frame from a rendered stereo pair; (X (N, 3), valid (N,), baseline).
+
+        The paper's baseline is 2 epsilon. When the scene is so close that the stereo flow fails
+        (hundreds of pixels of disparity, e.g. 80 m of baseline at 200 m altitude), retry with a
+        shorter one: the baseline sets triangulation precision, not the answer's scale.
+        """
+        cfg, T_est, K = self.config, obs.world_from_est, obs.intrinsics.K
+        baseline = cfg.baseline_factor * obs.epsilon
         for attempt in range(cfg.baseline_retries + 1):
             world_from_right = T_est.copy()
             world_from_right[:3, 3] += baseline * T_est[:3, 0]  # camera x axis = right
             with sw.stage("render"):
-                I_right = render_checked(scene_map, intrinsics, world_from_right, "stereo right")
+                I_right = render_checked(scene_map, obs.intrinsics, world_from_right, "stereo right")
             with sw.stage("flow"):
-                p_right, in_r = track(self.flow, I_est, I_right, pts, intrinsics)
+                p_right, in_r = track(self.flow, obs.render, I_right, obs.points, obs.intrinsics)
             with sw.stage("geometry"):
-                X_est, valid = triangulate_rendered_pair(pts, p_right, K, np.eye(3), np.array([-baseline, 0.0, 0.0]),
-                                                         cfg.max_triangulation_error_px)
-                valid &= in_r & in_g
-                n1 = int(valid.sum())
-            if n1 >= max(cfg.min_points, 0.25 * n) or attempt == cfg.baseline_retries:
+                X, valid = triangulate_rendered_pair(obs.points, p_right, K, np.eye(3),
+                                                     np.array([-baseline, 0.0, 0.0]), cfg.max_triangulation_error_px)
+                valid &= in_r
+            if valid.sum() >= max(cfg.min_points, 0.25 * len(obs.points)) or attempt == cfg.baseline_retries:
                 break
             baseline /= 4.0
-        with sw.stage("geometry"):
-            if n1 < cfg.min_points:
-                return unverified(self.name, eps, f"too few points triangulated from the rendered stereo pair "
-                                  f"({n1} < {cfg.min_points})", cfg.cutoff, n_features=n, n_inliers=n1, times=sw.finish())
-            sol = solve_pnp(X_est[valid], p_gt[valid], intrinsics, cfg.pnp)
-        if sol is None or sol.inliers.sum() < cfg.min_points:
-            n2 = 0 if sol is None else int(sol.inliers.sum())
-            return unverified(self.name, eps, f"PnP RANSAC found no pose consistent with the sensor image ({n2} inliers)",
-                              cfg.cutoff, n_features=n, n_inliers=n1, n_final=n2, times=sw.finish())
-        gt_from_est = make_pose(sol.R, sol.t)
+        return X, valid, baseline
+
+    def _verdict(self, obs: Observation, sol, X: np.ndarray, x: np.ndarray, n1: int, baseline: float,
+                 sw: Stopwatch) -> Verdict:
+        """Confidence P(|offset| < epsilon) from the offset and its uncertainty, or 'cannot verify at this epsilon'."""
+        cfg, eps, T_est = self.config, obs.epsilon, obs.world_from_est
         offset_est = -sol.R.T @ sol.t  # sensor centre in the estimate's frame
         d = float(np.linalg.norm(offset_est))
+        u = offset_est / d if d > 0 else np.array([0.0, 0.0, 1.0])
+        cov, sigma_px = centre_covariance(sol, X, x, obs.intrinsics.K)
+        offset_std = float(np.sqrt(max(u @ cov @ u, 0.0))) if np.all(np.isfinite(cov)) else math.inf
         offset_world = T_est[:3, :3] @ offset_est
-        q = finite_confidence(float(ndtr((eps - d) / (cfg.sigma_rel * eps))))
-        corrected = T_est @ invert(gt_from_est)
-        verdict = Verdict(
-            method=self.name, confidence=q, accepted=q >= cfg.cutoff, epsilon=eps, n_features=n, n_inliers=n1,
-            n_final=int(sol.inliers.sum()), direction_world=(offset_world / max(d, 1e-300)).tolist(),
-            offset_world=offset_world.tolist(), offset_norm=d, rotation_error_deg=rotation_angle_deg(sol.R),
-            corrected_world_from_cam=corrected.tolist(), times=sw.finish(),
-            extras={"stereo_baseline": baseline},
-        )
-        if cfg.validate_correction:
-            from verf.monitors.light import LightConfig, VerfLight
+        common = dict(n_features=obs.n_features, n_inliers=n1, n_final=int(sol.inliers.sum()),
+                      direction_world=(T_est[:3, :3] @ u).tolist(), offset_world=offset_world.tolist(), offset_norm=d,
+                      rotation_error_deg=rotation_angle_deg(sol.R),
+                      extras={"stereo_baseline": baseline, "offset_std": offset_std, "reprojection_sigma_px": sigma_px})
+        if not offset_std <= cfg.max_offset_std_rel * eps:
+            return unverified(self.name, eps, f"cannot verify at this epsilon: the estimated offset is uncertain by "
+                              f"{offset_std / eps:.2f} epsilon (1 sigma); at most {cfg.max_offset_std_rel:g} is needed",
+                              cfg.cutoff, times=sw.finish(), **common)
+        sigma = math.hypot(cfg.sigma_rel * eps, offset_std)
+        corrected = T_est @ invert(make_pose(sol.R, sol.t))
+        return decided(self.name, float(ndtr((eps - d) / sigma)), cfg.cutoff, eps,
+                       corrected_world_from_cam=corrected.tolist(), times=sw.finish(), **common)
 
-            light = VerfLight(LightConfig(flow=cfg.flow), flow=self.flow).check(image, corrected, intrinsics, eps, scene_map)
-            verdict.correction_accepted = light.accepted
-            verdict.extras["correction_light_confidence"] = light.confidence
-            if not light.accepted:
-                verdict.corrected_world_from_cam = None
-            verdict.times.render += light.times.render
-            verdict.times.flow += light.times.flow
-            verdict.times.geometry += light.times.geometry
-            verdict.times.total += light.times.total
-        return verdict
+    def _validate_correction(self, obs: Observation, scene_map, verdict: Verdict) -> None:
+        """The paper's appendix: keep the corrected pose only when VERF-Light finds it within epsilon."""
+        from verf.monitors.light import LightConfig, VerfLight
+
+        light = VerfLight(LightConfig(flow=self.config.flow, gate=self.config.gate), flow=self.flow)
+        corrected = np.asarray(verdict.corrected_world_from_cam)
+        check = light.check(obs.sensor_image, corrected, obs.intrinsics, obs.epsilon, scene_map)
+        verdict.correction_accepted = check.accepted
+        verdict.extras["correction_light_confidence"] = check.confidence
+        if not check.accepted:
+            verdict.corrected_world_from_cam = None
+        for stage in ("render", "flow", "geometry", "total"):
+            setattr(verdict.times, stage, getattr(verdict.times, stage) + getattr(check.times, stage))
