@@ -20,6 +20,14 @@ def room():
 
 
 @pytest.fixture(scope="session")
+def tiny_scene():
+    """The built-in ``tiny`` scene (252x189, 12 views), built once per test session."""
+    from verf.scenes import build_scene
+
+    return build_scene("tiny")
+
+
+@pytest.fixture(scope="session")
 def room_far():
     """The same room with every distance 10x larger; epsilon stays 0.05 m."""
     from verf.scenes.room import make_room

@@ -17,6 +17,7 @@ they must catch):
 | Brier                         | 0.048 (0.039-0.048) | 0.036 (0.017-0.036) | 0.098 (0.077-0.098) |
 | direction error, median / share < 20 deg (error > 0.5 eps) | 4.2 deg / 0.97 | 2.5 deg / 1.00 | - |
 | PnP |offset - true offset| / eps, median / p90 | - | 0.09 / 0.20 | - |
+| PnP corrected / original position error, median (error > 0.5 eps) | - | 0.07 | - |
 
 A bug that inverts a confidence, flips the direction's sign, renders the test image at the
 wrong distance or compares to the wrong epsilon moves at least one of these far past its bound.
