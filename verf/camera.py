@@ -2,15 +2,73 @@
 
 Pixel coordinates are OpenCV's: (0, 0) is the centre of the top-left pixel.
 The principal point is never assumed to be centred.
+
+:class:`Intrinsics` validates its fields when it is built, so that a bad camera
+fails where it is made, with a message that names the field, and never deep
+inside a renderer: width and height must be whole numbers (``252.0`` is fine,
+``252.7`` is an error, never truncated), focal lengths finite and positive,
+the principal point finite; booleans, strings, complex numbers and None are
+refused. Values are stored as Python ``float`` and ``int``.
 """
 
 from __future__ import annotations
 
+import math
+import numbers
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
 from verf.errors import InvalidImageError, InvalidInputError
+
+MIN_SIZE = 8
+"""Smallest image side, pixels (flow and features need a few pixels)."""
+MAX_SIZE = 32768
+"""Largest image side, pixels (OpenCV's remap and most image codecs stop near 2^15)."""
+MAX_PIXELS = 1 << 27
+"""Largest width * height (134 M pixels); a render holds several float arrays per pixel."""
+FOCAL_RANGE = (1e-3, 1e9)
+"""Accepted focal lengths, pixels: outside it K^-1 or the projection overflows float32 renderers."""
+MAX_PRINCIPAL = 1e9
+"""Largest |cx|, |cy|, pixels."""
+FIELDS = ("fx", "fy", "cx", "cy", "width", "height")
+
+
+def _describe(value: object) -> str:
+    text = repr(value)
+    return text if len(text) <= 60 else text[:57] + "..."
+
+
+def real_number(value: object, name: str) -> float:
+    """``value`` as a finite Python float, or InvalidInputError. Bool, str, bytes, complex and None are refused."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value[()]
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise InvalidInputError(f"{name} must be a real number, got {type(value).__name__} {_describe(value)}")
+    try:
+        out = float(value)
+    except (TypeError, ValueError, OverflowError):
+        raise InvalidInputError(f"{name} must be a finite real number, got {_describe(value)}") from None
+    if not math.isfinite(out):
+        raise InvalidInputError(f"{name} must be finite, got {_describe(value)}")
+    return out
+
+
+def whole_number(value: object, name: str) -> int:
+    """An integral ``value`` (int, numpy integer, or a float with no fractional part) as int; else InvalidInputError."""
+    if isinstance(value, np.ndarray) and value.ndim == 0:
+        value = value[()]
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise InvalidInputError(f"{name} must be a whole number of pixels, got {type(value).__name__} {_describe(value)}")
+    if isinstance(value, numbers.Integral):
+        return int(value)
+    x = real_number(value, name)
+    if not x.is_integer():
+        raise InvalidInputError(
+            f"{name} must be a whole number of pixels, got {x!r}; verf does not truncate it: pass the image's real size"
+        )
+    return int(x)
 
 
 @dataclass(frozen=True)
@@ -31,14 +89,30 @@ class Intrinsics:
     """Image height, pixels."""
 
     def __post_init__(self) -> None:
-        values = (self.fx, self.fy, self.cx, self.cy)
-        if not all(np.isfinite(v) for v in values):
-            raise InvalidInputError(f"intrinsics must be finite, got fx={self.fx} fy={self.fy} cx={self.cx} cy={self.cy}")
-        if self.fx <= 0 or self.fy <= 0:
-            raise InvalidInputError(f"focal lengths must be positive, got fx={self.fx}, fy={self.fy}")
-        if int(self.width) != self.width or int(self.height) != self.height or self.width < 8 or self.height < 8:
+        lo, hi = FOCAL_RANGE
+        for name in ("fx", "fy"):
+            f = real_number(getattr(self, name), f"intrinsics {name}")
+            if not lo <= f <= hi:
+                raise InvalidInputError(
+                    f"intrinsics {name} must be a positive focal length in pixels between {lo:g} and {hi:g}, got {f!r}"
+                )
+            object.__setattr__(self, name, f)
+        for name in ("cx", "cy"):
+            c = real_number(getattr(self, name), f"intrinsics {name}")
+            if abs(c) > MAX_PRINCIPAL:
+                raise InvalidInputError(f"intrinsics {name} must lie within +-{MAX_PRINCIPAL:g} pixels, got {c!r}")
+            object.__setattr__(self, name, c)
+        for name in ("width", "height"):
+            n = whole_number(getattr(self, name), f"intrinsics {name}")
+            if not MIN_SIZE <= n <= MAX_SIZE:
+                raise InvalidInputError(
+                    f"intrinsics {name} must be between {MIN_SIZE} and {MAX_SIZE} pixels, got {n}"
+                )
+            object.__setattr__(self, name, n)
+        if self.width * self.height > MAX_PIXELS:
             raise InvalidInputError(
-                f"image size must be whole pixels and at least 8x8, got {self.width}x{self.height}"
+                f"image size {self.width}x{self.height} is over {MAX_PIXELS} pixels; check with a smaller image "
+                "(Intrinsics.scaled)"
             )
 
     @property
@@ -57,34 +131,53 @@ class Intrinsics:
         With pixel centres at integer coordinates, a pixel centre u maps to
         (u + 0.5) * s - 0.5 under a resize by s.
         """
-        sx, sy = width / self.width, height / self.height
+        w = whole_number(width, "scaled width")
+        h = whole_number(height, "scaled height")
+        if w < 1 or h < 1:
+            raise InvalidInputError(f"scaled size must be positive, got {w}x{h}")
+        sx, sy = w / self.width, h / self.height
         return Intrinsics(
             fx=self.fx * sx,
             fy=self.fy * sy,
             cx=(self.cx + 0.5) * sx - 0.5,
             cy=(self.cy + 0.5) * sy - 0.5,
-            width=int(width),
-            height=int(height),
+            width=w,
+            height=h,
         )
 
     @classmethod
     def from_K(cls, K: np.ndarray, width: int, height: int) -> "Intrinsics":
-        K = np.asarray(K, dtype=np.float64)
-        if K.shape != (3, 3):
-            raise InvalidInputError(f"K must be 3x3, got shape {K.shape}")
-        if abs(K[0, 1]) > 1e-9 or abs(K[1, 0]) > 1e-9 or abs(K[2, 2] - 1) > 1e-9:
-            raise InvalidInputError("K must be [[fx,0,cx],[0,fy,cy],[0,0,1]] (no skew)")
-        return cls(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(width), int(height))
+        """From a 3x3 calibration matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] and the image size."""
+        try:
+            M = np.asarray(K)
+        except (TypeError, ValueError, RecursionError):
+            raise InvalidInputError(f"K must be a 3x3 numeric matrix, got {type(K).__name__}") from None
+        if M.dtype.kind not in "iuf":
+            raise InvalidInputError(f"K must hold real numbers, got dtype {M.dtype}")
+        if M.shape != (3, 3):
+            raise InvalidInputError(f"K must be 3x3, got shape {M.shape}")
+        M = M.astype(np.float64)
+        if not np.all(np.isfinite(M)):
+            raise InvalidInputError("K contains NaN or infinite values")
+        if abs(M[0, 1]) > 1e-9 or abs(M[1, 0]) > 1e-9 or abs(M[2, 0]) > 1e-9 or abs(M[2, 1]) > 1e-9 \
+                or abs(M[2, 2] - 1) > 1e-9:
+            raise InvalidInputError("K must be [[fx,0,cx],[0,fy,cy],[0,0,1]] (no skew, last row 0 0 1)")
+        return cls(float(M[0, 0]), float(M[1, 1]), float(M[0, 2]), float(M[1, 2]), width, height)
 
     def to_dict(self) -> dict:
         return {"fx": self.fx, "fy": self.fy, "cx": self.cx, "cy": self.cy, "width": self.width, "height": self.height}
 
     @classmethod
-    def from_dict(cls, d: dict) -> "Intrinsics":
-        try:
-            return cls(float(d["fx"]), float(d["fy"]), float(d["cx"]), float(d["cy"]), int(d["width"]), int(d["height"]))
-        except KeyError as e:
-            raise InvalidInputError(f"intrinsics need fx, fy, cx, cy, width, height; missing {e}") from None
+    def from_dict(cls, d: object) -> "Intrinsics":
+        """From a mapping with numbers fx, fy, cx, cy, width, height (other keys are ignored)."""
+        if not isinstance(d, Mapping):
+            raise InvalidInputError(
+                f"intrinsics must be a JSON object / dict with fx, fy, cx, cy, width, height; got {type(d).__name__}"
+            )
+        missing = [k for k in FIELDS if k not in d]
+        if missing:
+            raise InvalidInputError(f"intrinsics need fx, fy, cx, cy, width, height; missing {', '.join(missing)}")
+        return cls(*(d[k] for k in FIELDS))
 
 
 def pixel_grid(intrinsics: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
@@ -106,12 +199,17 @@ def check_image(image: object, name: str = "image", shape: tuple[int, int] | Non
         raise InvalidImageError(f"{name} must have shape (H, W, 3) RGB, got {image.shape}")
     if image.shape[0] < 8 or image.shape[1] < 8:
         raise InvalidImageError(f"{name} is {image.shape[1]}x{image.shape[0]} pixels; at least 8x8 is needed")
+    if shape is not None and image.shape[:2] != tuple(shape):
+        raise InvalidImageError(
+            f"{name} is {image.shape[1]}x{image.shape[0]} but the intrinsics say {shape[1]}x{shape[0]}; "
+            "resize the image or scale the intrinsics with Intrinsics.scaled()"
+        )
     if image.dtype == np.uint8:
         out = image.astype(np.float32) / 255.0
     elif np.issubdtype(image.dtype, np.floating):
-        out = image.astype(np.float32, copy=False)
-        if not np.all(np.isfinite(out)):
+        if not np.all(np.isfinite(image)):
             raise InvalidImageError(f"{name} contains NaN or infinite values")
+        out = image.astype(np.float32, copy=False)
         if out.min() < -1e-3 or out.max() > 1.0 + 1e-3:
             raise InvalidImageError(
                 f"{name} values must lie in [0, 1] (float) or be uint8; got range [{out.min():.3g}, {out.max():.3g}]"
@@ -120,9 +218,4 @@ def check_image(image: object, name: str = "image", shape: tuple[int, int] | Non
             out = np.clip(out, 0.0, 1.0)
     else:
         raise InvalidImageError(f"{name} must be float32 in [0, 1] or uint8, got dtype {image.dtype}")
-    if shape is not None and out.shape[:2] != tuple(shape):
-        raise InvalidImageError(
-            f"{name} is {out.shape[1]}x{out.shape[0]} but the intrinsics say {shape[1]}x{shape[0]}; "
-            "resize the image or scale the intrinsics with Intrinsics.scaled()"
-        )
     return out

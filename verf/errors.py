@@ -33,3 +33,12 @@ class DatasetError(VerfError, OSError):
 
 class BackendUnavailableError(VerfError, RuntimeError):
     """An optional backend (RAFT weights, torch, ...) is not installed or not configured."""
+
+
+class MapRenderError(VerfError, RuntimeError):
+    """A map's ``render`` raised or broke its contract (wrong type, shape, dtype, range, NaN); names the map and pose."""
+
+
+class ImageFileError(InvalidImageError, DatasetError):
+    """An image file is missing, cannot be decoded, or holds pixels verf cannot interpret (one class for the CLI and
+    the dataset loaders, so it is both an InvalidImageError and a DatasetError)."""

@@ -1,4 +1,12 @@
-"""Reading a check's inputs from files: images, poses, intrinsics, maps."""
+"""Reading a check's inputs from files: images, poses, intrinsics, maps.
+
+Every reader turns a bad file into a typed :class:`~verf.errors.VerfError` that
+names the file: missing, not UTF-8, not JSON, nested too deeply, the wrong
+numbers. :func:`read_image` is the one image reader of verf (the CLI and every
+dataset loader use it): 8- and 16-bit files are scaled to [0, 1], float files
+are taken as they are (already [0, 1]; never divided by 255), gray is repeated
+to RGB and an alpha channel is composited over white (the NeRF convention).
+"""
 
 from __future__ import annotations
 
@@ -9,78 +17,185 @@ from pathlib import Path
 import numpy as np
 
 from verf.camera import Intrinsics
-from verf.errors import InvalidImageError, InvalidInputError, MapLoadError
+from verf.errors import ImageFileError, InvalidInputError, MapLoadError
 from verf.maps.base import SceneMap
 from verf.poses import check_pose
 
+MAX_TEXT_BYTES = 1 << 20
+"""Largest pose or intrinsics file read, bytes (a pose is 16 numbers)."""
+FLOAT_RANGE_TOLERANCE = 1e-3
+"""How far outside [0, 1] a float image may stray (rounding) before it is refused instead of clipped."""
+
+
+def is_file(path: Path) -> bool:
+    """``path.is_file()`` that answers False instead of raising for names the OS refuses (too long, NUL bytes)."""
+    try:
+        return path.is_file()
+    except (OSError, ValueError):
+        return False
+
+
+def image_to_rgb(raw: np.ndarray, source: str = "image") -> np.ndarray:
+    """A decoded image as OpenCV returns it (BGR / BGRA / gray; uint8, uint16 or float) -> float32 RGB in [0, 1].
+
+    Alpha is composited over white. Other integer types (int8, int16, int32, uint32) are refused: their range is
+    not known, and guessing one would silently darken or saturate the frame.
+    """
+    if not isinstance(raw, np.ndarray) or raw.size == 0:
+        raise ImageFileError(f"{source}: no pixels")
+    if raw.dtype == np.uint8:
+        img = raw.astype(np.float32) / 255.0
+    elif raw.dtype == np.uint16:
+        img = raw.astype(np.float32) / 65535.0
+    elif raw.dtype.kind == "f":
+        if not np.all(np.isfinite(raw)):
+            raise ImageFileError(f"{source}: the floating-point pixels hold NaN or infinite values")
+        lo, hi = float(raw.min()), float(raw.max())
+        if lo < -FLOAT_RANGE_TOLERANCE or hi > 1.0 + FLOAT_RANGE_TOLERANCE:
+            raise ImageFileError(
+                f"{source}: floating-point pixels must lie in [0, 1] (they are taken as they are), got range "
+                f"[{lo:.4g}, {hi:.4g}]; tone-map or rescale the image, or save it as 8- or 16-bit"
+            )
+        img = np.clip(raw.astype(np.float32), 0.0, 1.0)
+    else:
+        raise ImageFileError(
+            f"{source}: {raw.dtype} pixels are not supported (their range is unknown); save the image as 8- or "
+            "16-bit unsigned, or as floating point in [0, 1]"
+        )
+    if img.ndim == 2:
+        img = img[:, :, None]
+    if img.ndim != 3:
+        raise ImageFileError(f"{source}: expected a 2-D image, got an array of shape {raw.shape}")
+    c = img.shape[2]
+    if c == 1:
+        return np.ascontiguousarray(np.repeat(img, 3, axis=2))
+    if c == 2:  # gray + alpha
+        gray, alpha = img[:, :, :1], img[:, :, 1:2]
+        return np.ascontiguousarray(np.repeat(gray * alpha + (1.0 - alpha), 3, axis=2))
+    if c == 4:
+        alpha = img[:, :, 3:4]
+        img = img[:, :, :3] * alpha + (1.0 - alpha)
+    elif c != 3:
+        raise ImageFileError(f"{source} has {c} channels; expected 1 (gray), 2 (gray + alpha), 3 (RGB) or 4 (RGBA)")
+    return np.ascontiguousarray(img[:, :, ::-1])  # BGR -> RGB
+
 
 def read_image(path: str | os.PathLike) -> np.ndarray:
-    """An image file -> float32 RGB (H, W, 3) in [0, 1]."""
+    """An image file -> float32 RGB (H, W, 3) in [0, 1]; ImageFileError if missing, undecodable or unsupported."""
     import cv2
 
     p = Path(path)
-    if not p.is_file():
-        raise InvalidImageError(f"image file not found: {p}")
-    raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    if not is_file(p):
+        raise ImageFileError(f"image file not found: {p}")
+    try:
+        raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+    except cv2.error as e:
+        raise ImageFileError(f"cannot decode image {p}: {str(e).strip().splitlines()[-1]}") from None
     if raw is None or raw.size == 0:
-        raise InvalidImageError(f"cannot decode image {p}: not an image file, or it is truncated")
-    if raw.ndim == 2:
-        raw = cv2.cvtColor(raw, cv2.COLOR_GRAY2BGR)
-    if raw.shape[2] == 4:
-        raw = raw[:, :, :3]
-    rgb = cv2.cvtColor(raw, cv2.COLOR_BGR2RGB)
-    scale = 65535.0 if rgb.dtype == np.uint16 else 255.0
-    return (rgb.astype(np.float32) / scale).clip(0, 1)
+        raise ImageFileError(f"cannot decode image {p}: not an image file, or it is empty or truncated")
+    return image_to_rgb(raw, f"image {p}")
 
 
 def write_image(path: str | os.PathLike, image: np.ndarray) -> None:
     import cv2
 
-    u8 = np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
-    if not cv2.imwrite(str(path), cv2.cvtColor(u8, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write image {path}")
+    u8 = np.clip(np.asarray(image, dtype=np.float32) * 255.0 + 0.5, 0, 255).astype(np.uint8)
+    try:
+        ok = cv2.imwrite(str(path), cv2.cvtColor(u8, cv2.COLOR_RGB2BGR))
+    except cv2.error as e:
+        raise InvalidInputError(f"could not write image {path}: {str(e).strip().splitlines()[-1]}") from None
+    if not ok:
+        raise InvalidInputError(f"could not write image {path} (unknown extension, or the folder is not writable)")
 
 
-def read_pose(path_or_text: str) -> np.ndarray:
+def read_text(path: Path, what: str) -> str:
+    """The UTF-8 text of a small input file, or InvalidInputError naming what was wrong with it."""
+    if not is_file(path):
+        raise InvalidInputError(f"{what} file not found: {path}")
+    try:
+        size = path.stat().st_size
+        if size > MAX_TEXT_BYTES:
+            raise InvalidInputError(f"{what} file {path} is {size} bytes; a {what} file holds a few numbers "
+                                    f"(at most {MAX_TEXT_BYTES} bytes)")
+        data = path.read_bytes()
+    except OSError as e:
+        raise InvalidInputError(f"cannot read {what} file {path}: {e.strerror or e}") from None
+    try:
+        return data.decode("utf-8-sig")
+    except UnicodeDecodeError as e:
+        raise InvalidInputError(f"{what} file {path} is not UTF-8 text (byte {e.start}); save it as UTF-8 JSON or "
+                                "plain text") from None
+
+
+def parse_json(text: str, what: str) -> object:
+    """JSON text -> Python object; InvalidInputError for bad or too deeply nested JSON."""
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as e:
+        raise InvalidInputError(f"{what} is not valid JSON: {e}") from None
+    except RecursionError:
+        raise InvalidInputError(f"{what}: the JSON is nested too deeply to be a pose or intrinsics") from None
+
+
+def _numbers(obj: object, what: str) -> np.ndarray:
+    """A nested list of real numbers -> float64 array; bool, str, None and ragged lists are refused."""
+    try:
+        M = np.asarray(obj)
+    except (ValueError, TypeError, RecursionError, OverflowError):
+        raise InvalidInputError(f"{what} must be a (nested) list of numbers") from None
+    if M.dtype.kind not in "iuf":
+        raise InvalidInputError(f"{what} must hold only numbers, got {M.dtype} values (bool, text, null or ragged rows)")
+    return M.astype(np.float64)
+
+
+def read_pose(path_or_text: str | os.PathLike) -> np.ndarray:
     """A 4x4 world_from_cam from a .json ({"world_from_cam": [[...]]} or a nested list) or a text file of 16 numbers."""
     p = Path(path_or_text)
-    if not p.is_file():
-        raise InvalidInputError(f"pose file not found: {p}")
-    text = p.read_text()
-    try:
-        if p.suffix.lower() == ".json":
-            obj = json.loads(text)
-            if isinstance(obj, dict):
-                obj = obj.get("world_from_cam", obj.get("pose"))
-            M = np.asarray(obj, dtype=np.float64)
-        else:
+    text = read_text(p, "pose")
+    what = f"pose file {p}"
+    if p.suffix.lower() == ".json":
+        obj = parse_json(text, what)
+        if isinstance(obj, dict):
+            if "world_from_cam" not in obj and "pose" not in obj:
+                raise InvalidInputError(f"{what}: a JSON object must have a 'world_from_cam' 4x4 matrix")
+            obj = obj.get("world_from_cam", obj.get("pose"))
+        M = _numbers(obj, what)
+    else:
+        try:
             M = np.asarray([float(x) for x in text.replace(",", " ").split()], dtype=np.float64)
-    except (ValueError, TypeError, json.JSONDecodeError) as e:
-        raise InvalidInputError(f"cannot parse pose file {p}: {e}") from None
+        except ValueError as e:
+            raise InvalidInputError(f"cannot parse {what}: {e}; expected 16 (or 12) numbers") from None
     if M.size == 12:
         M = np.vstack([M.reshape(3, 4), [0, 0, 0, 1]])
     if M.size != 16:
-        raise InvalidInputError(f"pose file {p} must hold a 4x4 (or 3x4) matrix, found {M.size} numbers")
+        raise InvalidInputError(f"{what} must hold a 4x4 (or 3x4) matrix, found {M.size} numbers")
     return check_pose(M.reshape(4, 4), f"pose in {p}")
 
 
-def read_intrinsics(spec: str) -> Intrinsics:
+def read_intrinsics(spec: str | os.PathLike) -> Intrinsics:
     """Intrinsics from a JSON file {fx, fy, cx, cy, width, height} or the string 'fx,fy,cx,cy,width,height'."""
     p = Path(spec)
-    if p.is_file():
+    text_spec = os.fspath(spec)
+    if is_file(p):
+        obj = parse_json(read_text(p, "intrinsics"), f"intrinsics file {p}")
         try:
-            return Intrinsics.from_dict(json.loads(p.read_text()))
-        except json.JSONDecodeError as e:
-            raise InvalidInputError(f"intrinsics file {p} is not valid JSON: {e}") from None
-    parts = spec.split(",")
+            return Intrinsics.from_dict(obj)
+        except InvalidInputError as e:
+            raise InvalidInputError(f"intrinsics file {p}: {e}") from None
+    if not isinstance(text_spec, str):
+        raise InvalidInputError(f"intrinsics {text_spec!r}: give a JSON file or 'fx,fy,cx,cy,width,height'")
+    parts = text_spec.split(",")
     if len(parts) != 6:
+        looks_like_file = text_spec.lower().endswith(".json") or os.sep in text_spec
+        if looks_like_file:
+            raise InvalidInputError(f"intrinsics file not found: {text_spec}")
         raise InvalidInputError(
-            f"intrinsics {spec!r}: give a JSON file or 'fx,fy,cx,cy,width,height' (6 comma-separated numbers)")
+            f"intrinsics {text_spec[:80]!r}: give a JSON file or 'fx,fy,cx,cy,width,height' (6 comma-separated numbers)")
     try:
-        fx, fy, cx, cy, w, h = (float(x) for x in parts)
+        values = [float(x) for x in parts]
     except ValueError:
-        raise InvalidInputError(f"intrinsics {spec!r}: all six values must be numbers") from None
-    return Intrinsics(fx, fy, cx, cy, int(w), int(h))
+        raise InvalidInputError(f"intrinsics {text_spec[:80]!r}: all six values must be numbers") from None
+    return Intrinsics(*values)
 
 
 def load_map(spec: str) -> SceneMap:

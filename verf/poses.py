@@ -14,6 +14,8 @@ from verf.errors import InvalidInputError, InvalidPoseError
 
 ROTATION_TOLERANCE = 1e-4
 """Largest allowed deviation of R^T R from I (and of det R from 1)."""
+MAX_TRANSLATION = 1e15
+"""Largest |x|, |y|, |z| of a camera centre, map units (float32 renderers lose everything beyond)."""
 
 # Camera-axis changes, as right-multiplications of a world_from_cam rotation.
 # LLFF columns are [down, right, back]: OpenCV x (right) = LLFF column 1,
@@ -30,13 +32,23 @@ def check_pose(pose: object, name: str = "pose") -> np.ndarray:
     other than [0, 0, 0, 1], or a rotation block that is not a rotation.
     """
     try:
-        T = np.asarray(pose, dtype=np.float64)
-    except (TypeError, ValueError):
+        raw = np.asarray(pose)
+    except (TypeError, ValueError, RecursionError, OverflowError):
         raise InvalidPoseError(f"{name} must be a 4x4 numeric matrix, got {type(pose).__name__}") from None
-    if T.shape != (4, 4):
-        raise InvalidPoseError(f"{name} must be a 4x4 world_from_cam matrix, got shape {T.shape}")
+    if raw.dtype.kind not in "iuf":
+        raise InvalidPoseError(
+            f"{name} must be a 4x4 matrix of real numbers, got {type(pose).__name__} of dtype {raw.dtype}"
+        )
+    if raw.shape != (4, 4):
+        raise InvalidPoseError(f"{name} must be a 4x4 world_from_cam matrix, got shape {raw.shape}")
+    T = raw.astype(np.float64)
     if not np.all(np.isfinite(T)):
         raise InvalidPoseError(f"{name} contains NaN or infinite values")
+    if np.abs(T[:3, 3]).max() > MAX_TRANSLATION:
+        raise InvalidPoseError(
+            f"{name} translation {T[:3, 3].tolist()} is beyond +-{MAX_TRANSLATION:g} map units; renderers work in "
+            "float32 and would overflow: use map units that keep the scene's coordinates moderate"
+        )
     if not np.allclose(T[3], [0.0, 0.0, 0.0, 1.0], atol=1e-9):
         raise InvalidPoseError(f"{name} bottom row must be [0, 0, 0, 1], got {T[3].tolist()}")
     R = T[:3, :3]

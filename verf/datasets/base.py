@@ -19,6 +19,7 @@ import numpy as np
 
 from verf.camera import Intrinsics
 from verf.errors import DatasetError, InvalidInputError
+from verf.io import read_image  # the one image reader: alpha over white; its ImageFileError is a DatasetError
 from verf.poses import check_pose
 
 HOLD_OUT_EVERY = 8
@@ -112,35 +113,6 @@ def list_images(folder: Path) -> list[Path]:
     if not files:
         raise DatasetError(f"no image files ({', '.join(IMAGE_SUFFIXES)}) in {folder}")
     return files
-
-
-def read_image(path: Path) -> np.ndarray:
-    """Read an image file as float32 RGB (H, W, 3) in [0, 1].
-
-    8- and 16-bit files are scaled to [0, 1]; an alpha channel is composited
-    over white (the NeRF convention for RGBA renders). Raises DatasetError when
-    the file is missing or cannot be decoded.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise DatasetError(f"image file {path} does not exist")
-    raw = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if raw is None or raw.size == 0:
-        raise DatasetError(f"cannot decode image {path}: the file is empty, truncated or not an image")
-    if raw.dtype == np.uint8:
-        img = raw.astype(np.float32) / 255.0
-    elif raw.dtype == np.uint16:
-        img = raw.astype(np.float32) / 65535.0
-    else:
-        img = np.clip(raw.astype(np.float32), 0.0, 1.0)
-    if img.ndim == 2:
-        img = np.repeat(img[:, :, None], 3, axis=2)
-    elif img.shape[2] == 4:
-        alpha = img[:, :, 3:4]
-        img = img[:, :, :3] * alpha + (1.0 - alpha)
-    elif img.shape[2] != 3:
-        raise DatasetError(f"image {path} has {img.shape[2]} channels; expected 1, 3 or 4")
-    return np.ascontiguousarray(img[:, :, ::-1])  # BGR -> RGB
 
 
 def resize_image(image: np.ndarray, width: int, height: int) -> np.ndarray:

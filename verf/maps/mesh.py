@@ -17,12 +17,13 @@ from every pose, as a static real scene does.
 from __future__ import annotations
 
 import os
+from collections import OrderedDict
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
-from verf.camera import Intrinsics, pixel_grid
+from verf.camera import Intrinsics, pixel_grid, real_number
 from verf.errors import InvalidInputError, MapLoadError
 from verf.poses import check_pose
 
@@ -60,18 +61,93 @@ class TexturedMesh:
     name: str = "mesh"
 
     def __post_init__(self) -> None:
-        self.vertices = np.asarray(self.vertices, dtype=np.float64)
-        self.faces = np.asarray(self.faces, dtype=np.int64)
-        if self.vertices.ndim != 2 or self.vertices.shape[1] != 3:
-            raise InvalidInputError(f"vertices must be (V, 3), got {self.vertices.shape}")
+        """Validate every field (InvalidInputError naming it) and normalise dtypes; a mesh that passes renders."""
+        self.vertices = _real_array(self.vertices, "vertices")
+        if self.vertices.ndim != 2 or self.vertices.shape[1] != 3 or len(self.vertices) < 3:
+            raise InvalidInputError(f"vertices must be (V, 3) with V >= 3, got {self.vertices.shape}")
+        if np.abs(self.vertices).max() > MAX_COORDINATE:
+            raise InvalidInputError(f"vertices must lie within +-{MAX_COORDINATE:g} world units (Embree casts in float32)")
+        faces = np.asarray(self.faces)
+        if faces.dtype.kind == "f" and np.all(np.isfinite(faces)) and np.all(faces == np.round(faces)):
+            faces = faces.astype(np.int64)
+        if faces.dtype.kind not in "iu":
+            raise InvalidInputError(f"faces must hold integer vertex indices, got dtype {faces.dtype}")
+        self.faces = faces.astype(np.int64)
         if self.faces.ndim != 2 or self.faces.shape[1] != 3 or len(self.faces) == 0:
             raise InvalidInputError(f"faces must be (F, 3) with F >= 1, got {self.faces.shape}")
         if self.faces.min() < 0 or self.faces.max() >= len(self.vertices):
-            raise InvalidInputError("faces index vertices that do not exist")
-        self.face_albedo = np.asarray(self.face_albedo, dtype=np.float32).reshape(len(self.faces), 3)
-        self.texture = np.asarray(self.texture, dtype=np.float32)
+            raise InvalidInputError(
+                f"faces index vertices that do not exist (indices {self.faces.min()}..{self.faces.max()}, "
+                f"{len(self.vertices)} vertices)"
+            )
+        F = len(self.faces)
+        self.face_albedo = _real_array(self.face_albedo, "face_albedo").astype(np.float32)
+        if self.face_albedo.shape != (F, 3):
+            raise InvalidInputError(f"face_albedo must be (F, 3) = ({F}, 3), one RGB per face; got {self.face_albedo.shape}")
+        if self.face_albedo.min() < 0.0 or self.face_albedo.max() > 1.0:
+            raise InvalidInputError("face_albedo must lie in [0, 1]")
+        self.texture = _real_array(self.texture, "texture").astype(np.float32)
+        t = self.texture.shape
+        if self.texture.ndim != 3 or t[2] != 3 or t[0] != t[1] or t[0] < 2 or t[0] > 32767:
+            raise InvalidInputError(f"texture must be a square (T, T, 3) RGB tile with 2 <= T <= 32767, got {t}")
+        if np.abs(self.texture).max() > 1e3:
+            raise InvalidInputError("texture is a zero-mean detail texture; its values must lie within +-1000")
+        layers = tuple(self.layers)
+        for i, layer in enumerate(layers):
+            if not isinstance(layer, TextureLayer):
+                raise InvalidInputError(f"layers[{i}] must be a TextureLayer, got {type(layer).__name__}")
+            tpu = real_number(layer.texels_per_unit, f"layers[{i}].texels_per_unit")
+            if not 1e-9 <= tpu <= 1e9:
+                raise InvalidInputError(f"layers[{i}].texels_per_unit must be in [1e-9, 1e9] texels per unit, got {tpu!r}")
+            real_number(layer.weight, f"layers[{i}].weight")
+            real_number(layer.rotation_deg, f"layers[{i}].rotation_deg")
+            off = _real_array(layer.offset, f"layers[{i}].offset")
+            if off.shape != (2,):
+                raise InvalidInputError(f"layers[{i}].offset must be 2 numbers, got shape {off.shape}")
+        self.layers = layers
         if self.face_texture_offset is None:
-            self.face_texture_offset = np.zeros((len(self.faces), 2))
+            self.face_texture_offset = np.zeros((F, 2))
+        self.face_texture_offset = _real_array(self.face_texture_offset, "face_texture_offset")
+        if self.face_texture_offset.shape != (F, 2):
+            raise InvalidInputError(
+                f"face_texture_offset must be (F, 2) = ({F}, 2), got {self.face_texture_offset.shape}"
+            )
+        light = _real_array(self.light_dir, "light_dir")
+        if light.shape != (3,) or np.linalg.norm(light) < 1e-12 or not np.isfinite(np.linalg.norm(light)):
+            raise InvalidInputError(f"light_dir must be a non-zero 3-vector, got {light.tolist()}")
+        self.light_dir = tuple(float(x) for x in light)
+        self.ambient = real_number(self.ambient, "ambient")
+        if not 0.0 <= self.ambient <= 1.0:
+            raise InvalidInputError(f"ambient must lie in [0, 1], got {self.ambient!r}")
+        bg = _real_array(self.background, "background")
+        if bg.shape != (3,) or bg.min() < 0.0 or bg.max() > 1.0:
+            raise InvalidInputError(f"background must be 3 numbers (RGB) in [0, 1], got {bg.tolist()}")
+        self.background = tuple(float(x) for x in bg)
+        self.texture_contrast = real_number(self.texture_contrast, "texture_contrast")
+        if abs(self.texture_contrast) > 1e3:
+            raise InvalidInputError(f"texture_contrast must lie within +-1000, got {self.texture_contrast!r}")
+        if not isinstance(self.name, str):
+            raise InvalidInputError(f"name must be a string, got {type(self.name).__name__}")
+
+
+MAX_COORDINATE = 1e15
+"""Largest |coordinate| of a mesh vertex, world units."""
+RAY_CACHE_SIZE = 8
+"""Camera ray grids a MeshMap keeps (least recently used evicted): about 1.1 MiB each at 252x189."""
+
+
+def _real_array(value: object, name: str) -> np.ndarray:
+    """A finite float64 array of real numbers, or InvalidInputError naming the field."""
+    try:
+        arr = np.asarray(value)
+    except (TypeError, ValueError, RecursionError):
+        raise InvalidInputError(f"{name} must be an array of real numbers") from None
+    if arr.dtype.kind not in "iuf":
+        raise InvalidInputError(f"{name} must hold real numbers, got dtype {arr.dtype}")
+    arr = arr.astype(np.float64)
+    if not np.all(np.isfinite(arr)):
+        raise InvalidInputError(f"{name} contains NaN or infinite values")
+    return arr
 
 
 def _sample_points(texture: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -97,6 +173,8 @@ class MeshMap:
     """SceneMap over a :class:`TexturedMesh`: ``render`` RGB, ``render_depth`` z-depth."""
 
     def __init__(self, mesh: TexturedMesh):
+        if not isinstance(mesh, TexturedMesh):
+            raise InvalidInputError(f"MeshMap needs a TexturedMesh, got {type(mesh).__name__}")
         self.mesh = mesh
         self._normals, self._axis = _face_geometry(mesh)
         light = np.asarray(mesh.light_dir, dtype=np.float64)
@@ -105,7 +183,7 @@ class MeshMap:
         self._face_colour = (mesh.face_albedo * (mesh.ambient + (1 - mesh.ambient) * shade[:, None])).astype(np.float32)
         self._scene = None
         self._scene_pid = None
-        self._ray_cache: dict[Intrinsics, np.ndarray] = {}
+        self._ray_cache: OrderedDict[Intrinsics, np.ndarray] = OrderedDict()  # LRU, RAY_CACHE_SIZE entries
         tex = mesh.texture
         self._tex_size = tex.shape[0]
         # Pre-blurred copy per layer is unnecessary: layers fade by footprint instead.
@@ -136,9 +214,15 @@ class MeshMap:
                 [(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, np.ones_like(u)], axis=-1
             ).reshape(-1, 3)
             self._ray_cache[intrinsics] = rays
+            while len(self._ray_cache) > RAY_CACHE_SIZE:
+                self._ray_cache.popitem(last=False)
+        else:
+            self._ray_cache.move_to_end(intrinsics)
         return rays
 
     def _cast(self, intrinsics: Intrinsics, world_from_cam: np.ndarray):
+        if not isinstance(intrinsics, Intrinsics):
+            raise InvalidInputError(f"intrinsics must be a verf.Intrinsics, got {type(intrinsics).__name__}")
         T = check_pose(world_from_cam, "world_from_cam")
         rays_cam = self._rays_cam(intrinsics)
         d = rays_cam @ T[:3, :3].T  # z-component 1 in the camera: tfar is z-depth
@@ -215,29 +299,53 @@ def save_mesh(mesh: TexturedMesh, path: str | os.PathLike) -> None:
 
 
 def load_mesh(path: str | os.PathLike) -> TexturedMesh:
-    """Load a mesh saved by :func:`save_mesh`; MapLoadError if missing, corrupt or foreign."""
+    """Load a mesh saved by :func:`save_mesh`; MapLoadError if missing, corrupt, foreign or with invalid contents."""
     path = os.fspath(path)
     if not os.path.isfile(path):
         raise MapLoadError(f"mesh map file not found: {path}")
+    names = ("vertices", "faces", "face_albedo", "texture", "layers", "face_texture_offset", "light_dir", "ambient",
+             "background", "texture_contrast", "name")
     try:
         with np.load(path, allow_pickle=False) as z:
-            if "format" not in z or str(z["format"]) != "verf-mesh-v1":
+            if "format" not in z or z["format"].dtype.kind not in "US" or str(z["format"]) != "verf-mesh-v1":
                 raise MapLoadError(f"{path} is not a verf mesh map (no 'verf-mesh-v1' format tag)")
-            layers = tuple(TextureLayer(float(r[0]), float(r[1]), (float(r[2]), float(r[3])), float(r[4])) for r in z["layers"])
-            return TexturedMesh(
-                vertices=z["vertices"],
-                faces=z["faces"],
-                face_albedo=z["face_albedo"],
-                texture=z["texture"].astype(np.float32),
-                layers=layers,
-                face_texture_offset=z["face_texture_offset"],
-                light_dir=tuple(z["light_dir"].tolist()),
-                ambient=float(z["ambient"]),
-                background=tuple(z["background"].tolist()),
-                texture_contrast=float(z["texture_contrast"]),
-                name=str(z["name"]),
-            )
+            missing = [k for k in names if k not in z]
+            if missing:
+                raise MapLoadError(f"mesh map {path} lacks {', '.join(missing)}; re-export it with save_mesh")
+            arrays = {k: z[k] for k in names}
     except MapLoadError:
         raise
-    except Exception as e:  # zipfile.BadZipFile, ValueError, KeyError, EOFError ...
+    except Exception as e:  # zipfile.BadZipFile, ValueError (pickled objects), EOFError, OSError ...
         raise MapLoadError(f"cannot read mesh map {path}: the file is truncated or corrupt ({type(e).__name__}: {e})") from None
+
+    def scalar(key: str) -> float:
+        a = arrays[key]
+        if a.size != 1 or a.dtype.kind not in "iuf":
+            raise InvalidInputError(f"{key} must be one number, got {a.dtype} of shape {a.shape}")
+        return real_number(a.reshape(()).item(), key)
+
+    try:
+        layers_arr = _real_array(arrays["layers"], "layers")
+        if layers_arr.size == 0:
+            layers_arr = layers_arr.reshape(0, 5)
+        if layers_arr.ndim != 2 or layers_arr.shape[1] != 5:
+            raise InvalidInputError(f"layers must be (L, 5) [texels_per_unit, weight, offset u, offset v, rotation_deg], "
+                                    f"got {layers_arr.shape}")
+        layers = tuple(TextureLayer(float(r[0]), float(r[1]), (float(r[2]), float(r[3])), float(r[4])) for r in layers_arr)
+        if arrays["name"].dtype.kind not in "US" or arrays["name"].size != 1:
+            raise InvalidInputError("name must be one string")
+        return TexturedMesh(
+            vertices=arrays["vertices"],
+            faces=arrays["faces"],
+            face_albedo=arrays["face_albedo"],
+            texture=arrays["texture"],
+            layers=layers,
+            face_texture_offset=arrays["face_texture_offset"],
+            light_dir=arrays["light_dir"],
+            ambient=scalar("ambient"),
+            background=arrays["background"],
+            texture_contrast=scalar("texture_contrast"),
+            name=str(arrays["name"].reshape(()).item()),
+        )
+    except InvalidInputError as e:
+        raise MapLoadError(f"mesh map {path} holds invalid contents: {e}") from None

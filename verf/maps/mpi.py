@@ -58,6 +58,8 @@ FORMAT = "verf-mpi"
 """The ``format`` tag of an MPI file."""
 VERSION = 1
 """The newest file version this code reads and the one it writes."""
+EDGE_ON_TOLERANCE = 1e-9
+"""A plane whose depth equals the camera centre's to this relative precision is seen edge-on (covers no pixel)."""
 
 
 def default_device() -> torch.device:
@@ -157,10 +159,26 @@ class MPIGeometry:
     """(D,) float64 plane depths along the reference z axis, decreasing (back to front)."""
 
     def homographies_to_ref(self, intrinsics: Intrinsics, world_from_cam: np.ndarray) -> np.ndarray:
-        """(D, 3, 3) float64: target pixels -> reference pixels, one homography per plane."""
+        """(D, 3, 3) float64: target pixels -> reference pixels, one homography per plane.
+
+        A plane that contains the target camera's centre is seen edge-on: it covers no pixel, and its homography
+        is singular. Its entry is all zeros, which every consumer reads as "behind the camera" (third coordinate
+        0), so the plane contributes nothing instead of raising numpy's LinAlgError.
+        """
         tgt_from_ref = invert(world_from_cam) @ self.ref_world_from_cam
+        centre_z = invert(tgt_from_ref)[2, 3]  # the target camera's centre, reference z
         Ks, Kt = self.ref_intrinsics.K, intrinsics.K
-        return np.stack([np.linalg.inv(plane_homography(Ks, Kt, tgt_from_ref, d)) for d in self.depths])
+        out = np.zeros((len(self.depths), 3, 3))
+        for i, d in enumerate(self.depths):
+            if abs(d - centre_z) <= EDGE_ON_TOLERANCE * max(abs(d), abs(centre_z)):
+                continue
+            try:
+                Hinv = np.linalg.inv(plane_homography(Ks, Kt, tgt_from_ref, d))
+            except np.linalg.LinAlgError:
+                continue
+            if np.all(np.isfinite(Hinv)):
+                out[i] = Hinv
+        return out
 
 
 class MPIMap:
@@ -180,14 +198,15 @@ class MPIMap:
         meta: dict[str, Any] | None = None,
         device: torch.device | str | None = None,
     ) -> None:
+        _check_geometry(geometry)
+        _check_texture(alpha, "alpha")
+        _check_texture(color, "color")
         self.geometry = geometry
         self.device = torch.device(device) if device is not None else default_device()
         self.alpha = alpha.detach().to(self.device, torch.float32).contiguous()
         self.color = color.detach().to(self.device, torch.float32).contiguous()
         self.meta = dict(meta or {})
         D = len(geometry.depths)
-        if D < 2 or not np.all(np.diff(geometry.depths) < 0) or geometry.depths[-1] <= 0:
-            raise InvalidInputError("MPI depths must be positive, at least 2 and decreasing (back to front)")
         if self.alpha.ndim != 4 or self.alpha.shape[:2] != (D, 1) or min(self.alpha.shape[2:]) < 2:
             raise InvalidInputError(f"alpha must be ({D}, 1, h, w) with h, w >= 2, got {tuple(self.alpha.shape)}")
         G = self.color.shape[0] if self.color.ndim == 4 else 0
@@ -248,6 +267,8 @@ class MPIMap:
                     F.grid_sample(self.color[g : g + 1], grid, mode="bilinear", padding_mode="border", align_corners=True)[0]
                 )
                 if i == 0:
+                    if not np.any(Hinv[0]):  # the camera sits on the farthest plane: its mean colour
+                        rgb = torch.sigmoid(self.color[0]).mean(dim=(1, 2)).reshape(3, 1, 1).expand(3, h, w)
                     out = rgb
                     continue
                 la = F.grid_sample(self.alpha[i : i + 1], grid, mode="bilinear", padding_mode="border", align_corners=True)
@@ -284,6 +305,40 @@ class MPIMap:
         return path
 
 
+def _check_geometry(geometry: object) -> None:
+    """InvalidInputError unless geometry is an MPIGeometry with a rigid pose, an Intrinsics and sane depths."""
+    if not isinstance(geometry, MPIGeometry):
+        raise InvalidInputError(f"geometry must be an MPIGeometry, got {type(geometry).__name__}")
+    geometry.ref_world_from_cam = check_pose(geometry.ref_world_from_cam, "MPI ref_world_from_cam")
+    if not isinstance(geometry.ref_intrinsics, Intrinsics):
+        raise InvalidInputError(f"MPI ref_intrinsics must be an Intrinsics, got {type(geometry.ref_intrinsics).__name__}")
+    try:
+        depths = np.asarray(geometry.depths)
+    except (TypeError, ValueError, RecursionError):
+        raise InvalidInputError("MPI depths must be a list of numbers") from None
+    if depths.dtype.kind not in "iuf" or depths.ndim != 1:
+        raise InvalidInputError(f"MPI depths must be a 1-D list of numbers, got {depths.dtype} of shape {depths.shape}")
+    depths = depths.astype(np.float64)
+    if len(depths) < 2 or not np.all(np.isfinite(depths)) or not np.all(np.diff(depths) < 0) or depths[-1] <= 0 \
+            or depths[0] > 1e15:
+        raise InvalidInputError("MPI depths must be finite, positive, at least 2 and decreasing (back to front)")
+    geometry.depths = depths
+
+
+def _check_texture(t: object, name: str) -> None:
+    """InvalidInputError unless t is a dense, real, finite tensor that holds its data (not on the meta device)."""
+    if not isinstance(t, torch.Tensor):
+        raise InvalidInputError(f"{name} must be a torch tensor, got {type(t).__name__}")
+    if t.layout != torch.strided:
+        raise InvalidInputError(f"{name} must be a dense tensor, got layout {t.layout}")
+    if t.device.type == "meta":
+        raise InvalidInputError(f"{name} is a meta-device tensor (shape only, no values); save the map's real tensors")
+    if not t.dtype.is_floating_point:
+        raise InvalidInputError(f"{name} must hold real floating-point logits, got dtype {t.dtype}")
+    if t.numel() == 0 or not bool(torch.isfinite(t).all()):
+        raise InvalidInputError(f"{name} is empty or holds NaN or infinite values")
+
+
 def _alpha(logits: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
     """Alpha (D, M) from logits: zero where invalid, one on the farthest plane (index 0)."""
     alpha = torch.sigmoid(logits) * valid
@@ -312,17 +367,24 @@ def load_mpi(path: str | Path, device: torch.device | str | None = None) -> MPIM
     Raises MapLoadError for a missing, truncated, corrupt or foreign file.
     """
     path = Path(path)
-    if not path.is_file():
+    try:
+        exists = path.is_file()
+    except (OSError, ValueError):
+        exists = False
+    if not exists:
         raise _fail(path, "the file does not exist")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
     except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile) as e:
         raise _fail(path, f"the file is truncated, corrupt or not a torch file ({type(e).__name__}: {e})") from None
-    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+    except Exception as e:  # the unpickler of a hostile or foreign file can raise nearly anything
+        raise _fail(path, f"the file is not a readable torch file ({type(e).__name__}: {e})") from None
+    if not isinstance(payload, dict) or not isinstance(payload.get("format"), str) or payload["format"] != FORMAT:
         found = payload.get("format") if isinstance(payload, dict) else type(payload).__name__
+        found = found if isinstance(found, (str, type(None))) else type(found).__name__
         raise _fail(path, f"not a {FORMAT} file (format tag {found!r}); was it written by MPIMap.save?")
     version = payload.get("version")
-    if not isinstance(version, int) or version > VERSION or version < 1:
+    if not isinstance(version, int) or isinstance(version, bool) or version > VERSION or version < 1:
         raise _fail(path, f"file version {version!r}; this verf reads versions 1..{VERSION} (upgrade verf)")
     try:
         meta = json.loads(payload["meta"])
@@ -335,8 +397,8 @@ def load_mpi(path: str | Path, device: torch.device | str | None = None) -> MPIM
         alpha, color = tensors["alpha"], tensors["color"]
         if not (isinstance(alpha, torch.Tensor) and isinstance(color, torch.Tensor)):
             raise TypeError("alpha and color must be tensors")
-        if not (torch.isfinite(alpha).all() and torch.isfinite(color).all()):
-            raise ValueError("the textures hold NaN or infinite values")
         return MPIMap(geometry, alpha, color, meta=meta, device=device)
-    except (KeyError, TypeError, ValueError, json.JSONDecodeError, InvalidInputError) as e:
+    except (KeyError, TypeError, ValueError, IndexError, json.JSONDecodeError, InvalidInputError) as e:
         raise _fail(path, f"the contents are inconsistent ({type(e).__name__}: {e})") from None
+    except RecursionError:
+        raise _fail(path, "the metadata JSON is nested too deeply") from None
