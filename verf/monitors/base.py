@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import numbers
 import time
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
@@ -12,7 +13,8 @@ import numpy as np
 
 from verf.camera import Intrinsics, check_image
 from verf.errors import InvalidInputError, VerfError
-from verf.maps.base import SceneMap
+from verf.maps.base import SceneMap, check_map
+from verf.maps.base import render_checked as map_render_checked
 from verf.poses import check_pose
 
 
@@ -130,13 +132,29 @@ class Monitor(Protocol):
         ...
 
 
+MAX_EPSILON = 1e12
+"""Largest epsilon, map units: the monitors render cameras a few epsilon away, which must stay a finite pose."""
+
+
 def check_epsilon(epsilon: object) -> float:
+    """epsilon as a positive finite float; numbers only (no bool, str, bytes, complex, None)."""
+    if isinstance(epsilon, np.ndarray) and epsilon.ndim == 0:
+        epsilon = epsilon[()]
+    if isinstance(epsilon, (bool, np.bool_)) or not isinstance(epsilon, numbers.Real):
+        raise InvalidInputError(
+            f"epsilon must be a number (a distance in the map's units), got {type(epsilon).__name__} {epsilon!r:.60}"
+        )
     try:
-        e = float(epsilon)  # type: ignore[arg-type]
-    except (TypeError, ValueError):
-        raise InvalidInputError(f"epsilon must be a number, got {epsilon!r}") from None
+        e = float(epsilon)
+    except (TypeError, ValueError, OverflowError):
+        raise InvalidInputError(f"epsilon must be a finite number, got {epsilon!r:.60}") from None
     if not math.isfinite(e) or e <= 0:
-        raise InvalidInputError(f"epsilon must be a positive finite distance in the map's units, got {epsilon!r}")
+        raise InvalidInputError(f"epsilon must be a positive finite distance in the map's units, got {epsilon!r:.60}")
+    if e > MAX_EPSILON:
+        raise InvalidInputError(
+            f"epsilon {e:g} is too large (at most {MAX_EPSILON:g} map units): the monitors render cameras a few "
+            "epsilon from the estimate; state epsilon in the map's units"
+        )
     return e
 
 
@@ -147,25 +165,22 @@ def check_inputs(sensor_image, world_from_est, intrinsics, epsilon, scene_map) -
     pose = check_pose(world_from_est, "world_from_est")
     eps = check_epsilon(epsilon)
     image = check_image(sensor_image, "sensor_image", shape=intrinsics.shape)
-    if not callable(getattr(scene_map, "render", None)):
-        raise InvalidInputError(f"scene_map must have render(intrinsics, world_from_cam), got {type(scene_map).__name__}")
+    check_map(scene_map)  # an instance whose render(intrinsics, world_from_cam) can be called
     return image, pose, eps
 
 
 def render_checked(scene_map: SceneMap, intrinsics: Intrinsics, world_from_cam: np.ndarray, what: str) -> np.ndarray:
-    """Render and make sure the map kept its contract."""
-    img = scene_map.render(intrinsics, world_from_cam)
-    if not isinstance(img, np.ndarray) or img.shape != (intrinsics.height, intrinsics.width, 3):
-        raise VerfError(
-            f"the map returned {getattr(img, 'shape', type(img).__name__)} for the {what} render; "
-            f"a map must return ({intrinsics.height}, {intrinsics.width}, 3) RGB"
-        )
-    img = img.astype(np.float32, copy=False)
-    if not np.all(np.isfinite(img)):
-        raise VerfError(f"the map rendered NaN or infinite values for the {what} render")
-    if img.min() < 0.0 or img.max() > 1.0:
-        img = np.clip(img, 0.0, 1.0)
-    return img
+    """Render and make sure the map kept its contract (MapRenderError naming the map and pose otherwise).
+
+    The pose of a derived view (test, stereo right) is checked first: if the inputs put it out of range, that is
+    an input error, not the map's.
+    """
+    try:
+        check_pose(world_from_cam, f"the {what} camera")
+    except InvalidInputError as e:
+        raise InvalidInputError(f"{e}; it is derived from world_from_est and epsilon, so one of them is out of range") \
+            from None
+    return map_render_checked(scene_map, intrinsics, world_from_cam, what)
 
 
 def unverified(method: str, epsilon: float, reason: str, cutoff: float, **kw) -> Verdict:
