@@ -139,6 +139,14 @@ def parse_json(text: str, what: str) -> object:
 
 def _numbers(obj: object, what: str) -> np.ndarray:
     """A nested list of real numbers -> float64 array; bool, str, None and ragged lists are refused."""
+    stack, seen = [obj], 0
+    while stack:  # iterative, so no nesting depth can overflow the stack
+        item = stack.pop()
+        seen += 1
+        if isinstance(item, bool) or seen > 1000:
+            raise InvalidInputError(f"{what} must hold only numbers in a 4x4 list (no true/false, a few dozen values)")
+        if isinstance(item, list):
+            stack.extend(item)
     try:
         M = np.asarray(obj)
     except (ValueError, TypeError, RecursionError, OverflowError):

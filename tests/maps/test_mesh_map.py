@@ -64,3 +64,88 @@ def test_missing_truncated_and_foreign_files(tmp_path):
     np.savez(tmp_path / "other.npz", a=np.zeros(3))
     with pytest.raises(MapLoadError, match="not a verf mesh map"):
         load_mesh(tmp_path / "other.npz")
+
+
+# --- issue 7, fuzz root cause 8: mesh contents are validated at load and at construction ---------------------------
+
+
+def _rewrite(src, dst, **changes):
+    with np.load(src, allow_pickle=False) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.update(changes)
+    np.savez(dst, **arrays)
+
+
+@pytest.mark.parametrize(
+    "changes, match",
+    [
+        (dict(layers=np.array([[0.0, 1.0, 0.0, 0.0, 0.0]])), "texels_per_unit"),
+        (dict(layers=np.array([[np.inf, 1.0, 0.0, 0.0, 0.0]])), "NaN or infinite"),
+        (dict(layers=np.array([[1.0, 1.0, 0.0, 0.0]])), r"\(L, 5\)"),
+        (dict(texture=np.zeros((0, 0, 3), np.float16)), "square"),
+        (dict(texture=np.zeros((8, 8, 4), np.float16)), "square"),
+        (dict(texture=np.zeros((8, 6, 3), np.float16)), "square"),
+        (dict(background=np.array([0.5, 0.5])), "background"),
+        (dict(background=np.array([0.5, 0.5, 3.0])), "background"),
+        (dict(face_texture_offset=np.zeros((2, 3))), "face_texture_offset"),
+        (dict(face_texture_offset=np.zeros((5, 2))), "face_texture_offset"),
+        (dict(face_albedo=np.zeros((3, 3))), "face_albedo"),
+        (dict(face_albedo=np.zeros(6)), "face_albedo"),
+        (dict(vertices=np.full((4, 3), np.nan)), "vertices"),
+        (dict(faces=np.array([[0, 1, 9], [0, 2, 3]])), "do not exist"),
+        (dict(faces=np.array([[0, 1, 2.5], [0, 2, 3]])), "integer"),
+        (dict(light_dir=np.zeros(3)), "light_dir"),
+        (dict(ambient=np.array([0.1, 0.2])), "ambient"),
+        (dict(ambient=np.array(7.0)), "ambient"),
+        (dict(texture_contrast=np.array("x")), "texture_contrast"),
+        (dict(name=np.array(3.0)), "name"),
+    ],
+)
+def test_invalid_contents_are_refused_at_load(tmp_path, changes, match):
+    save_mesh(plane_mesh(), tmp_path / "m.npz")
+    _rewrite(tmp_path / "m.npz", tmp_path / "bad.npz", **changes)
+    with pytest.raises(MapLoadError, match=match):
+        load_mesh(tmp_path / "bad.npz")
+
+
+def test_missing_field_is_named(tmp_path):
+    save_mesh(plane_mesh(), tmp_path / "m.npz")
+    with np.load(tmp_path / "m.npz") as z:
+        arrays = {k: z[k] for k in z.files if k != "background"}
+    np.savez(tmp_path / "bad.npz", **arrays)
+    with pytest.raises(MapLoadError, match="lacks background"):
+        load_mesh(tmp_path / "bad.npz")
+
+
+def test_invalid_contents_are_refused_at_construction():
+    from verf.errors import InvalidInputError
+    from verf.maps.mesh import TextureLayer
+
+    m = plane_mesh()
+    ok = dict(vertices=m.vertices, faces=m.faces, face_albedo=m.face_albedo, texture=m.texture)
+    for kw, match in [
+        (dict(layers=(TextureLayer(0.0),)), "texels_per_unit"),
+        (dict(layers=(TextureLayer("200"),)), "real number"),
+        (dict(background=(0.5, 0.5)), "background"),
+        (dict(face_albedo=np.zeros((2, 3), complex)), "real numbers"),
+        (dict(texture=np.zeros((8, 8, 4))), "square"),
+    ]:
+        with pytest.raises(InvalidInputError, match=match):
+            TexturedMesh(**(ok | kw))
+    with pytest.raises(InvalidInputError, match="TexturedMesh"):
+        MeshMap("not a mesh")
+
+
+def test_ray_cache_is_bounded_lru():
+    from verf.maps.mesh import RAY_CACHE_SIZE
+
+    m = MeshMap(plane_mesh())
+    cams = [Intrinsics(300.0 + i, 310.0, 31.3, 23.8, 64, 48) for i in range(3 * RAY_CACHE_SIZE)]
+    m.render(cams[0], EYE)
+    for K in cams[1:]:
+        m.render(K, EYE)
+        m.render(cams[0], EYE)  # the most recently used one stays
+    assert len(m._ray_cache) == RAY_CACHE_SIZE
+    assert cams[0] in m._ray_cache and cams[1] not in m._ray_cache
+    # A cached ray grid gives the same render as a fresh one.
+    np.testing.assert_array_equal(m.render(cams[-1], EYE), MeshMap(plane_mesh()).render(cams[-1], EYE))

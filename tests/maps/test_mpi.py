@@ -220,3 +220,91 @@ def test_bad_files_raise_map_load_error(tmp_path):
     torch.save(Intrinsics(1.0, 1.0, 0.0, 0.0, 8, 8), tmp_path / "code.pt")  # needs unpickling code
     with pytest.raises(MapLoadError):
         load_mpi(tmp_path / "code.pt")
+
+
+# --- issue 7: fuzz root causes 9 (meta-device tensors) and 11 (camera centre on a plane) ----------------------------
+
+
+def _axis_map(front_alpha_logit: float) -> MPIMap:
+    """The blob map with the reference camera at the origin, axis-aligned, so a plane's depth can be hit exactly."""
+    m = blob_map(front_alpha_logit)
+    return MPIMap(MPIGeometry(np.eye(4), REF_K, np.array([BACK, FRONT])), m.alpha, m.color, device="cpu")
+
+
+@pytest.mark.parametrize("depth", [FRONT, BACK])
+def test_render_with_the_camera_centre_exactly_on_a_plane(depth):
+    T = make_pose(np.eye(3), [0.0, 0.0, depth])  # the plane z_ref = depth passes through the camera centre
+    K = Intrinsics(60.0, 62.0, 40.3, 30.6, 81, 61)
+    img = _axis_map(30.0).render(K, T)  # used to raise numpy's LinAlgError
+    assert img.shape == (61, 81, 3) and np.all(np.isfinite(img)) and 0.0 <= img.min() and img.max() <= 1.0
+    if depth == FRONT:
+        # The front plane is seen edge-on and covers nothing: the image is the back plane alone.
+        np.testing.assert_allclose(img, _axis_map(-30.0).render(K, T), atol=1e-6)
+    else:
+        # On the farthest (opaque) plane every ray starts inside the scene; the render is its mean colour.
+        mean = torch.sigmoid(_axis_map(30.0).color[0]).mean(dim=(1, 2)).numpy()
+        np.testing.assert_allclose(img, np.broadcast_to(mean, img.shape), atol=1e-6)
+
+
+def _payload_with(mpi: MPIMap, **tensors):
+    payload = mpi.to_payload()
+    payload["tensors"] = payload["tensors"] | tensors
+    return payload
+
+
+@pytest.mark.parametrize(
+    "tensors, match",
+    [
+        (dict(alpha=torch.empty(2, 1, 61, 81, device="meta")), "meta-device"),
+        (dict(color=torch.empty(1, 3, 61, 81, device="meta")), "meta-device"),
+        (dict(alpha=torch.zeros(2, 1, 61, 81, dtype=torch.complex64)), "floating-point"),
+        (dict(alpha=torch.zeros(2, 1, 61, 81, dtype=torch.int32)), "floating-point"),
+        (dict(color=torch.full((1, 3, 61, 81), float("nan"))), "NaN"),
+        (dict(alpha=torch.zeros(2, 1, 61, 81).to_sparse()), "dense"),
+        (dict(alpha="not a tensor"), "tensor"),
+    ],
+)
+def test_bad_tensors_in_a_map_file_are_map_load_errors(tmp_path, tensors, match):
+    torch.save(_payload_with(blob_map(), **tensors), tmp_path / "bad.pt")
+    with pytest.raises(MapLoadError, match=match):
+        load_mpi(tmp_path / "bad.pt")
+
+
+@pytest.mark.parametrize(
+    "edit, match",
+    [
+        (lambda m: m | {"ref_intrinsics": m["ref_intrinsics"] | {"width": 81.5}}, "whole number"),
+        (lambda m: m | {"ref_intrinsics": [1, 2, 3]}, "JSON object"),
+        (lambda m: m | {"depths": [10.0, float("nan")]}, "depths"),
+        (lambda m: m | {"depths": ["a", "b"]}, "inconsistent"),
+        (lambda m: m | {"depths": [4.0, 10.0]}, "decreasing"),
+        (lambda m: m | {"ref_world_from_cam": "eye"}, "4x4"),
+    ],
+)
+def test_bad_geometry_in_a_map_file_is_a_map_load_error(tmp_path, edit, match):
+    import json
+
+    payload = blob_map().to_payload()
+    payload["meta"] = json.dumps(edit(json.loads(payload["meta"])))
+    torch.save(payload, tmp_path / "bad.pt")
+    with pytest.raises(MapLoadError, match=match):
+        load_mpi(tmp_path / "bad.pt")
+
+
+def test_deeply_nested_metadata_and_odd_format_tags(tmp_path):
+    payload = blob_map().to_payload()
+    payload["meta"] = "[" * 100000 + "]" * 100000
+    torch.save(payload, tmp_path / "deep.pt")
+    with pytest.raises(MapLoadError, match="nested too deeply|inconsistent"):
+        load_mpi(tmp_path / "deep.pt")
+    torch.save({"format": torch.zeros(3), "version": 1}, tmp_path / "tag.pt")
+    with pytest.raises(MapLoadError, match="not a verf-mpi file"):
+        load_mpi(tmp_path / "tag.pt")
+
+
+def test_construction_checks_the_tensors_too():
+    m = blob_map()
+    with pytest.raises(InvalidInputError, match="meta-device"):
+        MPIMap(m.geometry, torch.empty(2, 1, 61, 81, device="meta"), m.color, device="cpu")
+    with pytest.raises(InvalidInputError, match="MPIGeometry"):
+        MPIMap("geometry", m.alpha, m.color, device="cpu")

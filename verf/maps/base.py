@@ -95,7 +95,7 @@ def render_checked(scene_map: SceneMap, intrinsics: Intrinsics, world_from_cam: 
     MapRenderError naming the map, the render and the pose.
     """
     def fail(why: str, cause: BaseException | None = None) -> MapRenderError:
-        err = MapRenderError(f"the map {map_name(scene_map)} {why} for the {what} render at {pose_text(world_from_cam)}")
+        err = MapRenderError(f"{map_name(scene_map)}: the map {why} for the {what} render at {pose_text(world_from_cam)}")
         err.__cause__ = cause
         return err
 
