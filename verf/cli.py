@@ -257,6 +257,7 @@ def main(argv: list[str] | None = None) -> int:
         "altitude": altitude,
         "scene-export": scene_export,
         "map-fit": map_fit,
+        "monitor": __import__("verf.monitoring.cli", fromlist=["monitor"]).monitor,
     }
     try:
         rc = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="verf",

@@ -1,0 +1,153 @@
+"""`verf monitor OUT`: monitor a recorded run (an image folder + TUM trajectory, a ROS 1 / ROS 2 bag
+or an MCAP file, or a built-in drift run) and write its run folder."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated, Literal
+
+import tyro
+
+from verf.errors import InvalidInputError
+
+
+def _read_matrix(spec: str):
+    """A 4x4 from a file (JSON or 16 numbers) or 16 comma/space-separated numbers."""
+    import numpy as np
+
+    from verf.io import read_pose
+    from verf.poses import check_pose
+
+    if Path(spec).is_file():
+        return read_pose(spec)
+    try:
+        vals = [float(x) for x in spec.replace(",", " ").split()]
+    except ValueError:
+        raise InvalidInputError(f"--cam-from-body {spec!r}: give a file or 16 numbers (row-major 4x4)") from None
+    if len(vals) != 16:
+        raise InvalidInputError(f"--cam-from-body needs 16 numbers (row-major 4x4), got {len(vals)}")
+    return check_pose(np.asarray(vals).reshape(4, 4), "cam_from_body")
+
+
+def monitor(
+    out: Annotated[Path, tyro.conf.arg(metavar="OUT")],
+    /,
+    scene: Literal["room-drift", "terrain-drift"] | None = None,
+    images: Path | None = None,
+    trajectory: Path | None = None,
+    bag: Path | None = None,
+    image_topic: str | None = None,
+    pose_topic: str | None = None,
+    camera_info_topic: str | None = None,
+    intrinsics: str | None = None,
+    map: str | None = None,
+    epsilon: float | None = None,
+    ground_truth: Path | None = None,
+    cam_from_body: str | None = None,
+    tolerance: float = 0.02,
+    methods: tuple[Literal["verf-light", "verf-pnp", "disparity"], ...] = ("verf-light", "verf-pnp"),
+    decide_by: Literal["any", "all", "verf-light", "verf-pnp", "disparity"] = "any",
+    k: int = 2,
+    n: int = 3,
+    m: int = 2,
+    blind_after: int = 2,
+    flow: Literal["dis", "dis-fast", "dis-ultrafast", "farneback"] = "dis",
+    workers: int = 0,
+    realtime: bool = False,
+    budget_ms: float = 200.0,
+    max_queue: int = 1,
+    speed: float = 1.0,
+    frames: int | None = None,
+    seed: int = 0,
+    overwrite: bool = False,
+) -> int:
+    """Monitor a whole run: a verdict per frame, alerts when the estimate has left epsilon, a timeline plot.
+
+    Give one source: --scene (a built-in drift run with known truth), --images with --trajectory, or --bag.
+    Poses are world_from_cam in the OpenCV camera frame (x right, y down, z forward), which is the ROS
+    optical frame. Writes OUT/frames.jsonl, frames.csv, summary.json, timeline.png and report.md.
+    Exit code 0 when no alert was raised, 2 when one was.
+
+    Args:
+        out: Run folder to create (refused if it exists and is not empty, unless --overwrite).
+        scene: A built-in run with exact truth: room-drift (100 frames, about a minute on 2 cores) or terrain-drift (80 frames).
+        images: A folder of images named by their time stamp in seconds (1305031102.175304.png), or with an rgb.txt of 'timestamp filename' lines.
+        trajectory: With --images: the estimate, a TUM file of 'timestamp tx ty tz qx qy qz qw' lines (world_from_cam).
+        bag: A ROS 1 .bag, a ROS 2 bag folder or an .mcap file with images, poses (PoseStamped, PoseWithCovarianceStamped or Odometry) and optionally CameraInfo.
+        image_topic: With --bag: the sensor_msgs/Image or CompressedImage topic (found by type when there is one).
+        pose_topic: With --bag: the estimate's topic (found by type when there is one).
+        camera_info_topic: With --bag: the sensor_msgs/CameraInfo topic (found by type when there is one).
+        intrinsics: A JSON file {fx, fy, cx, cy, width, height} or 'fx,fy,cx,cy,width,height'; required with --images, overrides the bag's CameraInfo.
+        map: The scene map: a .npz mesh map, a .pt learned map, or builtin:NAME. Required with --images and --bag.
+        epsilon: Position tolerance in the map's units. Required with --images and --bag.
+        ground_truth: Optional TUM file of the true poses (same frame as the estimate), for scoring.
+        cam_from_body: Optional 4x4 (a file, or 16 numbers row-major) when the estimate and truth are body poses: world_from_cam = world_from_body @ inv(cam_from_body).
+        tolerance: Most seconds between an image and the pose paired with it; an image without one is reported as 'no-estimate'.
+        methods: Monitors run on every frame.
+        decide_by: Frame decision: any (reject if any verified monitor rejects), all (reject if all do), or one monitor. Cannot-verify when none verified.
+        k: Raise the alert when k of the last n verified frames are rejected.
+        n: The alert window, in verified frames.
+        m: Clear the alert after m consecutive accepted frames.
+        blind_after: Raise the blind state after this many consecutive cannot-verify frames.
+        flow: Dense optical flow backend of every monitor.
+        workers: Parallel processes for the frames (0: every core). Ignored with --realtime.
+        realtime: Replay the run at its recorded rate through the real-time monitor: frames the checks cannot keep up with are skipped and reported.
+        budget_ms: With --realtime: per-frame budget; a frame that waited longer than this for its check is skipped.
+        max_queue: With --realtime: most frames waiting for a check (the oldest is dropped for a new one).
+        speed: With --realtime: replay speed (2 plays the run twice as fast).
+        frames: With --scene: number of frames (default 100 for room-drift, 80 for terrain-drift).
+        seed: With --scene: seed of the drift and the sensor noise.
+        overwrite: Replace an existing run folder.
+    """
+    from verf.cli import _command_line
+    from verf.monitoring.alerts import AlertConfig
+    from verf.monitoring.frames import MonitoringConfig
+    from verf.monitoring.runner import monitor_to_folder
+
+    sources = [x for x in (scene, images, bag) if x is not None]
+    if len(sources) != 1:
+        raise InvalidInputError("give exactly one of --scene, --images (with --trajectory) or --bag")
+    config = MonitoringConfig(methods=tuple(methods), decide_by=decide_by,
+                              alert=AlertConfig(k=k, n=n, m=m, blind_after=blind_after), flow=flow)
+    body = _read_matrix(cam_from_body) if cam_from_body else None
+    if scene is not None:
+        from verf.monitoring.drift import make_drift_run
+
+        print(f"building the built-in run {scene} ...", file=sys.stderr)
+        run = make_drift_run(scene, seed=seed, n_frames=frames)
+    else:
+        from verf.io import read_intrinsics
+        from verf.monitors.base import check_epsilon
+
+        if map is None or epsilon is None:
+            raise InvalidInputError("--images and --bag need --map and --epsilon")
+        eps = check_epsilon(epsilon)
+        intr = read_intrinsics(intrinsics) if intrinsics else None
+        if images is not None:
+            from verf.monitoring.recorded import folder_run
+
+            if trajectory is None or intr is None:
+                raise InvalidInputError("--images needs --trajectory (a TUM file) and --intrinsics")
+            run = folder_run(images, trajectory, intr, eps, map, tolerance, ground_truth, body)
+        else:
+            from verf.monitoring.recorded import bag_run
+
+            run = bag_run(bag, intr, eps, map, tolerance, ground_truth, body, image_topic, pose_topic, camera_info_topic)
+    summary = monitor_to_folder(run, config, out, workers=workers, command=_command_line(), overwrite=overwrite,
+                                realtime_budget_s=budget_ms / 1000.0 if realtime else None, max_queue=max_queue,
+                                speed=speed)
+    print(f"{summary['frames']} frames: {summary['frames_checked']} checked, {summary['frames_skipped']} skipped, "
+          f"{summary['frames_without_estimate']} without an estimate")
+    if summary["alert_spans"]:
+        spans = ", ".join(f"{a['first_frame']}-{a['last_frame']}" for a in summary["alert_spans"])
+        print(f"ALERT: the estimate left epsilon; alert spans (frames) {spans}; first at {summary['time_to_first_alert_s']:.2f} s")
+    else:
+        print("no alert")
+    if summary["blind_spans"]:
+        print("BLIND (cannot verify) spans (frames): " + ", ".join(f"{a['first_frame']}-{a['last_frame']}"
+                                                              for a in summary["blind_spans"]))
+    if summary.get("bar"):
+        print("bar: " + ", ".join(f"{k_}={'yes' if v else 'NO'}" for k_, v in summary["bar"].items()))
+    print(f"report: {out / 'report.md'}\ntimeline: {out / 'timeline.png'}")
+    return 2 if summary["alert_raised"] else 0

@@ -1,0 +1,213 @@
+"""Monitoring a recorded run: frames checked in a process pool (order kept), or replayed in real time.
+
+Batch mode: every frame with an estimate is checked; workers receive the map, the camera and the
+image source once, then frame indices. At most ``2 x workers`` frames are in flight, and the
+verdicts return in frame order to the parent, where the alert rule runs.
+
+Real-time mode replays the run at its recorded time stamps into a :class:`RealtimeMonitor` (one
+check at a time, like a live node), so the frames it skips are the ones this machine could not
+keep up with.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+import os
+import time
+from collections import deque
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+from tqdm import tqdm
+
+from verf.monitoring.frames import FrameChecker, FrameResult, MonitoringConfig
+from verf.monitoring.recorded import RecordedRun
+from verf.monitoring.stream import RealtimeMonitor, RunRecorder, TrajectoryMonitor
+
+_W: dict = {}
+
+
+def _resolve_map(spec):
+    if isinstance(spec, str):
+        from verf.io import load_map
+
+        return load_map(spec)
+    return spec
+
+
+def _init(map_spec, intrinsics, epsilon, config, images) -> None:
+    import cv2
+
+    cv2.setNumThreads(1)
+    try:
+        import torch
+
+        torch.set_num_threads(1)
+    except ImportError:
+        pass
+    _W.update(checker=FrameChecker(_resolve_map(map_spec), intrinsics, epsilon, config), images=images)
+
+
+def _check(task):
+    i, T = task
+    t0 = time.perf_counter()
+    image = _W["images"].load(i)
+    verdicts, fused, gate = _W["checker"].check(image, T)
+    return i, verdicts, fused, gate, time.perf_counter() - t0
+
+
+def _ordered(run: RecordedRun, config: MonitoringConfig, workers: int):
+    """Yield (index, verdicts, fused, gate, seconds) in frame order, for frames with an estimate."""
+    tasks = [(i, T) for i, T in enumerate(run.world_from_est) if T is not None]
+    args = (run.map_spec, run.intrinsics, run.epsilon, config, run.images)
+    if workers == 1 or len(tasks) < 4:
+        _init(*args)
+        try:
+            for t in tasks:
+                yield _check(t)
+        finally:
+            _W.clear()
+        return
+    # spawn, not fork: a forked child can deadlock on thread pools (OpenBLAS, OpenCV) the parent started.
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init, initargs=args) as ex:
+        pending: deque = deque()
+        it = iter(tasks)
+        for t in it:
+            pending.append(ex.submit(_check, t))
+            if len(pending) >= 2 * workers:
+                break
+        while pending:
+            res = pending.popleft().result()
+            nxt = next(it, None)
+            if nxt is not None:
+                pending.append(ex.submit(_check, nxt))
+            yield res
+
+
+def monitor_run(run: RecordedRun, config: MonitoringConfig = MonitoringConfig(), workers: int = 0,
+                progress: bool = True) -> list[FrameResult]:
+    """Check every frame of a recorded run; results in frame order, with the truth filled in when known."""
+    workers = workers or os.cpu_count() or 1
+    rec = RunRecorder(config)
+    results: list[FrameResult] = []
+    bar = tqdm(total=len(run), desc=f"monitor {run.name}", unit="frame", disable=not progress, dynamic_ncols=True)
+    try:
+        nxt = 0
+        for i, verdicts, fused, gate, secs in _ordered(run, config, workers):
+            while nxt < i:  # frames without an estimate before this one
+                results.append(_missing(rec, run, nxt))
+                bar.update()
+                nxt += 1
+            results.append(rec.record(float(run.timestamps[i]), verdicts, fused, gate, run.world_from_est[i], latency_s=secs, index=i))
+            bar.update()
+            nxt = i + 1
+        while nxt < len(run):
+            results.append(_missing(rec, run, nxt))
+            bar.update()
+            nxt += 1
+    finally:
+        bar.close()
+    add_truth(run, results)
+    return results
+
+
+def _missing(rec: RunRecorder, run: RecordedRun, i: int) -> FrameResult:
+    reason = (run.missing_reason[i] if run.missing_reason else None) or "no estimate"
+    return rec.skip(float(run.timestamps[i]), "no-estimate", reason, index=i)
+
+
+def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float, max_queue: int = 1,
+                    speed: float = 1.0, progress: bool = True) -> tuple[list[FrameResult], dict]:
+    """Feed the run at its time stamps (times ``1/speed``) to a RealtimeMonitor; -> results and stats."""
+    mon = TrajectoryMonitor(_resolve_map(run.map_spec), run.intrinsics, run.epsilon, config)
+    rt = RealtimeMonitor(mon, budget_s, max_queue)
+    out: list[FrameResult] = []
+    missing: dict[int, FrameResult] = {}
+    bar = tqdm(total=len(run), desc=f"real-time {run.name}", unit="frame", disable=not progress, dynamic_ncols=True)
+    t_start = time.perf_counter()
+    t0 = float(run.timestamps[0])
+    seq_to_frame: list[int] = []
+    for i in range(len(run)):
+        due = (float(run.timestamps[i]) - t0) / speed
+        wait = due - (time.perf_counter() - t_start)
+        if wait > 0:
+            time.sleep(wait)
+        T = run.world_from_est[i]
+        if T is None:
+            missing[i] = FrameResult(index=i, timestamp=float(run.timestamps[i]), status="no-estimate",
+                                     reason=run.missing_reason[i] if run.missing_reason else "no estimate")
+            continue
+        rt.submit(float(run.timestamps[i]), run.images.load(i), T)
+        seq_to_frame.append(i)
+        got = rt.results()
+        out.extend(got)
+        bar.update(len(got))
+    out.extend(rt.close())
+    bar.update(len(run) - bar.n)
+    bar.close()
+    for r in out:  # the realtime monitor numbered its own submissions: map back to frame indices
+        r.index = seq_to_frame[r.index]
+    for i, r in missing.items():  # no estimate: the state is that of the frame before
+        prev = [x for x in out if x.index < i]
+        if prev:
+            r.alert, r.blind = prev[-1].alert, prev[-1].blind
+        out.append(r)
+    out.sort(key=lambda r: r.index)
+    add_truth(run, out)
+    stats = {"budget_s": budget_s, "max_queue": max_queue, "speed": speed, "max_queue_seen": rt.max_queue_seen,
+             "wall_s": time.perf_counter() - t_start}
+    return out, stats
+
+
+def add_truth(run: RecordedRun, results: list[FrameResult]) -> None:
+    pos, rot = run.true_errors()
+    for r in results:
+        if np.isfinite(pos[r.index]):
+            r.true_error = float(pos[r.index])
+            r.true_error_over_epsilon = float(pos[r.index] / run.epsilon)
+            r.true_rotation_error_deg = float(rot[r.index])
+        T = run.world_from_est[r.index]
+        if r.position_est is None and T is not None:
+            r.position_est = [float(x) for x in np.asarray(T)[:3, 3]]
+
+
+def monitor_to_folder(run: RecordedRun, config: MonitoringConfig, out, workers: int = 0, command: str = "",
+                      overwrite: bool = False, realtime_budget_s: float | None = None, max_queue: int = 1,
+                      speed: float = 1.0, progress: bool = True) -> dict:
+    """Monitor a run and write its folder (frames.jsonl, frames.csv, summary.json, timeline.png, report.md).
+
+    -> the summary (also in summary.json), with 'score' and 'bar' when the run has ground truth.
+    """
+    from dataclasses import asdict
+
+    from verf.evaluation.machine import machine_info
+    from verf.evaluation.report import run_folder
+    from verf.monitoring import report as rep
+    from verf.monitoring.scoring import bar_room_drift, run_summary, score_run
+
+    t0 = time.perf_counter()
+    rt_stats = None
+    with run_folder(out, overwrite=overwrite) as tmp:
+        if realtime_budget_s is not None:
+            results, rt_stats = replay_realtime(run, config, realtime_budget_s, max_queue, speed, progress)
+        else:
+            results = monitor_run(run, config, workers, progress)
+        summary = run_summary(results, run.epsilon, run.events)
+        cfg = asdict(config)
+        cfg.pop("fuse", None)
+        cfg["fuse"] = None if config.fuse is None else getattr(config.fuse, "__qualname__", repr(config.fuse))
+        summary.update(run=run.name, source=run.source, units=run.units, notes=run.notes, config=cfg,
+                       command=command, machine=machine_info(), wall_s=time.perf_counter() - t0,
+                       workers=1 if realtime_budget_s is not None else (workers or os.cpu_count() or 1),
+                       realtime=rt_stats, intrinsics=run.intrinsics.to_dict())
+        score = score_run(results, run.epsilon, run.events, config.alert.blind_after)
+        bar = bar_room_drift(score) if score is not None and run.events else None
+        summary["score"], summary["bar"] = score, bar
+        rep.write_jsonl(results, tmp / "frames.jsonl")
+        rep.write_frames_csv(results, config.methods, tmp / "frames.csv")
+        rep.write_json_strict(summary, tmp / "summary.json")
+        rep.plot_timeline(results, config.methods, run.epsilon, run.units, tmp / "timeline.png",
+                          f"verf monitor: {run.name} ({len(results)} frames, epsilon {run.epsilon:g} {run.units})".strip())
+        (tmp / "report.md").write_text(rep.report_markdown(summary, score, bar, command, summary["machine"]))
+    summary["results"] = results
+    return summary
