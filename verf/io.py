@@ -207,20 +207,12 @@ def read_intrinsics(spec: str | os.PathLike) -> Intrinsics:
 
 
 def load_map(spec: str) -> SceneMap:
-    """A map from a file (.npz textured mesh, .pt learned MPI) or 'builtin:NAME' (a built-in scene's map)."""
-    if spec.startswith("builtin:"):
+    """A map from a file (any format of ``verf.maps.MAP_FORMATS``: .npz mesh, .pt MPI, .ply / .splat Gaussians)
+    or 'builtin:NAME' (a built-in scene's map)."""
+    if str(spec).startswith("builtin:"):
         from verf.scenes import build_scene
 
-        return build_scene(spec.split(":", 1)[1]).map
-    p = Path(spec)
-    if not p.is_file():
-        raise MapLoadError(f"map file not found: {p} (give a .npz mesh map, a .pt learned map, or builtin:room)")
-    if p.suffix == ".npz":
-        from verf.maps.mesh import MeshMap, load_mesh
+        return build_scene(str(spec).split(":", 1)[1]).map
+    from verf.maps import load_map_file
 
-        return MeshMap(load_mesh(p))
-    if p.suffix in (".pt", ".pth"):
-        from verf.maps.mpi import load_mpi
-
-        return load_mpi(p)
-    raise MapLoadError(f"unknown map format {p.suffix!r} for {p}; expected .npz (mesh) or .pt (learned MPI)")
+    return load_map_file(spec)
