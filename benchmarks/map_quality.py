@@ -1,6 +1,6 @@
 """How good is the learned map? Fit an MPI per LLFF scene and score it on the held-out views.
 
-Protocol (PROTOCOL.md): every 8th view (index % 8 == 0) is held out of fitting.
+Protocol (docs/protocol.md): every 8th view (index % 8 == 0) is held out of fitting.
 fern uses its LLFF ``images_8`` with the LLFF poses; fortress and horns use the
 NeX images with the NeX calibration (data README). Per scene this reports the
 fitting time, the time to render one ~504x378 image, the held-out PSNR, and

@@ -10,7 +10,7 @@ from pathlib import Path
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results"
-PAPER = {  # PROTOCOL.md, the paper's accuracies (1000 tests, 0.5 cut-off)
+PAPER = {  # docs/protocol.md, the paper's accuracies (1000 tests, 0.5 cut-off)
     "room": "A1 quadruped room: Disparity 82 %, VERF-PnP 98 %, VERF-Light 96 %",
     "terrain": "rocket ascent 0.2-8 km: Disparity 78 %, VERF-PnP 97 %, VERF-Light 85 %",
     "llff": "LLFF: Disparity 72 %, VERF-PnP 91 %, VERF-Light 93 %",

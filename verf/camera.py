@@ -1,4 +1,4 @@
-"""Pinhole intrinsics and image checks (PROTOCOL.md conventions).
+"""Pinhole intrinsics and image checks (docs/conventions.md).
 
 Pixel coordinates are OpenCV's: (0, 0) is the centre of the top-left pixel.
 The principal point is never assumed to be centred.

@@ -95,7 +95,7 @@ def evaluate(
     raft_weights: str | None = None,
     overwrite: bool = False,
 ) -> int:
-    """Run the evaluation protocol (PROTOCOL.md) and write a run folder with the paper's table, metrics, figures and report.md.
+    """Run the evaluation protocol (docs/protocol.md) and write a run folder with the paper's table, metrics, figures and report.md.
 
     Args:
         out: Run folder to create (refused if it exists and is not empty, unless --overwrite).

@@ -23,7 +23,7 @@ from verf.io import read_image  # the one image reader: alpha over white; its Im
 from verf.poses import check_pose
 
 HOLD_OUT_EVERY = 8
-"""PROTOCOL.md: every 8th view (index % 8 == 0) is held out of map building."""
+"""docs/protocol.md: every 8th view (index % 8 == 0) is held out of map building."""
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".exr")
 """File name endings taken as images when a folder is listed (case-insensitive)."""

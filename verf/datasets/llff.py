@@ -3,7 +3,7 @@
 Both formats store camera-to-world 3x4 matrices with LLFF's camera axes
 [down, right, back]; they are turned into OpenCV ``world_from_cam`` with
 :func:`verf.poses.llff_to_opencv`. Units follow NeRF's LLFF normalisation
-(PROTOCOL.md): translations and bounds are multiplied by
+(docs/protocol.md): translations and bounds are multiplied by
 ``s = 1 / (0.75 * min(near bounds of the original poses_bounds.npy))``.
 No recentring or rotation is applied, only this scale.
 

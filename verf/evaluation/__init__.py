@@ -1,4 +1,4 @@
-"""The evaluation harness of PROTOCOL.md."""
+"""The evaluation harness of docs/protocol.md."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Test generation of PROTOCOL.md, reproducible from one seed.
+"""Test generation of docs/protocol.md, reproducible from one seed.
 
 A view is drawn uniformly with replacement; the low or the high error regime with
 probability 1/2 (offset length uniform in [0, 1.2 eps] or [1.2 eps, 4 eps]); the

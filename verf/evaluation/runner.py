@@ -19,7 +19,7 @@ METHODS = ("disparity", "verf-pnp", "verf-light")
 
 @dataclass(frozen=True)
 class MonitorSet:
-    """The monitors' configurations: one set for every scene (PROTOCOL.md)."""
+    """The monitors' configurations: one set for every scene (docs/protocol.md)."""
 
     light: LightConfig = field(default_factory=LightConfig)
     pnp: PnPMonitorConfig = field(default_factory=PnPMonitorConfig)

@@ -1,7 +1,7 @@
 """The map interface: anything that renders an RGB image of a camera at a pose.
 
 The monitors depend on this protocol only. A map follows the pixel convention of
-PROTOCOL.md: the ray of pixel (u, v) passes through K^-1 [u, v, 1], with (0, 0)
+docs/conventions.md: the ray of pixel (u, v) passes through K^-1 [u, v, 1], with (0, 0)
 the centre of the top-left pixel. :func:`check_map` and :func:`render_checked`
 enforce the contract at run time, so that a broken map is a typed
 ``InvalidInputError`` or ``MapRenderError`` naming the map and the pose.

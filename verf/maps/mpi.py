@@ -21,8 +21,8 @@ Why an MPI (and not a radiance field) on this machine: rendering an image is
 takes about 0.2 s for 32 planes at 504x378 on one CPU thread, and training on
 random ray batches needs only the same look-ups and their gradients.
 
-Rendering (PROTOCOL.md pixel convention)
-----------------------------------------
+Rendering (pixel convention of docs/conventions.md)
+---------------------------------------------------
 For a target camera ``K_t`` at ``world_from_cam``, let ``[R | t]`` be
 ``tgt_from_ref``. A point on plane i (``n^T X_ref = d`` with ``n = e_z``) seen
 at reference pixel ``x_ref`` appears at target pixel
