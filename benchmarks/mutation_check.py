@@ -194,16 +194,40 @@ def main() -> None:
     if not Path(probe.stdout.strip()).resolve().is_relative_to(work.resolve()):
         sys.exit(f"the mutated copy is not the package under test (imports {probe.stdout.strip()})")
 
-    mutations = [m for m in MUTATIONS if not args.only or m.name in args.only]
+    order = {"metrics": 0, "geometry": 1, "monitors": 2}  # the fast suites first
+    mutations = sorted((m for m in MUTATIONS if not args.only or m.name in args.only), key=lambda m: order[m.suite])
     if args.only and len(mutations) != len(set(args.only)):
         sys.exit(f"unknown mutation names; known: {', '.join(m.name for m in MUTATIONS)}")
-    needed = {(m.suite, s) for m in mutations for s in args.suites}
-    deselect = {}
-    for suite, which in sorted(needed):
-        deselect[(suite, which)] = baseline_failures(work, SUITES[suite][which], args.timeout)
-        print(f"baseline {suite}/{which}: {len(deselect[(suite, which)])} failing test(s) deselected", flush=True)
+    deselect: dict = {}
 
-    results = []
+    def deselected(suite: str, which: str) -> list[str]:
+        """Run a suite's baseline once, the first time it is needed."""
+        if (suite, which) not in deselect:
+            deselect[(suite, which)] = baseline_failures(work, SUITES[suite][which], args.timeout)
+            print(f"baseline {suite}/{which}: {len(deselect[(suite, which)])} failing test(s) deselected", flush=True)
+        return deselect[(suite, which)]
+
+    def write(results: list[dict], done: bool) -> dict:
+        applied = [r for r in results if r["status"] == "applied"]
+        summary = {w: {"killed": sum(r[w]["killed"] for r in applied), "applied": len(applied)} for w in args.suites}
+        if {"new", "existing"} <= set(args.suites):
+            summary["either"] = {"killed": sum(r["new"]["killed"] or r["existing"]["killed"] for r in applied),
+                                 "applied": len(applied)}
+        out = {
+            "command": " ".join([Path(sys.executable).name, *sys.argv]),
+            "commit": commit,
+            "machine": machine_info(),
+            "complete": done,
+            "suites": SUITES,
+            "deselected_baseline_failures": {f"{s}/{w}": v for (s, w), v in deselect.items()},
+            "summary": summary,
+            "mutations": results,
+        }
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.out).write_text(json.dumps(out, indent=2) + "\n")  # after every mutation: a stopped run keeps its rows
+        return summary
+
+    results: list[dict] = []
     for m in mutations:
         path = work / m.path
         original = path.read_text()
@@ -214,6 +238,8 @@ def main() -> None:
             results.append(row)
             print(f"{m.name}: {row['status']}", flush=True)
             continue
+        for which in args.suites:
+            deselected(m.suite, which)
         try:
             path.write_text(original.replace(m.old, m.new))
             for which in args.suites:
@@ -226,26 +252,10 @@ def main() -> None:
             path.write_text(original)  # a scratch copy, but restore anyway: the next mutation starts clean
         row["status"] = "applied"
         results.append(row)
+        write(results, done=False)
         print(f"{m.name}: " + ", ".join(f"{w} {'KILLED' if row[w]['killed'] else 'survived'} ({row[w]['seconds']} s)"
                                         for w in args.suites), flush=True)
-
-    applied = [r for r in results if r["status"] == "applied"]
-    summary = {w: {"killed": sum(r[w]["killed"] for r in applied), "applied": len(applied)} for w in args.suites}
-    if {"new", "existing"} <= set(args.suites):
-        summary["either"] = {"killed": sum(r["new"]["killed"] or r["existing"]["killed"] for r in applied),
-                             "applied": len(applied)}
-    out = {
-        "command": " ".join([Path(sys.executable).name, *sys.argv]),
-        "commit": commit,
-        "machine": machine_info(),
-        "suites": SUITES,
-        "deselected_baseline_failures": {f"{s}/{w}": v for (s, w), v in deselect.items()},
-        "summary": summary,
-        "mutations": results,
-    }
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2) + "\n")
-    print(json.dumps(summary), f"-> {args.out}")
+    print(json.dumps(write(results, done=True)), f"-> {args.out}")
 
 
 if __name__ == "__main__":
