@@ -15,6 +15,7 @@ shrinks to the simplest failing kind, and building arrays from a seed is much fa
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import io
@@ -73,19 +74,20 @@ def tiny_mpi():
 
 # --------------------------------------------------------------------------- the oracle
 
+OUTCOMES: collections.Counter = collections.Counter()
+"""What the calls came to, for the benchmark: verdicts (verified / cannot verify / accepted), typed errors by class,
+untyped exceptions, CLI exit codes."""
+
 
 @dataclass
 class Tally:
     """Counts over many examples (benchmarks/fuzz.py); ``problems`` keeps the first few of each kind verbatim."""
 
     examples: int = 0
-    verdicts: int = 0
-    typed_errors: int = 0
     untyped_exceptions: int = 0
     non_finite_verdicts: int = 0
     invariant_violations: int = 0
     constant_frame_accepts: int = 0
-    cli_runs: int = 0
     cli_tracebacks: int = 0
     cli_bad_exit: int = 0
     by_target: dict = field(default_factory=dict)
@@ -93,14 +95,8 @@ class Tally:
 
     def add(self, target: str, outcome: "Outcome") -> None:
         self.examples += 1
-        t = self.by_target.setdefault(target, {"examples": 0, "verdicts": 0, "typed_errors": 0, "problems": 0})
+        t = self.by_target.setdefault(target, {"examples": 0, "problems": 0})
         t["examples"] += 1
-        if outcome.verdict:
-            self.verdicts += 1
-            t["verdicts"] += 1
-        if outcome.typed_error:
-            self.typed_errors += 1
-            t["typed_errors"] += 1
         for p in outcome.problems:
             kind = p.split(":", 1)[0]
             attr = {
@@ -168,15 +164,18 @@ def attempt(fn, *args, constant_frame: bool = False, **kw) -> Outcome:
         result = fn(*args, **kw)
     except VerfError as e:
         out.typed_error = True
+        OUTCOMES[f"typed {type(e).__name__}"] += 1
         if not str(e).strip():
             out.problems.append(f"invariant: {type(e).__name__} with an empty message")
         return out
     except Exception as e:  # noqa: BLE001 - this is what the fuzzer hunts
         tb = traceback.format_exc(limit=-6)
+        OUTCOMES[f"untyped {type(e).__name__}"] += 1
         out.problems.append(f"untyped exception: {type(e).__name__}: {str(e)[:300]}\n{tb}")
         return out
     if isinstance(result, Verdict):
         out.verdict = True
+        OUTCOMES["verdict " + ("accepted" if result.accepted else "rejected" if result.verified else "cannot verify")] += 1
         out.problems += judge_verdict(result, constant_frame)
     return out
 
@@ -710,6 +709,7 @@ def examine_cli(argv: list[str]) -> list[str]:
         rc = e.code if isinstance(e.code, int) else 2
     except Exception as e:  # noqa: BLE001
         return [f"cli traceback: main({argv!r:.400}) raised {type(e).__name__}: {e}\n{traceback.format_exc(limit=-6)}"]
+    OUTCOMES[f"cli exit {rc}"] += 1
     if "Traceback (most recent call last)" in err.getvalue() + out.getvalue():
         problems.append(f"cli traceback: printed by main({argv!r:.400}):\n{err.getvalue()[-2000:]}")
     if rc not in (0, 1, 2):
@@ -731,6 +731,7 @@ def examine_cli_process(argv: list[str], timeout: float = 120.0) -> list[str]:
     except subprocess.TimeoutExpired:
         return [f"cli exit: `verf {' '.join(argv)[:300]}` did not finish in {timeout:.0f} s"]
     problems = []
+    OUTCOMES[f"process exit {r.returncode}"] += 1
     if "Traceback (most recent call last)" in r.stderr + r.stdout:
         problems.append(f"cli traceback: `verf {' '.join(argv)[:300]}` printed:\n{r.stderr[-2000:]}")
     if r.returncode not in (0, 1, 2):
