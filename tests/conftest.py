@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import os
-
 import cv2
-import numpy as np
 import pytest
 
 cv2.setNumThreads(1)
@@ -33,24 +30,3 @@ def room_far():
     from verf.scenes.room import make_room
 
     return make_room(seed=0, n_views=12, texture_size=512, scale=10.0)
-
-
-def offset_pose(T: np.ndarray, offset: np.ndarray, R_err: np.ndarray | None = None) -> np.ndarray:
-    E = T.copy()
-    E[:3, 3] = T[:3, 3] + offset
-    if R_err is not None:
-        E[:3, :3] = T[:3, :3] @ R_err
-    return E
-
-
-def random_unit(rng: np.random.Generator) -> np.ndarray:
-    v = rng.normal(size=3)
-    return v / np.linalg.norm(v)
-
-
-def shared_data_dir():
-    from pathlib import Path
-
-    env = os.environ.get("VERF_SHARED_DATA")
-    p = Path(env) if env else Path(__file__).resolve().parents[1].parent / "shared" / "data"
-    return p if p.is_dir() else None

@@ -2,7 +2,7 @@
 
 import numpy as np
 import pytest
-from conftest import offset_pose, random_unit
+from helpers import offset_pose, random_unit
 
 from verf import DisparityCheck, LightConfig, VerfLight, VerfPnP
 from verf.poses import axis_angle
