@@ -11,7 +11,7 @@
    moved from the point at infinity pi(K R K^-1 r) (with R = I this is the
    paper's flow magnitude). Confidence = mean Phi((|v_test| - |v_gt|) / sigma).
 4. Beyond the paper: when an epsilon move shifts the image by less than
-   ``min_epsilon_shift_px`` the flow cannot tell inside from outside, and the answer
+   ``min_epsilon_shift_sigma`` sigmas of flow noise the flow cannot tell inside from outside, and the answer
    is "cannot verify at this epsilon", with the shift that was measured.
 """
 
@@ -55,9 +55,10 @@ class LightConfig:
     min_inlier_fraction: float = 0.25
     """Fewer epipolar inliers than this fraction of the consistently tracked points: cannot verify
     (the sensor image does not show the mapped scene from anywhere near the estimate)."""
-    min_epsilon_shift_px: float = 1.0
-    """An epsilon move must shift the image by at least this much (median over the points, pixels), or the
-    answer is "cannot verify at this epsilon". 2 sigma_px: below it the flow noise decides, not the geometry."""
+    min_epsilon_shift_sigma: float = 1.0
+    """An epsilon move must shift the image by at least this many sigma_px (median over the points), or the
+    answer is "cannot verify at this epsilon": below one sigma of flow noise, the noise decides, not the geometry
+    (a point then votes between Phi(-1) and Phi(1) whether the truth is at 0 or 2 epsilon)."""
     flow: FlowSettings = field(default_factory=FlowSettings)
     gate: SensorGateConfig = field(default_factory=SensorGateConfig)
     essential: EssentialConfig = field(default_factory=EssentialConfig)
@@ -139,9 +140,10 @@ class VerfLight(ObservingMonitor):
             v_test = np.linalg.norm(project_onto_epipolar_lines(F, r, p_test[keep]) - r_inf, axis=1)
             shift = float(np.median(v_test))
             extras = {"median_flow_gt_px": float(np.median(v_gt)), "median_flow_test_px": shift}
-            if shift < cfg.min_epsilon_shift_px:
+            need_px = cfg.min_epsilon_shift_sigma * cfg.sigma_px
+            if shift < need_px:
                 return unverified(self.name, eps, f"cannot verify at this epsilon: an epsilon move shifts the image by "
-                                  f"{shift:.2f} px; at least {cfg.min_epsilon_shift_px:g} px is needed", cfg.cutoff,
+                                  f"{shift:.2f} px; at least {need_px:g} px is needed", cfg.cutoff,
                                   n_final=n2, times=sw.finish(), extras=extras, **common)
             q = float(np.mean(ndtr((v_test - v_gt) / cfg.sigma_px)))
         return decided(self.name, q, cfg.cutoff, eps, n_final=n2, times=sw.finish(), extras=extras, **common)
