@@ -54,7 +54,7 @@ def check(
         pose: The estimate, world_from_cam 4x4 in the OpenCV camera frame: a .json ({"world_from_cam": [[...]]}) or a text file of 16 numbers.
         intrinsics: A JSON file {fx, fy, cx, cy, width, height} or "fx,fy,cx,cy,width,height" (pixels, OpenCV centres).
         epsilon: Position tolerance, in the map's units.
-        map: The scene map: a .npz mesh map (from `verf scene export`), a .pt learned map (from `verf map fit`), or builtin:NAME.
+        map: The scene map: a .npz mesh map (from `verf scene export`), a .pt learned map (from `verf map fit`), a 3D Gaussian Splatting .ply (INRIA format) or .splat, or builtin:NAME.
         method: Which monitor(s) to run.
         flow: Dense optical flow backend.
         raft_weights: Local torchvision RAFT weights file, for --flow raft.
@@ -101,7 +101,7 @@ def evaluate(
         out: Run folder to create (refused if it exists and is not empty, unless --overwrite).
         scene: A built-in scene: room, room-far, terrain or tiny. Ignored when --dataset is given.
         dataset: A photo dataset (LLFF scene folder, NeX scene folder or transforms.json) to evaluate instead of a built-in scene.
-        map: The learned map of the dataset (from `verf map fit`); required with --dataset.
+        map: The learned map of the dataset (from `verf map fit`); required with --dataset. With a built-in scene: a map file to check against instead of the scene's mesh map, or `gaussians` for the scene's mesh converted to a Gaussian-splat map.
         sensor_views: With --dataset: draw sensor images from the views the map was trained on (train) or from the held-out views (every 8th).
         epsilon: With --dataset: position tolerance in the dataset's units (0.05 is the paper's 5 cm in LLFF's NeRF units). Built-in scenes use their own.
         n_tests: Tests per variant.
@@ -131,7 +131,18 @@ def evaluate(
         from verf.scenes import build_scene
 
         print(f"building scene {scene} ...", file=sys.stderr)
-        source = SceneSource(build_scene(scene or "room"))
+        built = build_scene(scene or "room")
+        scene_map = None
+        if map is not None and str(map) == "gaussians":
+            from verf.maps.gaussians_from_mesh import cached_scene_splat_map
+
+            print(f"converting the {built.name} mesh map to Gaussians (cached after the first time) ...", file=sys.stderr)
+            scene_map = cached_scene_splat_map(built)
+        elif map is not None:
+            from verf.io import load_map
+
+            scene_map = load_map(str(map))
+        source = SceneSource(built, scene_map=scene_map)
     results = run(source, cfg, out, command=_command_line(), overwrite=overwrite, view_indices=view_indices)
     for variant, v in results["variants"].items():
         print(f"\n{source.name}, {variant} variant ({n_tests} tests):")

@@ -36,6 +36,8 @@ class SceneSource:
     """A built-in scene: sensor images are photos of its world taken by its sensor model."""
 
     scene: Scene
+    scene_map: SceneMap | None = None
+    """The map the monitors check against, instead of the scene's own mesh map (e.g. its Gaussian-splat map)."""
 
     @property
     def name(self) -> str:
@@ -55,7 +57,7 @@ class SceneSource:
 
     @property
     def map(self) -> SceneMap:
-        return self.scene.map
+        return self.scene.map if self.scene_map is None else self.scene_map
 
     def intrinsics_of(self, view: int) -> Intrinsics:
         return self.scene.intrinsics
@@ -70,7 +72,8 @@ class SceneSource:
     def describe(self) -> dict:
         s = self.scene
         return {"kind": "built-in scene", "name": s.name, "description": s.description, "views": int(len(s.views)),
-                "epsilon": s.epsilon, "units": s.units, "intrinsics": s.intrinsics.to_dict()}
+                "epsilon": s.epsilon, "units": s.units, "intrinsics": s.intrinsics.to_dict(),
+                "map": type(self.map).__name__ + (f" ({len(self.map)} Gaussians)" if hasattr(self.map, "splats") else "")}
 
 
 @dataclass

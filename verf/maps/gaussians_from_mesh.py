@@ -1,0 +1,254 @@
+"""Convert a textured mesh map into flat 3D Gaussians carrying its texture (an INRIA ``.ply``).
+
+So that the whole protocol can run with a splat map on the built-in scenes, each
+mesh face is covered by flat Gaussian disks laid on a quadtree of its dominant world
+plane (the plane the mesh texture is projected on). The disk spacing follows the
+pixel footprint of the nearest camera that sees the spot (``pixels_per_gaussian``
+pixels at the nearest view distance, between ``min_spacing`` and ``max_spacing``), as a
+trained 3DGS densifies where the cameras look closely. Every disk carries the mesh map's
+shaded colour at its centre, with the texture layers faded at the disk spacing (the mesh
+map's own mip rule), as a degree-0 SH colour; its in-plane standard deviation is
+``sigma_factor`` times the spacing, its thickness ``thickness`` times the spacing, so
+neighbours overlap and an opaque surface stays opaque.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from verf.camera import Intrinsics
+from verf.errors import InvalidInputError
+from verf.maps.gaussians import SH_C0, GaussianMap, GaussianRenderConfig, GaussianSplats
+from verf.maps.mesh import MeshMap, _sample_points
+
+
+@dataclass(frozen=True)
+class MeshToSplatsConfig:
+    """How densely a mesh becomes Gaussians."""
+
+    pixels_per_gaussian: float = 4.0
+    """Disk spacing in pixels of the nearest view that sees the spot."""
+    min_spacing: float = 0.004
+    """Finest disk spacing, scene units."""
+    max_spacing: float = 0.5
+    """Coarsest disk spacing (also used where no view looks), scene units."""
+    sigma_factor: float = 0.75
+    """In-plane standard deviation over spacing."""
+    thickness: float = 0.05
+    """Normal standard deviation over spacing."""
+    opacity: float = 0.98
+    frustum_margin: float = 1.3
+    """A view 'sees' a spot inside this multiple of its half field of view."""
+    max_views: int = 30
+    """Views used for the spacing (every k-th of the trajectory), to keep the conversion fast."""
+
+
+def _plane_coords(p: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(a, b) on the dominant plane, as MeshMap.render computes them."""
+    a = np.where(axis == 0, p[:, 1], p[:, 0])
+    b = np.where(axis == 2, p[:, 1], p[:, 2])
+    return a, b
+
+
+def _nearest_view_distance(points: np.ndarray, views: np.ndarray, K: Intrinsics, margin: float,
+                           normals: np.ndarray | None = None):
+    """Distance to the nearest camera centre whose (widened) frustum holds the point; +inf if none.
+
+    With ``normals``, also |cos| of the angle between that view's ray and the surface normal.
+    """
+    out = np.full(len(points), np.inf)
+    cos = np.ones(len(points))
+    tx, ty = margin * 0.5 * K.width / K.fx, margin * 0.5 * K.height / K.fy
+    for T in views:
+        d = points - T[:3, 3]
+        pc = d @ T[:3, :3]  # camera frame: R^T (p - c)
+        z = pc[:, 2]
+        ok = (z > 0) & (np.abs(pc[:, 0]) < tx * z) & (np.abs(pc[:, 1]) < ty * z)
+        dist = np.linalg.norm(d, axis=1)
+        better = ok & (dist < out)
+        out = np.where(better, dist, out)
+        if normals is not None:
+            cos = np.where(better, np.abs(np.einsum("ij,ij->i", d, normals)) / np.maximum(dist, 1e-30), cos)
+    return out if normals is None else (out, cos)
+
+
+def mesh_to_splats(mesh_map: MeshMap, views: np.ndarray, intrinsics: Intrinsics,
+                   config: MeshToSplatsConfig | None = None, chunk: int = 400_000) -> GaussianSplats:
+    """Flat Gaussians covering every face of ``mesh_map``, denser where ``views`` look closely."""
+    cfg = config or MeshToSplatsConfig()
+    if not (0 < cfg.min_spacing <= cfg.max_spacing):
+        raise InvalidInputError(f"need 0 < min_spacing <= max_spacing, got {cfg.min_spacing}, {cfg.max_spacing}")
+    mesh = mesh_map.mesh
+    views = np.asarray(views, dtype=np.float64).reshape(-1, 4, 4)
+    views = views[:: max(1, len(views) // cfg.max_views)]
+    tri = mesh.vertices[mesh.faces]  # (F, 3, 3)
+    normals, axis = mesh_map._normals, mesh_map._axis
+    a_t, b_t = [], []
+    for k in range(3):
+        a, b = _plane_coords(tri[:, k], axis)
+        a_t.append(a)
+        b_t.append(b)
+    A, B = np.stack(a_t, 1), np.stack(b_t, 1)  # (F, 3) triangle corners on the plane
+    n_levels = int(np.ceil(np.log2(cfg.max_spacing / cfg.min_spacing))) + 1
+    top = n_levels - 1
+    s_top = cfg.min_spacing * 2.0**top
+    # Coarse cells overlapping each face's bounding box on its plane.
+    i0 = np.floor(A.min(1) / s_top).astype(np.int64)
+    i1 = np.floor(A.max(1) / s_top).astype(np.int64)
+    j0 = np.floor(B.min(1) / s_top).astype(np.int64)
+    j1 = np.floor(B.max(1) / s_top).astype(np.int64)
+    ni, nj = i1 - i0 + 1, j1 - j0 + 1
+    cnt = ni * nj
+    face = np.repeat(np.arange(len(tri)), cnt)
+    local = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    ci = i0[face] + local // nj[face]
+    cj = j0[face] + local % nj[face]
+    # Barycentric set-up per face on its plane.
+    det = (B[:, 1] - B[:, 2]) * (A[:, 0] - A[:, 2]) + (A[:, 2] - A[:, 1]) * (B[:, 0] - B[:, 2])
+    good = np.abs(det) > 1e-18
+    det = np.where(good, det, 1.0)
+    leaves_f, leaves_a, leaves_b, leaves_s = [], [], [], []
+    for level in range(top, -1, -1):
+        s = cfg.min_spacing * 2.0**level
+        ca, cb = (ci + 0.5) * s, (cj + 0.5) * s
+        f = face
+        l1 = ((B[f, 1] - B[f, 2]) * (ca - A[f, 2]) + (A[f, 2] - A[f, 1]) * (cb - B[f, 2])) / det[f]
+        l2 = ((B[f, 2] - B[f, 0]) * (ca - A[f, 2]) + (A[f, 0] - A[f, 2]) * (cb - B[f, 2])) / det[f]
+        l3 = 1.0 - l1 - l2
+        inside = good[f] & (l1 >= -1e-9) & (l2 >= -1e-9) & (l3 >= -1e-9)
+        if level > 0:
+            # The spacing the nearest view wants at the cell centre (lifted onto the face's plane).
+            p = l1[:, None] * tri[f, 0] + l2[:, None] * tri[f, 1] + l3[:, None] * tri[f, 2]
+            dist = np.concatenate([_nearest_view_distance(p[k:k + chunk], views, intrinsics, cfg.frustum_margin)
+                                   for k in range(0, len(p), chunk)]) if len(p) else np.zeros(0)
+            want = np.clip(cfg.pixels_per_gaussian * dist / intrinsics.fx, cfg.min_spacing, cfg.max_spacing)
+            leaf = want >= s * 0.999
+        else:
+            leaf = np.ones(len(f), bool)
+        emit = leaf & inside
+        leaves_f.append(f[emit])
+        leaves_a.append(ca[emit])
+        leaves_b.append(cb[emit])
+        leaves_s.append(np.full(int(emit.sum()), s))
+        split = ~leaf
+        if level > 0 and split.any():
+            # Children whose cell can still overlap the triangle's bounding box.
+            fs, is_, js = face[split], ci[split], cj[split]
+            ch_f = np.repeat(fs, 4)
+            ch_i = (2 * np.repeat(is_, 4) + np.tile([0, 1, 0, 1], len(fs)))
+            ch_j = (2 * np.repeat(js, 4) + np.tile([0, 0, 1, 1], len(fs)))
+            hs = s / 2
+            keep = ((ch_i + 1) * hs >= A[ch_f].min(1)) & (ch_i * hs <= A[ch_f].max(1)) & \
+                   ((ch_j + 1) * hs >= B[ch_f].min(1)) & (ch_j * hs <= B[ch_f].max(1))
+            face, ci, cj = ch_f[keep], ch_i[keep], ch_j[keep]
+        else:
+            break
+    f = np.concatenate(leaves_f)
+    pa, pb = np.concatenate(leaves_a), np.concatenate(leaves_b)
+    sp = np.concatenate(leaves_s)
+    if len(f) == 0:
+        raise InvalidInputError("the mesh produced no Gaussians (degenerate faces?)")
+    # Lift (a, b) onto each face's plane.
+    n = normals[f]
+    ax = axis[f]
+    p0 = tri[f, 0]
+    pts = np.empty((len(f), 3))
+    ia = np.where(ax == 0, 1, 0)
+    ib = np.where(ax == 2, 1, 2)
+    rows = np.arange(len(f))
+    pts[rows, ia] = pa
+    pts[rows, ib] = pb
+    na, nb, nc = n[rows, ia], n[rows, ib], n[rows, ax]
+    c0 = p0[rows, ax]
+    pts[rows, ax] = c0 - (na * (pa - p0[rows, ia]) + nb * (pb - p0[rows, ib])) / nc
+    # Covariance: the plane's lattice cell mapped onto the face, plus a thin normal extent.
+    ea = np.zeros((len(f), 3))
+    eb = np.zeros((len(f), 3))
+    ea[rows, ia] = 1.0
+    ea[rows, ax] = -na / nc
+    eb[rows, ib] = 1.0
+    eb[rows, ax] = -nb / nc
+    st = (cfg.sigma_factor * sp)[:, None]
+    cov = (st * ea)[:, :, None] * (st * ea)[:, None, :] + (st * eb)[:, :, None] * (st * eb)[:, None, :]
+    sn = (cfg.thickness * sp)[:, None]
+    cov += (sn * n)[:, :, None] * (sn * n)[:, None, :]
+    w, V = np.linalg.eigh(cov)
+    V[np.linalg.det(V) < 0, :, 0] *= -1
+    quats = _rotmat_to_quat(V)
+    scales = np.sqrt(np.maximum(w, 1e-20))
+    # Texture fades at the disk spacing, or at the nearest view's foreshortened pixel footprint if larger.
+    dist, cos = _nearest_view_distance(pts, views, intrinsics, cfg.frustum_margin, n)
+    foot = np.where(np.isfinite(dist), dist / intrinsics.fx / np.maximum(cos, 0.2), sp)
+    colour = _mesh_colour(mesh_map, f, pts, pa, pb, np.maximum(sp, foot))
+    sh = ((colour - 0.5) / SH_C0)[:, None, :]
+    return GaussianSplats(pts, quats, scales, np.full(len(f), cfg.opacity), sh, name=f"{mesh.name}-splats")
+
+
+def _mesh_colour(mesh_map: MeshMap, f, pts, a, b, footprint) -> np.ndarray:
+    """MeshMap.render's shading at surface points, texture layers faded at the given footprint."""
+    m = mesh_map.mesh
+    detail = np.zeros((len(f), 3), np.float32)
+    off = m.face_texture_offset[f]
+    size = mesh_map._tex_size
+    for layer in m.layers:
+        c, s = np.cos(np.radians(layer.rotation_deg)), np.sin(np.radians(layer.rotation_deg))
+        ua = np.mod((c * a - s * b) * layer.texels_per_unit + layer.offset[0] + off[:, 0], size).astype(np.float32)
+        vb = np.mod((s * a + c * b) * layer.texels_per_unit + layer.offset[1] + off[:, 1], size).astype(np.float32)
+        sample = _sample_points(mesh_map._tex, ua, vb)
+        alpha = np.clip((1.0 / layer.texels_per_unit / footprint - 0.7) / 1.3, 0.0, 1.0).astype(np.float32)
+        detail += (layer.weight * alpha)[:, None] * sample
+    return np.clip(mesh_map._face_colour[f] * (1.0 + m.texture_contrast * detail), 0.0, 1.0)
+
+
+def _rotmat_to_quat(R: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotations -> (N, 4) wxyz (Shepperd's method)."""
+    from scipy.spatial.transform import Rotation
+
+    xyzw = Rotation.from_matrix(R).as_quat()
+    return xyzw[:, [3, 0, 1, 2]]
+
+
+def scene_splat_map(scene, config: MeshToSplatsConfig | None = None,
+                    render: GaussianRenderConfig | None = None) -> GaussianMap:
+    """The splat map of a built-in scene: its mesh map converted, over the mesh map's background colour."""
+    cfg = config or default_config(scene)
+    splats = mesh_to_splats(scene.map, scene.views, scene.intrinsics, cfg)
+    rc = render or GaussianRenderConfig(background=tuple(float(x) for x in scene.map.mesh.background),
+                                        near=1e-3 * cfg.max_spacing)
+    return GaussianMap(splats, rc)
+
+
+def default_config(scene) -> MeshToSplatsConfig:
+    """Spacing bounds in the scene's units: the room in millimetres to half a metre, the terrain in metres to km."""
+    if scene.name.startswith("terrain"):
+        return MeshToSplatsConfig(min_spacing=0.5, max_spacing=512.0)
+    scale = float(np.abs(scene.map.mesh.vertices).max()) / 4.0
+    return MeshToSplatsConfig(min_spacing=0.004 * max(scale, 1e-6), max_spacing=0.5 * max(scale, 1e-6))
+
+
+def cached_scene_splat_map(scene, cache_dir: str | None = None, threads: int = 1) -> GaussianMap:
+    """:func:`scene_splat_map`, saved as an INRIA ``.ply`` in ``cache_dir`` (``$VERF_CACHE_DIR`` or
+    ``~/.cache/verf``) and loaded from there next time. The file name holds the scene name and the
+    conversion settings, so a changed setting converts again."""
+    import hashlib
+    import os
+    from pathlib import Path
+
+    from verf.maps.gaussians import load_ply, save_ply
+
+    cfg = default_config(scene)
+    key = hashlib.sha1(repr((scene.name, cfg, len(scene.views), scene.map.mesh.vertices.shape,
+                             float(scene.map.mesh.vertices.sum()))).encode()).hexdigest()[:10]
+    root = Path(cache_dir or os.environ.get("VERF_CACHE_DIR") or Path.home() / ".cache" / "verf")
+    path = root / f"{scene.name}-splats-{key}.ply"
+    # One numba thread: the evaluation runs one worker process per core.
+    rc = GaussianRenderConfig(background=tuple(float(x) for x in scene.map.mesh.background), near=1e-3 * cfg.max_spacing,
+                              threads=threads)
+    if path.is_file():
+        return GaussianMap(load_ply(path), rc)
+    gm = scene_splat_map(scene, cfg, rc)
+    root.mkdir(parents=True, exist_ok=True)
+    save_ply(gm.splats, path)
+    return gm
