@@ -11,11 +11,12 @@ from verf.errors import (
 from verf.monitors import (
     DisparityCheck, DisparityConfig, LightConfig, PnPMonitorConfig, StageTimes, Verdict, VerfLight, VerfPnP,
 )
+from verf.monitoring import FrameResult, MonitoringConfig, TrajectoryMonitor
 
 __version__ = "0.1.0"
 
 __all__ = [
     "Intrinsics", "VerfLight", "VerfPnP", "DisparityCheck", "LightConfig", "PnPMonitorConfig", "DisparityConfig",
     "Verdict", "StageTimes", "VerfError", "InvalidInputError", "InvalidPoseError", "InvalidImageError", "MapLoadError",
-    "DatasetError", "BackendUnavailableError",
+    "DatasetError", "BackendUnavailableError", "TrajectoryMonitor", "FrameResult", "MonitoringConfig",
 ]

@@ -70,8 +70,24 @@ def _shade(ax, t, flags, colour, alpha, hatch=None, label=None):
                    label=label if k == 0 else None)
 
 
+def _event_marks(events: dict | None) -> list[tuple[int, str]]:
+    """(frame, label) of a built-in run's known events."""
+    if not events:
+        return []
+    marks = []
+    if "drift_start" in events:
+        marks.append((events["drift_start"], "drift starts"))
+    for r in events.get("relocalisations", []):
+        marks.append((r, "relocalised"))
+    if "jump" in events:
+        marks.append((events["jump"], "jump"))
+    if events.get("dropout"):
+        marks.append((events["dropout"][0], "camera dropout"))
+    return marks
+
+
 def plot_timeline(results: Sequence[FrameResult], methods: Sequence[str], epsilon: float, units: str, path: Path,
-                  title: str) -> None:
+                  title: str, events: dict | None = None) -> None:
     """Confidence per monitor over time, alert and blind spans shaded, true error against epsilon if known."""
     import matplotlib
 
@@ -116,6 +132,11 @@ def plot_timeline(results: Sequence[FrameResult], methods: Sequence[str], epsilo
         ax2.set_ylim(0, max(1.3, float(np.nanmax(e)) * 1.08) if np.isfinite(e).any() else 1.3)
         ax2.legend(loc="upper left", bbox_to_anchor=(1.005, 1.0), fontsize=9, frameon=False)
         ax2.grid(alpha=0.3)
+        top = ax2.get_ylim()[1]
+        for frame, label in _event_marks(events):
+            if 0 <= frame < len(t):
+                ax2.axvline(t[frame], color="#1f4e9c", lw=0.9, ls="--")
+                ax2.text(t[frame], top * 0.97, " " + label, color="#1f4e9c", fontsize=8.5, va="top", ha="left")
     axd = axes[-1]
     keys = [r.decision or r.status for r in results]
     for k, c in DECISION_COLOURS.items():

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import multiprocessing as mp
 import os
+import sys
 import time
 from collections import deque
 from concurrent.futures import ProcessPoolExecutor
@@ -39,12 +40,9 @@ def _init(map_spec, intrinsics, epsilon, config, images) -> None:
     import cv2
 
     cv2.setNumThreads(1)
-    try:
-        import torch
-
+    torch = sys.modules.get("torch")  # only if a backend already loaded it: importing torch costs seconds
+    if torch is not None:
         torch.set_num_threads(1)
-    except ImportError:
-        pass
     _W.update(checker=FrameChecker(_resolve_map(map_spec), intrinsics, epsilon, config), images=images)
 
 
@@ -207,7 +205,8 @@ def monitor_to_folder(run: RecordedRun, config: MonitoringConfig, out, workers: 
         rep.write_frames_csv(results, config.methods, tmp / "frames.csv")
         rep.write_json_strict(summary, tmp / "summary.json")
         rep.plot_timeline(results, config.methods, run.epsilon, run.units, tmp / "timeline.png",
-                          f"verf monitor: {run.name} ({len(results)} frames, epsilon {run.epsilon:g} {run.units})".strip())
+                          f"verf monitor: {run.name} ({len(results)} frames, epsilon {run.epsilon:g} {run.units})".strip(),
+                          run.events)
         (tmp / "report.md").write_text(rep.report_markdown(summary, score, bar, command, summary["machine"]))
     summary["results"] = results
     return summary

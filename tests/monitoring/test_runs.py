@@ -1,0 +1,125 @@
+"""Recorded runs end to end: the built-in drift run (in a process pool, order kept), an image folder with
+TUM files through `verf monitor`, real-time replay, and the command's input errors."""
+
+import json
+
+import numpy as np
+import pytest
+
+from verf.cli import main
+from verf.errors import DatasetError, InvalidInputError
+from verf.io import write_image
+from verf.monitoring import MonitoringConfig
+from verf.monitoring.drift import DriftPlan, drift_errors, make_drift_run
+from verf.monitoring.recorded import image_folder_times
+from verf.monitoring.runner import monitor_run, monitor_to_folder
+from verf.monitoring.tum import write_tum
+from verf.scenes import build_scene
+
+
+@pytest.fixture(scope="module")
+def tiny_scene():
+    return build_scene("tiny")
+
+
+def test_drift_errors_follow_the_plan():
+    n = 100
+    d, R, ev = drift_errors(n, DriftPlan(), np.random.default_rng(0))
+    e = np.linalg.norm(d, axis=1)
+    r0, r1 = ev["relocalisations"]
+    assert e[: ev["drift_start"]].max() < 0.8 and e[r0 - 1] > 2.0  # small, then drifted well past epsilon
+    assert e[r0] < 0.2 and e[r1] < 0.2  # relocalisations snap back (0.1 epsilon plus one wander step)
+    assert np.all(e[ev["jump"]:r1] > 2.5)  # the 3 epsilon jump
+    assert np.all(np.diff(e[ev["drift_start"] + 2:r0]) > -0.1)  # drift grows, with noise
+    with pytest.raises(InvalidInputError):
+        drift_errors(5, DriftPlan(), np.random.default_rng(0))
+
+
+def test_drift_run_in_a_pool_matches_one_process(tmp_path, tiny_scene):
+    run = make_drift_run("tiny-drift", seed=1, n_frames=12, scene=tiny_scene)
+    pos, _ = run.true_errors()
+    one = monitor_run(run, MonitoringConfig(), workers=1, progress=False)
+    s = monitor_to_folder(run, MonitoringConfig(), tmp_path / "out", workers=2, progress=False, command="test")
+    pool = s["results"]
+    assert [r.index for r in pool] == list(range(12))
+    assert [r.decision for r in pool] == [r.decision for r in one]
+    for a, b in zip(pool, one):
+        for m in a.verdicts:
+            assert a.verdicts[m]["confidence"] == pytest.approx(b.verdicts[m]["confidence"], abs=1e-9)
+    np.testing.assert_allclose([r.true_error for r in pool], pos)
+    a, b = run.events["dropout"]
+    assert all(r.decision == "cannot-verify" for r in pool[a:b])  # blank frames are never 'good'
+    jump = run.events["jump"]
+    assert pool[jump].decision == "reject"
+    files = {p.name for p in (tmp_path / "out").iterdir()}
+    assert files == {"frames.jsonl", "frames.csv", "summary.json", "timeline.png", "report.md"}
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text(),
+                         parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
+    assert summary["score"]["n_bad_spans"] >= 1 and summary["machine"]["cores"] >= 1 and summary["command"] == "test"
+    assert len((tmp_path / "out" / "frames.csv").read_text().splitlines()) == 13
+
+
+def test_image_folder_with_tum_files(tmp_path, tiny_scene):
+    scene = tiny_scene
+    rng = np.random.default_rng(2)
+    folder = tmp_path / "images"
+    folder.mkdir()
+    n = 5
+    times = 1305031102.175304 + 0.1 * np.arange(n)
+    for i in range(n):
+        write_image(folder / f"{times[i]:.6f}.png", scene.sensor_image(scene.views[i], rng))
+    truth = scene.views[:n]
+    est = truth.copy()
+    est[2:4, 0, 3] += 4 * scene.epsilon  # frames 2 and 3 are 4 epsilon off
+    order = [3, 0, 4, 1, 2]  # the estimate file is unsorted, and its stamps are 5 ms late
+    write_tum(tmp_path / "est.txt", times[order] + 0.005, est[order])
+    write_tum(tmp_path / "gt.txt", times, truth)
+    (tmp_path / "K.json").write_text(json.dumps(scene.intrinsics.to_dict()))
+    args = ["--images", str(folder), "--trajectory", str(tmp_path / "est.txt"), "--intrinsics", str(tmp_path / "K.json"),
+            "--map", "builtin:tiny", "--epsilon", str(scene.epsilon), "--ground-truth", str(tmp_path / "gt.txt"),
+            "--workers", "1"]
+    rc = main(["monitor", str(tmp_path / "out"), *args])
+    assert rc == 2
+    frames = [json.loads(x) for x in (tmp_path / "out" / "frames.jsonl").read_text().splitlines()]
+    assert [f["decision"] for f in frames] == ["accept", "accept", "reject", "reject", "accept"]
+    assert [f["alert"] for f in frames] == [False, False, False, True, True]
+    np.testing.assert_allclose([f["true_error_over_epsilon"] for f in frames], [0, 0, 4, 4, 0], atol=1e-6)
+    score = json.loads((tmp_path / "out" / "summary.json").read_text())["score"]
+    assert score["detection_delay_frames"] == [1] and score["missed_spans"] == 0 and score["false_alarms"] == 0
+    # the same run replayed in real time, with a generous budget: nothing skipped
+    rc = main(["monitor", str(tmp_path / "rt"), *args, "--realtime", "--budget-ms", "60000", "--max-queue", "8",
+               "--speed", "20"])
+    s = json.loads((tmp_path / "rt" / "summary.json").read_text())
+    assert rc == 2 and s["frames_checked"] == n and s["frames_skipped"] == 0 and s["realtime"]["max_queue_seen"] <= 8
+    # too tight a tolerance: every frame is reported without an estimate, none dropped
+    rc = main(["monitor", str(tmp_path / "tight"), *args, "--tolerance", "0.001"])
+    s = json.loads((tmp_path / "tight" / "summary.json").read_text())
+    assert rc == 0 and s["frames"] == n and s["frames_without_estimate"] == n
+
+
+def test_image_folder_names(tmp_path):
+    (tmp_path / "a").mkdir()
+    (tmp_path / "a" / "frame_001.png").write_bytes(b"")
+    with pytest.raises(DatasetError, match="time stamp"):
+        image_folder_times(tmp_path / "a")
+    (tmp_path / "b").mkdir()
+    (tmp_path / "b" / "x.png").write_bytes(b"")
+    (tmp_path / "b" / "rgb.txt").write_text("# timestamp filename\n2.5 x.png\n")
+    t, p = image_folder_times(tmp_path / "b")
+    assert list(t) == [2.5] and p[0].name == "x.png"
+    with pytest.raises(DatasetError, match="no images"):
+        image_folder_times(tmp_path)
+
+
+@pytest.mark.parametrize("argv, match", [
+    ([], "exactly one of"),
+    (["--scene", "room-drift", "--bag", "x.bag"], "exactly one of"),
+    (["--bag", "x.bag"], "--map and --epsilon"),
+    (["--images", "imgs", "--map", "builtin:tiny", "--epsilon", "0.05"], "--trajectory"),
+    (["--bag", "missing.mcap", "--map", "builtin:tiny", "--epsilon", "0.05"], "bag not found"),
+    (["--scene", "room-drift", "--k", "4", "--n", "3"], "cannot exceed"),
+    (["--scene", "room-drift", "--cam-from-body", "1 2 3"], "16 numbers"),
+])
+def test_cli_errors(tmp_path, capsys, argv, match):
+    assert main(["monitor", str(tmp_path / "out"), *argv]) == 1
+    assert match in capsys.readouterr().err
