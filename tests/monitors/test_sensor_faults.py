@@ -52,6 +52,7 @@ def test_gate_passes_real_sensor_images_and_fails_broken_ones(tiny):
     dark[:12] = img[:12]  # only a bright strip at the top, the rest black
     assert "under-exposed" in sensor_gate(dark, gate)
     assert "over-exposed" in sensor_gate(np.clip(img * 3, 0, 1), gate)
+    assert "noisy" in sensor_gate(np.clip(img + rng.normal(0, 0.2, img.shape), 0, 1).astype(np.float32), gate)
     import cv2
 
     assert "texture" in sensor_gate(cv2.GaussianBlur(img, (0, 0), 12), gate)

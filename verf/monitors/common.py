@@ -47,7 +47,7 @@ class SensorGateConfig:
 
     Every bound is far from what a working camera gives (measured on the built-in
     scenes and LLFF photos: contrast >= 18 grey levels, textured fraction >= 0.05,
-    saturated fraction <= 0.07) and close to what a failed one gives.
+    saturated fraction <= 0.07, noise <= 7 grey levels) and close to what a failed one gives.
     """
 
     min_contrast: float = 3.0
@@ -60,6 +60,18 @@ class SensorGateConfig:
     """Fewest pixels with a Sobel gradient above 40 levels (blurred, defocused, fogged)."""
     min_corners: int = 8
     """Fewest FAST corners (threshold 12 levels) on the sensor image itself."""
+    max_noise_levels: float = 16.0
+    """Most pixel noise, grey levels (Immerkaer's estimator: the mean absolute response of a Laplacian
+    difference that cancels linear image structure). Sharp, textured photos give at most 7."""
+
+
+_NOISE_KERNEL = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+
+
+def _noise_levels(gray: np.ndarray) -> float:
+    """Standard deviation of white pixel noise, grey levels (J. Immerkaer, Fast noise variance estimation, 1996)."""
+    r = cv2.filter2D(gray.astype(np.float32), -1, _NOISE_KERNEL)[1:-1, 1:-1]
+    return float(np.sqrt(np.pi / 2.0) * np.mean(np.abs(r)) / 6.0)
 
 
 def sensor_gate(image: np.ndarray, config: SensorGateConfig) -> str | None:
@@ -81,6 +93,9 @@ def sensor_gate(image: np.ndarray, config: SensorGateConfig) -> str | None:
     if textured < config.min_textured_fraction:
         return (f"the sensor image shows almost no texture ({100 * textured:.2f} % of pixels with an edge): "
                 "blurred, defocused or fogged")
+    noise = _noise_levels(gray)
+    if noise > config.max_noise_levels:
+        return f"the sensor image is too noisy (noise about {noise:.0f} grey levels > {config.max_noise_levels:g})"
     corners = len(cv2.FastFeatureDetector_create(threshold=12).detect(gray))
     if corners < config.min_corners:
         return f"too few corners on the sensor image ({corners} < {config.min_corners})"
@@ -115,23 +130,16 @@ class Observation:
                           times=StageTimes(**vars(self.times)), extras=dict(self.extras))
 
 
-def track(flow: FlowBackend, image0: np.ndarray, image1: np.ndarray, points: np.ndarray, intr: Intrinsics,
-          forward_backward_px: float | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Where points of image0 went in image1 by dense flow; (points1 (N, 2), kept mask (N,)).
-
-    A point is kept when it lands inside the image and, with ``forward_backward_px``, when the
-    flow from image1 back to image0 returns it within that many pixels.
-    """
+def track(flow: FlowBackend, image0: np.ndarray, image1: np.ndarray, points: np.ndarray,
+          intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Where points of image0 went in image1 by dense flow; (points1 (N, 2), inside-image mask (N,))."""
     p1 = points + sample_flow(flow.flow(image0, image1), points)
-    keep = (
+    inside = (
         np.all(np.isfinite(p1), axis=1)
         & (p1[:, 0] >= 0) & (p1[:, 0] <= intr.width - 1)
         & (p1[:, 1] >= 0) & (p1[:, 1] <= intr.height - 1)
     )
-    if forward_backward_px is not None and keep.any():
-        back = p1 + sample_flow(flow.flow(image1, image0), p1)
-        keep &= np.linalg.norm(back - points, axis=1) <= forward_backward_px
-    return p1, keep
+    return p1, inside
 
 
 def observe(scene_map, sensor_image: np.ndarray, world_from_est: np.ndarray, intrinsics: Intrinsics, epsilon: float,
@@ -162,7 +170,13 @@ def observe(scene_map, sensor_image: np.ndarray, world_from_est: np.ndarray, int
         sw.finish()
         return obs
     with sw.stage("flow"):
-        p_sensor, keep = track(flow, obs.render, sensor_image, pts, intrinsics, settings.forward_backward_px)
+        p_sensor, keep = track(flow, obs.render, sensor_image, pts, intrinsics)
+        if settings.forward_backward_px is not None and keep.any():
+            # Forward-backward consistency; the round trip's residual over all tracked points also measures
+            # the flow's noise on this frame (robust per-axis sigma of one flow: the round trip adds two).
+            round_trip = p_sensor + sample_flow(flow.flow(sensor_image, obs.render), p_sensor) - pts
+            obs.extras["flow_noise_px"] = float(1.4826 * np.median(np.abs(round_trip[keep])) / np.sqrt(2.0))
+            keep &= np.linalg.norm(round_trip, axis=1) <= settings.forward_backward_px
     obs.points, obs.points_sensor = pts[keep], p_sensor[keep]
     k = int(keep.sum())
     obs.extras["n_flow_consistent"] = k

@@ -42,7 +42,8 @@ class LightConfig:
     """VERF-Light parameters (one set for every scene)."""
 
     sigma_px: float = 0.5
-    """Standard deviation of the flow-magnitude difference in the normal CDF, pixels (the paper's 0.5)."""
+    """Standard deviation of the flow-magnitude difference in the normal CDF, pixels (the paper's 0.5). Beyond the
+    paper, a frame whose flow is noisier (measured from the forward-backward round trip) uses its own noise."""
     cutoff: float = 0.5
     """Accept the estimate when confidence >= cutoff."""
     compensate_rotation: bool = True
@@ -139,11 +140,13 @@ class VerfLight(ObservingMonitor):
                                   - r_inf, axis=1)
             v_test = np.linalg.norm(project_onto_epipolar_lines(F, r, p_test[keep]) - r_inf, axis=1)
             shift = float(np.median(v_test))
-            extras = {"median_flow_gt_px": float(np.median(v_gt)), "median_flow_test_px": shift}
-            need_px = cfg.min_epsilon_shift_sigma * cfg.sigma_px
+            # The flow's noise on this frame, when it exceeds the configured sigma (noise, blur, compression).
+            sigma = max(cfg.sigma_px, float(obs.extras.get("flow_noise_px", 0.0)))
+            extras = {"median_flow_gt_px": float(np.median(v_gt)), "median_flow_test_px": shift, "sigma_px": sigma}
+            need_px = cfg.min_epsilon_shift_sigma * sigma
             if shift < need_px:
                 return unverified(self.name, eps, f"cannot verify at this epsilon: an epsilon move shifts the image by "
                                   f"{shift:.2f} px; at least {need_px:g} px is needed", cfg.cutoff,
                                   n_final=n2, times=sw.finish(), extras=extras, **common)
-            q = float(np.mean(ndtr((v_test - v_gt) / cfg.sigma_px)))
+            q = float(np.mean(ndtr((v_test - v_gt) / sigma)))
         return decided(self.name, q, cfg.cutoff, eps, n_final=n2, times=sw.finish(), extras=extras, **common)
