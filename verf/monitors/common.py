@@ -30,9 +30,11 @@ class FlowSettings:
     raft_weights: str | None = None
     """Local path of torchvision RAFT weights (.pth); needed only for backend raft."""
     features: FeatureConfig = field(default_factory=FeatureConfig)
-    forward_backward_px: float | None = 1.0
-    """Drop a point whose flow render -> sensor -> render does not return within this many pixels
-    (None: no backward flow). Occlusions, specular spots and mismatched texture fail it."""
+    forward_backward_px: float | None = 0.7
+    """Forward-backward consistency (Sundaram, Brox and Keutzer 2010): drop a point whose flow w (render ->
+    sensor) and backward flow w' (sensor -> render, at the point's target) give |w + w'|^2 >
+    forward_backward_px^2 + 0.01 (|w|^2 + |w'|^2): about 0.7 px for small motion, 10 % of it for large.
+    Occlusions, specular spots and mismatched texture fail it. None: no backward flow."""
     min_consistent_fraction: float = 0.2
     """Fewer forward-backward-consistent points than this fraction of the features: cannot verify
     (the image does not show what the map shows at the estimate)."""
@@ -58,8 +60,9 @@ class SensorGateConfig:
     """Most pixels at grey level >= 250 (over-exposed, dazzled by the sun)."""
     min_textured_fraction: float = 0.01
     """Fewest pixels with a Sobel gradient above 40 levels (blurred, defocused, fogged)."""
-    min_corners: int = 8
-    """Fewest FAST corners (threshold 12 levels) on the sensor image itself."""
+    min_corners: int = 20
+    """Fewest FAST corners (threshold 6 levels) on the sensor image itself (low-contrast terrain from 300 m
+    gives at least 170; a 40 px motion blur gives 0)."""
     max_noise_levels: float = 16.0
     """Most pixel noise, grey levels (Immerkaer's estimator: the mean absolute response of a Laplacian
     difference that cancels linear image structure). Sharp, textured photos give at most 7."""
@@ -96,7 +99,7 @@ def sensor_gate(image: np.ndarray, config: SensorGateConfig) -> str | None:
     noise = _noise_levels(gray)
     if noise > config.max_noise_levels:
         return f"the sensor image is too noisy (noise about {noise:.0f} grey levels > {config.max_noise_levels:g})"
-    corners = len(cv2.FastFeatureDetector_create(threshold=12).detect(gray))
+    corners = len(cv2.FastFeatureDetector_create(threshold=6).detect(gray))
     if corners < config.min_corners:
         return f"too few corners on the sensor image ({corners} < {config.min_corners})"
     return None
@@ -174,9 +177,12 @@ def observe(scene_map, sensor_image: np.ndarray, world_from_est: np.ndarray, int
         if settings.forward_backward_px is not None and keep.any():
             # Forward-backward consistency; the round trip's residual over all tracked points also measures
             # the flow's noise on this frame (robust per-axis sigma of one flow: the round trip adds two).
-            round_trip = p_sensor + sample_flow(flow.flow(sensor_image, obs.render), p_sensor) - pts
+            w = p_sensor - pts
+            w_back = sample_flow(flow.flow(sensor_image, obs.render), p_sensor)
+            round_trip = w + w_back
             obs.extras["flow_noise_px"] = float(1.4826 * np.median(np.abs(round_trip[keep])) / np.sqrt(2.0))
-            keep &= np.linalg.norm(round_trip, axis=1) <= settings.forward_backward_px
+            keep &= (np.sum(round_trip**2, axis=1)
+                     <= settings.forward_backward_px**2 + 0.01 * (np.sum(w**2, axis=1) + np.sum(w_back**2, axis=1)))
     obs.points, obs.points_sensor = pts[keep], p_sensor[keep]
     k = int(keep.sum())
     obs.extras["n_flow_consistent"] = k
