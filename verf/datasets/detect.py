@@ -17,12 +17,16 @@ def detect_format(path: str | Path, factor: int = 8) -> str:
     A scene with both the LLFF ``images_{factor}`` and ``images_nex`` is read as LLFF.
     """
     p = Path(path)
+    if p.is_file() and p.name == "cameras.json":
+        return "inria_cameras"
     if p.is_file() and p.suffix.lower() == ".json":
         return "transforms_json"
     if not p.is_dir():
         raise DatasetError(f"dataset path {p} does not exist")
     if (p / "transforms.json").is_file():
         return "transforms_json"
+    if (p / "cameras.json").is_file():
+        return "inria_cameras"
     llff_images = p / ("images" if factor in (None, 1) else f"images_{factor}")
     if (p / "poses_bounds.npy").is_file() and llff_images.is_dir():
         return "llff"
@@ -40,6 +44,10 @@ def load_dataset(path: str | Path, **kwargs: Any) -> PosedImages:
     fmt = detect_format(path, factor=kwargs.get("factor", 8))
     if fmt == "transforms_json":
         return load_transforms_json(path, **kwargs)
+    if fmt == "inria_cameras":
+        from verf.datasets.inria_cameras import load_inria_cameras
+
+        return load_inria_cameras(path, **{k: v for k, v in kwargs.items() if k == "images_dir"})
     if fmt == "llff":
         return load_llff(path, **kwargs)
     return load_nex(path, **kwargs)
