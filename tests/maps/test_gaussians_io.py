@@ -14,7 +14,7 @@ from verf.camera import Intrinsics
 from verf.errors import MapLoadError
 from verf.io import load_map
 from verf.maps import detect_map_format, load_map_file
-from verf.maps.gaussians import (GaussianMap, GaussianSplats, load_ply, load_splat, save_ply, save_splat)
+from verf.maps.gaussians import (GaussianMap, GaussianRenderConfig, GaussianSplats, load_ply, load_splat, save_ply, save_splat)
 from verf.poses import look_at
 
 
@@ -220,3 +220,32 @@ def test_cli_check_with_a_real_ply(tmp_path):
                          capture_output=True, text=True, timeout=300)
     assert out.returncode in (0, 2), out.stderr[-2000:]
     assert "confidence" in out.stdout
+
+
+def test_mesh_to_splats_covers_the_mesh_with_its_colours():
+    """A textured plane converted to flat Gaussians renders like the mesh: covered, same depth, same mean colour."""
+    from verf.maps.gaussians_from_mesh import MeshToSplatsConfig, mesh_to_splats
+    from verf.maps.mesh import MeshMap, TexturedMesh
+    from verf.scenes.textures import detail_texture
+
+    V = np.array([[-1.0, -1.0, 3.0], [1.0, -1.0, 3.0], [1.0, 1.0, 3.5], [-1.0, 1.0, 3.5]])
+    mesh = TexturedMesh(V, np.array([[0, 1, 2], [0, 2, 3]]), np.full((2, 3), 0.6), detail_texture(64, np.random.default_rng(0)))
+    mm = MeshMap(mesh)
+    K = Intrinsics(60.0, 60.0, 31.5, 23.5, 64, 48)
+    cfg = MeshToSplatsConfig(pixels_per_gaussian=2.0, min_spacing=0.01, max_spacing=0.2)
+    s = mesh_to_splats(mm, np.eye(4)[None], K, cfg)
+    assert 300 < len(s) < 100_000  # spacing 2 px at 3 m: 0.08 m over 2 x 2 m
+    # Every Gaussian lies on the plane and is flat along its normal.
+    n = np.cross(V[1] - V[0], V[2] - V[0])
+    n /= np.linalg.norm(n)
+    np.testing.assert_allclose((s.means - V[0]) @ n, 0.0, atol=1e-5)
+    assert (s.scales.min(1) < 0.1 * s.scales.max(1)).all()
+    gm = GaussianMap(s, GaussianRenderConfig(background=mesh.background))
+    r = gm.render_full(K, np.eye(4))
+    d_mesh = mm.render_depth(K, np.eye(4))
+    inside = np.isfinite(d_mesh)
+    inner = inside & np.roll(inside, 3, 0) & np.roll(inside, -3, 0) & np.roll(inside, 3, 1) & np.roll(inside, -3, 1)
+    assert r.alpha[inner].min() > 0.99
+    np.testing.assert_allclose(r.depth[inner], d_mesh[inner], rtol=0.01)
+    rgb_mesh = mm.render(K, np.eye(4))
+    assert np.abs(r.rgb[inner].mean(0) - rgb_mesh[inner].mean(0)).max() < 0.03
