@@ -89,7 +89,7 @@ def evaluate(
     n_tests: int = 1000,
     seed: int = 0,
     variants: tuple[Literal["translation", "rotation"], ...] = ("translation", "rotation"),
-    methods: tuple[Literal["disparity", "verf-pnp", "verf-light", "verf-light-true-e"], ...] = ("disparity", "verf-pnp", "verf-light"),
+    methods: tuple[Literal["disparity", "verf-pnp", "verf-light", "verf-light-paper", "verf-light-true-e", "verf-fused"], ...] = ("disparity", "verf-pnp", "verf-light", "verf-fused"),
     workers: int = 0,
     flow: FlowName = "dis",
     raft_weights: str | None = None,
@@ -107,7 +107,7 @@ def evaluate(
         n_tests: Tests per variant.
         seed: Seed of the test generator and sensor noise.
         variants: translation (the paper's), rotation (adds up to 1 deg of rotation error), or both.
-        methods: Monitors to run.
+        methods: Monitors to run: verf-light-paper is VERF-Light without rotation compensation (the paper's), verf-light-true-e is given the true essential matrix (a study, not a monitor), verf-fused combines verf-light and verf-pnp.
         workers: Parallel processes (0: every core).
         flow: Dense optical flow backend for every monitor.
         raft_weights: Local torchvision RAFT weights file, for --flow raft.

@@ -70,4 +70,5 @@ def summarise(labels: np.ndarray, confidences: np.ndarray, accepted: np.ndarray)
         **asdict(c), "n": c.n, "positives": int(np.sum(labels)), "accuracy": c.accuracy,
         "auroc": auroc(labels, confidences), "ece": expected_calibration_error(labels, confidences),
         "brier": brier(labels, confidences),
+        "false_accept_rate": c.fp / max(c.fp + c.tn, 1), "false_reject_rate": c.fn / max(c.fn + c.tp, 1),
     }

@@ -21,8 +21,9 @@ from verf.errors import InvalidInputError
 from verf.evaluation.metrics import latency_stats, summarise
 
 PRETTY = {"disparity": "Disparity Check", "verf-pnp": "VERF-PnP", "verf-light": "VERF-Light",
-          "verf-light-true-e": "VERF-Light, true E"}
-COLOURS = {"disparity": "tab:gray", "verf-pnp": "tab:blue", "verf-light": "tab:orange", "verf-light-true-e": "tab:green"}
+          "verf-light-true-e": "VERF-Light, true E", "verf-light-paper": "VERF-Light (paper)", "verf-fused": "verf-fused"}
+COLOURS = {"disparity": "tab:gray", "verf-pnp": "tab:blue", "verf-light": "tab:orange", "verf-light-true-e": "tab:green",
+           "verf-light-paper": "tab:brown", "verf-fused": "tab:purple"}
 
 
 def methods_in(rows: Sequence[dict]) -> list[str]:
@@ -37,6 +38,7 @@ def summarise_rows(rows: Sequence[dict]) -> dict:
         acc = np.array([r[m + ".accepted"] for r in rows])
         s = summarise(labels, conf, acc)
         s["unverified"] = int(sum(not r[m + ".verified"] for r in rows))
+        s["coverage"] = 1.0 - s["unverified"] / max(len(rows), 1)
         lat = {st: latency_stats([r[f"{m}.t_{st}"] for r in rows]) for st in ("render", "flow", "geometry", "total")}
         lat["monitor"] = latency_stats([r[f"{m}.t_total"] - r[f"{m}.t_render"] for r in rows])
         s["latency"] = lat
@@ -71,7 +73,9 @@ def table_markdown(summary: dict) -> str:
         lines.append(f"| {label} | " + " | ".join(str(summary[m][k]) for m in methods) + " |")
     lines.append("| **Accuracy** | " + " | ".join(f"**{100 * summary[m]['accuracy']:.1f} %**" for m in methods) + " |")
     for label, k, fmt in (("AUROC", "auroc", "{:.3f}"), ("ECE (10 bins)", "ece", "{:.3f}"), ("Brier", "brier", "{:.3f}"),
-                          ("cannot verify", "unverified", "{}")):
+                          ("false-accept rate", "false_accept_rate", "{:.1%}"),
+                          ("false-reject rate", "false_reject_rate", "{:.1%}"), ("cannot verify", "unverified", "{}"),
+                          ("coverage", "coverage", "{:.1%}")):
         lines.append(f"| {label} | " + " | ".join(fmt.format(summary[m][k]) for m in methods) + " |")
     return "\n".join(lines)
 

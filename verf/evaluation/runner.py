@@ -25,9 +25,17 @@ class MonitorSet:
     pnp: PnPMonitorConfig = field(default_factory=PnPMonitorConfig)
     disparity: DisparityConfig = field(default_factory=DisparityConfig)
     methods: tuple[str, ...] = METHODS
-    """Which monitors to run, of disparity, verf-pnp, verf-light and verf-light-true-e (the paper's true-E study)."""
+    """Which monitors to run, of ALL_METHODS: disparity, verf-pnp, verf-light, verf-light-paper (no rotation
+    compensation), verf-light-true-e (the paper's true-E study) and verf-fused (needs verf-light and verf-pnp)."""
 
     def build(self, flow=None) -> dict:
+        from dataclasses import replace
+
+        from verf.errors import InvalidInputError
+        from verf.monitors.fused import FusedConfig, VerfFused
+
+        if "verf-fused" in self.methods and not {"verf-light", "verf-pnp"} <= set(self.methods):
+            raise InvalidInputError("verf-fused combines verf-light and verf-pnp: list both among the methods")
         out = {}
         for m in self.methods:
             if m == "disparity":
@@ -36,11 +44,16 @@ class MonitorSet:
                 out[m] = VerfPnP(self.pnp, flow=flow)
             elif m in ("verf-light", "verf-light-true-e"):
                 out[m] = VerfLight(self.light, flow=flow)
+            elif m == "verf-light-paper":
+                out[m] = VerfLight(replace(self.light, compensate_rotation=False), flow=flow)
+            elif m == "verf-fused":
+                out[m] = VerfFused(FusedConfig(light=self.light, pnp=self.pnp), flow=flow)
             else:
-                from verf.errors import InvalidInputError
-
-                raise InvalidInputError(f"unknown method {m!r}; choose from {METHODS + ('verf-light-true-e',)}")
+                raise InvalidInputError(f"unknown method {m!r}; choose from {ALL_METHODS}")
         return out
+
+
+ALL_METHODS = METHODS + ("verf-light-paper", "verf-light-true-e", "verf-fused")
 
 
 _STATE: dict = {}
@@ -89,7 +102,7 @@ def run_one(test: TestCase) -> dict:
         "error_over_epsilon": test.position_error / test.epsilon, "rotation_error_deg": test.rotation_error_deg,
         "label": bool(test.label), "altitude": source.altitude_of(test.view),
     }
-    names = list(monitors)
+    names = [m for m in monitors if m != "verf-fused"]  # verf-fused combines the verdicts of two of them
     frame_monitors = [monitors[m] for m in names]
     if "verf-light-true-e" in monitors:  # the paper's true-E study: the same monitor, given the exact gt_from_est
         from verf.monitors.light import VerfLight, known_relative_pose
@@ -99,6 +112,10 @@ def run_one(test: TestCase) -> dict:
         frame_monitors[names.index("verf-light-true-e")] = VerfLight(
             m.config, flow=m.flow, relative_pose=known_relative_pose(gt_from_est, m.config.essential.threshold_px))
     verdicts = check_frame(frame_monitors, image, test.world_from_est, intr, test.epsilon, source.map)
+    if "verf-fused" in monitors:
+        names.append("verf-fused")
+        verdicts.append(monitors["verf-fused"].combine(verdicts[names.index("verf-light")],
+                                                       verdicts[names.index("verf-pnp")]))
     for name, v in zip(names, verdicts):
         p = name + "."
         row[p + "confidence"] = v.confidence

@@ -1,0 +1,139 @@
+"""verf-fused: one calibrated probability from VERF-Light, VERF-PnP and the estimated rotation error.
+
+A logistic model on a few features of the two verdicts (each monitor's confidence and whether it
+could verify, VERF-PnP's offset in epsilon, the estimated rotation error). Its coefficients are
+fitted on the built-in synthetic scenes only and ship with the package
+(``fused_calibration.json``); ``python -m verf.evaluation.fit_fusion RUN_FOLDER...`` refits them
+from evaluation run folders. It also carries a split-conformal threshold: on the calibration
+scenes, at most ``alpha`` of the estimates whose error is at least epsilon score above it, so
+accepting only above it bounds the false-accept rate by ``alpha`` for frames exchangeable with
+the calibration set (docs/protocol.md says how this holds up on scenes it never saw).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+
+from verf.errors import InvalidInputError
+from verf.monitors.base import Verdict, unverified
+from verf.monitors.common import check_frame
+from verf.monitors.light import LightConfig, VerfLight
+from verf.monitors.pnp import PnPMonitorConfig, VerfPnP
+
+FEATURES = ("light_confidence", "light_verified", "pnp_confidence", "pnp_verified", "pnp_offset_eps",
+            "rotation_deg")
+
+
+def feature_vector(light_confidence: float, light_verified: bool, pnp_confidence: float, pnp_verified: bool,
+                   pnp_offset_eps: float | None, rotation_deg: float | None) -> np.ndarray:
+    """The model's inputs; a monitor that could not verify contributes zeros and its flag."""
+    d = pnp_offset_eps if (pnp_verified and pnp_offset_eps is not None and math.isfinite(pnp_offset_eps)) else 0.0
+    rot = rotation_deg if (rotation_deg is not None and math.isfinite(rotation_deg)) else 0.0
+    return np.array([light_confidence if light_verified else 0.0, float(light_verified),
+                     pnp_confidence if pnp_verified else 0.0, float(pnp_verified), min(d, 4.0), min(rot, 5.0)])
+
+
+def features(light: Verdict, pnp: Verdict) -> np.ndarray:
+    """The model's inputs from the two verdicts on one frame."""
+    d = pnp.offset_norm / pnp.epsilon if pnp.offset_norm is not None else None
+    rot = pnp.rotation_error_deg if pnp.verified else (light.rotation_error_deg if light.verified else None)
+    return feature_vector(light.confidence, light.verified, pnp.confidence, pnp.verified, d, rot)
+
+
+@dataclass(frozen=True)
+class FusionCalibration:
+    """A fitted logistic model and its conformal threshold."""
+
+    weights: tuple[float, ...]
+    bias: float
+    conformal_threshold: float
+    """Accept only above this probability to bound the false-accept rate by ``alpha``."""
+    alpha: float
+    fitted_on: tuple[str, ...] = ()
+    """The run folders (scenes) the model was fitted on."""
+    n_calibration: int = 0
+
+    def probability(self, x: np.ndarray) -> float:
+        z = float(np.dot(self.weights, x) + self.bias)
+        return 1.0 / (1.0 + math.exp(-z)) if z > -700 else 0.0
+
+    @staticmethod
+    def load(path: str | Path | None = None) -> "FusionCalibration":
+        """The shipped calibration, or one written by ``verf.evaluation.fit_fusion``."""
+        try:
+            text = (Path(path).read_text() if path is not None
+                    else resources.files("verf.monitors").joinpath("fused_calibration.json").read_text())
+            d = json.loads(text)
+            cal = FusionCalibration(tuple(float(w) for w in d["weights"]), float(d["bias"]),
+                                    float(d["conformal_threshold"]), float(d["alpha"]), tuple(d.get("fitted_on", ())),
+                                    int(d.get("n_calibration", 0)))
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            raise InvalidInputError(f"cannot read the fusion calibration {path or 'shipped with verf'}: {e}") from None
+        if len(cal.weights) != len(FEATURES) or not all(math.isfinite(w) for w in (*cal.weights, cal.bias)):
+            raise InvalidInputError(f"the fusion calibration must hold {len(FEATURES)} finite weights ({FEATURES})")
+        return cal
+
+    def to_json(self) -> str:
+        return json.dumps({"features": FEATURES, "weights": list(self.weights), "bias": self.bias,
+                           "conformal_threshold": self.conformal_threshold, "alpha": self.alpha,
+                           "fitted_on": list(self.fitted_on), "n_calibration": self.n_calibration}, indent=2)
+
+
+@dataclass(frozen=True)
+class FusedConfig:
+    """verf-fused: the two monitors it combines and how it decides."""
+
+    operating_point: str = "calibrated"
+    """calibrated: accept when the fused probability >= 0.5; conformal: accept only above the conformal threshold
+    (false-accept rate at most alpha on frames like the calibration scenes)."""
+    calibration: str | None = None
+    """A calibration file from `python -m verf.evaluation.fit_fusion` (None: the one shipped with verf)."""
+    light: LightConfig = field(default_factory=LightConfig)
+    pnp: PnPMonitorConfig = field(default_factory=PnPMonitorConfig)
+
+
+class VerfFused:
+    """Runs VERF-Light and VERF-PnP on a frame (sharing their first step) and fuses their verdicts."""
+
+    name = "verf-fused"
+
+    def __init__(self, config: FusedConfig = FusedConfig(), flow=None):
+        if config.operating_point not in ("calibrated", "conformal"):
+            raise InvalidInputError(f"operating_point must be calibrated or conformal, got {config.operating_point!r}")
+        self.config = config
+        self.calibration = FusionCalibration.load(config.calibration)
+        self.light = VerfLight(config.light, flow=flow)
+        self.pnp = VerfPnP(config.pnp, flow=flow if flow is not None else self.light.flow)
+
+    @property
+    def cutoff(self) -> float:
+        return self.calibration.conformal_threshold if self.config.operating_point == "conformal" else 0.5
+
+    def check(self, sensor_image, world_from_est, intrinsics, epsilon, scene_map) -> Verdict:
+        light, pnp = check_frame([self.light, self.pnp], sensor_image, world_from_est, intrinsics, epsilon, scene_map)
+        return self.combine(light, pnp)
+
+    def combine(self, light: Verdict, pnp: Verdict) -> Verdict:
+        """The fused verdict from the two monitors' verdicts on one frame."""
+        times = pnp.times
+        if not light.verified and not pnp.verified:
+            return unverified(self.name, light.epsilon, f"neither monitor could verify (verf-light: {light.reason}; "
+                              f"verf-pnp: {pnp.reason})", self.cutoff, n_features=light.n_features, times=times)
+        p = self.calibration.probability(features(light, pnp))
+        src = pnp if pnp.verified else light
+        return Verdict(
+            method=self.name, confidence=p, accepted=p >= self.cutoff if self.config.operating_point == "calibrated"
+            else p > self.cutoff, epsilon=light.epsilon, n_features=src.n_features, n_inliers=src.n_inliers,
+            n_final=src.n_final, direction_world=src.direction_world, offset_world=pnp.offset_world,
+            offset_norm=pnp.offset_norm, rotation_error_deg=src.rotation_error_deg,
+            corrected_world_from_cam=pnp.corrected_world_from_cam, times=times,
+            extras={"verf-light": light.confidence if light.verified else None,
+                    "verf-pnp": pnp.confidence if pnp.verified else None, "operating_point": self.config.operating_point,
+                    "threshold": self.cutoff},
+        )
