@@ -73,10 +73,11 @@ def test_demo_prints_the_table_of_its_report(tmp_path, capsys):
     from verf.evaluation.report import table_text
     import json
 
-    summary = json.loads((out / "results.json").read_text())["variants"]["translation"]["summary"]
-    assert table_text(summary) in printed and table_text(summary) in report
-    assert (out / "figures" / "confidence_translation.png").is_file()
-    assert (out / "rotation" / "report.md").is_file()
+    for variant in ("translation", "rotation"):
+        summary = json.loads((out / "results.json").read_text())["variants"][variant]["summary"]
+        assert table_text(summary) in printed and table_text(summary) in report
+        assert (out / "figures" / f"confidence_{variant}.png").is_file()
+    assert "verf evaluate runs/room --scene room --n-tests 1000" in printed
 
 
 @pytest.mark.parametrize(

@@ -151,15 +151,16 @@ def evaluate(
     return 0
 
 
-def demo(out: Path = Path("runs/demo"), n_tests: int = 220, seed: int = 0, workers: int = 0) -> int:
-    """The main job on a built-in default: build the room scene, run the protocol's tests with all three monitors, print the table.
+def demo(out: Path = Path("runs/demo"), n_tests: int = 50, seed: int = 0, workers: int = 0) -> int:
+    """The main job on a built-in default: build the room scene, run the protocol's tests with every monitor, print the table.
 
-    Needs no data download and no GPU. About two and a half minutes on two cores.
+    Needs no data download and no GPU; under a minute on two cores. The full-size run is
+    `verf evaluate runs/room --scene room --n-tests 1000` (about 25 minutes on two cores).
 
     Args:
         out: Run folder (replaced if it exists).
-        n_tests: Tests in the translation variant; the rotation variant runs half as many.
-        seed: Seed of the tests.
+        n_tests: Tests per variant (translation error only, and with up to 1 deg of rotation error too).
+        seed: Seed of the tests and the sensor noise.
         workers: Parallel processes (0: every core).
     """
     import time
@@ -170,18 +171,15 @@ def demo(out: Path = Path("runs/demo"), n_tests: int = 220, seed: int = 0, worke
     t0 = time.time()
     print("verf demo: building the built-in room scene (a textured mesh with exact ground truth) ...")
     source = SceneSource(build_scene("room"))
-    command = _command_line()
-    res = run(source, EvaluateConfig(n_tests=n_tests, seed=seed, variants=("translation",), workers=workers), out,
-              command=command, overwrite=True)
-    res_rot = run(source, EvaluateConfig(n_tests=max(1, n_tests // 2), seed=seed + 1, variants=("rotation",), workers=workers),
-                  out / "rotation", command=command + " (rotation variant)", overwrite=True)
-    print(f"\nroom scene, epsilon {source.epsilon} m, {n_tests} tests (translation error only):")
-    print(res["variants"]["translation"]["table_text"])
-    print(f"\nwith up to 1 deg of rotation error too ({max(1, n_tests // 2)} tests):")
-    print(res_rot["variants"]["rotation"]["table_text"])
-    print(f"\nreport:  {out / 'report.md'} (and {out / 'rotation' / 'report.md'})")
-    print(f"figures: {out / 'figures'}")
-    print(f"done in {time.time() - t0:.0f} s")
+    res = run(source, EvaluateConfig(n_tests=n_tests, seed=seed, workers=workers), out, command=_command_line(),
+              overwrite=True)
+    for variant, what in (("translation", "translation error only"), ("rotation", "with up to 1 deg of rotation error too")):
+        print(f"\nroom scene, epsilon {source.epsilon} m, {n_tests} tests, {what}:")
+        print(res["variants"][variant]["table_text"])
+    print(f"\nreport:  {out / 'report.md'}\nfigures: {out / 'figures'}")
+    print(f"done in {time.time() - t0:.0f} s. {n_tests} tests per variant show the method; the full-size run "
+          "(1000 tests per variant, about 25 minutes on two cores) is:\n"
+          "  verf evaluate runs/room --scene room --n-tests 1000")
     return 0
 
 
