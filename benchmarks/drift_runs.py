@@ -24,7 +24,10 @@ def main() -> int:
     ap.add_argument("--workers", type=int, default=0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", type=Path, default=ROOT / "runs" / "drift")
+    ap.add_argument("--replot", action="store_true", help="only redraw the timelines from the run folders' frames.jsonl")
     args = ap.parse_args()
+    if args.replot:
+        return replot(args)
 
     from verf.evaluation.machine import machine_info
     from verf.monitoring import MonitoringConfig
@@ -58,6 +61,20 @@ def main() -> int:
         results["runs"] = prev["runs"]
     out.write_text(json.dumps(results, indent=2, allow_nan=False) + "\n")
     print(f"wrote {out}")
+    return 0
+
+
+def replot(args) -> int:
+    from verf.monitoring.report import plot_timeline, read_jsonl
+
+    saved = json.loads((ROOT / "benchmarks" / "results" / "drift_runs.json").read_text())
+    for name in args.runs:
+        r = saved["runs"][name]
+        results = read_jsonl(args.out / name / "frames.jsonl")
+        path = args.out / name / "timeline.png"
+        plot_timeline(results, saved["config"]["methods"], r["epsilon"], r["units"], path,
+                      f"verf monitor: {name} ({len(results)} frames, epsilon {r['epsilon']:g} {r['units']})", r["events"])
+        shutil.copy(path, ROOT / "benchmarks" / "results" / "figures" / f"{name}_timeline.png")
     return 0
 
 

@@ -18,6 +18,16 @@ DECISION_COLOURS = {"accept": "#2ca02c", "reject": "#d62728", "cannot-verify": "
                     "no-estimate": "#9467bd"}
 
 
+def read_jsonl(path: Path) -> list[FrameResult]:
+    """Frame results back from a run folder's frames.jsonl."""
+    out = []
+    for line in Path(path).read_text().splitlines():
+        d = json.loads(line)
+        d.pop("state", None)
+        out.append(FrameResult(**d))
+    return out
+
+
 def write_jsonl(results: Sequence[FrameResult], path: Path) -> None:
     with open(path, "w") as f:
         for r in results:
@@ -106,18 +116,21 @@ def plot_timeline(results: Sequence[FrameResult], methods: Sequence[str], epsilo
     for i, a in enumerate(axes[:-1]):
         _shade(a, t, alert, "#d62728", 0.16, label="alert" if i == 0 else None)
         _shade(a, t, blind, "#555555", 0.22, hatch="//", label="blind" if i == 0 else None)
-    for m in methods:
+    style = {0: dict(marker="o", ms=5.5, lw=2.4, alpha=0.75, zorder=3), 1: dict(marker=".", ms=5, lw=1.1, zorder=4),
+             2: dict(marker="^", ms=3.5, lw=1.0, ls="--", zorder=5)}
+    for k, m in enumerate(methods):  # the first monitor drawn wide underneath, the next ones thin on top
         q = np.array([r.verdicts[m]["confidence"] if m in r.verdicts and r.verdicts[m]["verified"] else np.nan
                       for r in results])
-        ax.plot(t, q, "-o", ms=3.5, lw=1.3, color=COLOURS.get(m), label=f"{m} confidence")
+        ax.plot(t, q, color=COLOURS.get(m), label=f"{m} confidence", **style[k % 3])
         cv = np.array([m in r.verdicts and not r.verdicts[m]["verified"] for r in results])
         if cv.any():
-            ax.plot(t[cv], np.full(cv.sum(), -0.06), "x", ms=5, color=COLOURS.get(m), label=f"{m}: cannot verify")
+            ax.plot(t[cv], np.full(cv.sum(), -0.04 - 0.045 * k), "x", ms=5, color=COLOURS.get(m),
+                    label=f"{m}: cannot verify")
     if any(r.fused for r in results):
         q = np.array([r.fused["confidence"] if r.fused else np.nan for r in results])
         ax.plot(t, q, "-", lw=2, color=COLOURS["fused"], label="fused")
     ax.axhline(0.5, color="k", ls="--", lw=0.8, label="cut-off 0.5")
-    ax.set_ylim(-0.12, 1.05)
+    ax.set_ylim(-0.04 - 0.045 * len(methods) - 0.03, 1.05)
     ax.set_ylabel("confidence")
     ax.set_title(title, fontsize=11)
     ax.legend(loc="upper left", bbox_to_anchor=(1.005, 1.0), fontsize=9, frameon=False)
@@ -129,14 +142,15 @@ def plot_timeline(results: Sequence[FrameResult], methods: Sequence[str], epsilo
         ax2.axhline(1.0, color="#d62728", lw=1.2, label=f"epsilon = {epsilon:g} {units}".strip())
         ax2.axhline(0.8, color="#d62728", lw=0.8, ls=":", label="0.8 epsilon")
         ax2.set_ylabel("true position error\n/ epsilon")
-        ax2.set_ylim(0, max(1.3, float(np.nanmax(e)) * 1.08) if np.isfinite(e).any() else 1.3)
+        ax2.set_ylim(0, max(1.3, float(np.nanmax(e)) * 1.22) if np.isfinite(e).any() else 1.3)
         ax2.legend(loc="upper left", bbox_to_anchor=(1.005, 1.0), fontsize=9, frameon=False)
         ax2.grid(alpha=0.3)
         top = ax2.get_ylim()[1]
         for frame, label in _event_marks(events):
             if 0 <= frame < len(t):
                 ax2.axvline(t[frame], color="#1f4e9c", lw=0.9, ls="--")
-                ax2.text(t[frame], top * 0.97, " " + label, color="#1f4e9c", fontsize=8.5, va="top", ha="left")
+                ax2.text(t[frame], top * 0.985, " " + label, color="#1f4e9c", fontsize=8.5, va="top", ha="left",
+                         bbox=dict(facecolor="white", edgecolor="none", alpha=0.8, pad=0.5))
     axd = axes[-1]
     keys = [r.decision or r.status for r in results]
     for k, c in DECISION_COLOURS.items():
