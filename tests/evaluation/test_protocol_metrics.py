@@ -66,3 +66,17 @@ def test_metrics_against_hand_computed_values():
     s = summarise(labels, conf, acc)
     assert s["positives"] == 4 and s["n"] == 8
     assert np.isnan(auroc(np.ones(3, bool), np.ones(3)))
+
+
+def test_precision_coverage_rewards_ranking_and_not_constant_scores():
+    from verf.evaluation.metrics import precision_coverage
+
+    labels = np.array([True, True, False, False, True, False])
+    perfect = np.array([0.9, 0.8, 0.1, 0.2, 0.7, 0.3])
+    cov, prec, area = precision_coverage(labels, perfect)
+    np.testing.assert_allclose(cov, np.arange(1, 7) / 6)
+    assert prec.tolist() == [1.0, 1.0, 1.0, 0.75, 0.6, 0.5] and area > 0.8
+    _, _, inverted = precision_coverage(labels, 1 - perfect)
+    _, _, constant = precision_coverage(labels, np.full(6, 0.5))
+    assert inverted < constant < area
+    assert constant <= np.mean(labels) + 1e-12  # ties broken against the method

@@ -10,7 +10,7 @@ from typing import Literal
 from verf.evaluation.machine import machine_info
 from verf.evaluation.protocol import TestCase, generate_tests
 from verf.evaluation.report import (
-    latency_markdown, plot_confidence, plot_correction, run_folder, summarise_rows, table_markdown, table_text,
+    latency_markdown, plot_confidence, plot_correction, plot_precision_coverage, run_folder, summarise_rows, table_markdown, table_text,
     write_csv, write_json,
 )
 from verf.evaluation.runner import METHODS, MonitorSet, run_tests
@@ -49,6 +49,8 @@ def evaluate(source: EvalSource, config: EvaluateConfig, out: str | Path, comman
             write_csv(rows, tmp / f"results_{variant}.csv")
             plot_confidence(rows, source.epsilon, source.units, tmp / "figures" / f"confidence_{variant}.png",
                             f"{source.name}, {variant} variant, {len(rows)} tests, epsilon {source.epsilon:g} {source.units}")
+            plot_precision_coverage(rows, tmp / "figures" / f"precision_coverage_{variant}.png",
+                                    f"{source.name}, {variant} variant, {len(rows)} tests")
             has_corr = plot_correction(rows, source.epsilon, source.units, tmp / "figures" / f"pnp_correction_{variant}.png")
             results["variants"][variant] = {"summary": summary, "table_markdown": table_markdown(summary),
                                             "table_text": table_text(summary), "rows": rows, "has_correction_figure": has_corr}
@@ -70,7 +72,8 @@ def report_markdown(results: dict) -> str:
         s = v["summary"]
         lines += [f"## Variant: {variant}", "", v["table_markdown"], "", "As printed by the command:", "", "```text",
                   v["table_text"], "```", "",
-                  f"![confidence against error](figures/confidence_{variant}.png)", ""]
+                  f"![confidence against error](figures/confidence_{variant}.png)", "",
+                  f"![precision against coverage](figures/precision_coverage_{variant}.png)", ""]
         extra = []
         for meth, ms in s.items():
             if "direction_error_deg_median" in ms:

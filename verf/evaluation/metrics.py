@@ -72,3 +72,22 @@ def summarise(labels: np.ndarray, confidences: np.ndarray, accepted: np.ndarray)
         "brier": brier(labels, confidences),
         "false_accept_rate": c.fp / max(c.fp + c.tn, 1), "false_reject_rate": c.fn / max(c.fn + c.tp, 1),
     }
+
+
+def precision_coverage(labels: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """Accuracy of the accepted answers as the confidence cut-off sweeps from high to low.
+
+    Returns (coverage (N,), precision (N,), area under the precision-coverage curve): accepting
+    the k most confident estimates gives coverage k / N and precision = the fraction of them whose
+    error is under epsilon. Ties are broken against the method (negatives first), so a constant
+    score earns only the base rate.
+    """
+    labels = np.asarray(labels, bool)
+    scores = np.asarray(scores, float)
+    if labels.size == 0:
+        return np.zeros(0), np.zeros(0), 0.0
+    order = np.lexsort((labels, -scores))  # by score descending, negatives first within a tie
+    hits = np.cumsum(labels[order])
+    k = np.arange(1, labels.size + 1)
+    coverage, precision = k / labels.size, hits / k
+    return coverage, precision, float(np.mean(precision))

@@ -18,7 +18,7 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from verf.errors import InvalidInputError
-from verf.evaluation.metrics import latency_stats, summarise
+from verf.evaluation.metrics import latency_stats, precision_coverage, summarise
 
 PRETTY = {"disparity": "Disparity Check", "verf-pnp": "VERF-PnP", "verf-light": "VERF-Light",
           "verf-light-true-e": "VERF-Light, true E", "verf-light-paper": "VERF-Light (paper)", "verf-fused": "verf-fused"}
@@ -39,6 +39,7 @@ def summarise_rows(rows: Sequence[dict]) -> dict:
         s = summarise(labels, conf, acc)
         s["unverified"] = int(sum(not r[m + ".verified"] for r in rows))
         s["coverage"] = 1.0 - s["unverified"] / max(len(rows), 1)
+        s["precision_coverage_auc"] = precision_coverage(labels, conf)[2]
         lat = {st: latency_stats([r[f"{m}.t_{st}"] for r in rows]) for st in ("render", "flow", "geometry", "total")}
         lat["monitor"] = latency_stats([r[f"{m}.t_total"] - r[f"{m}.t_render"] for r in rows])
         s["latency"] = lat
@@ -75,7 +76,8 @@ def table_markdown(summary: dict) -> str:
     for label, k, fmt in (("AUROC", "auroc", "{:.3f}"), ("ECE (10 bins)", "ece", "{:.3f}"), ("Brier", "brier", "{:.3f}"),
                           ("false-accept rate", "false_accept_rate", "{:.1%}"),
                           ("false-reject rate", "false_reject_rate", "{:.1%}"), ("cannot verify", "unverified", "{}"),
-                          ("coverage", "coverage", "{:.1%}")):
+                          ("coverage", "coverage", "{:.1%}"),
+                          ("precision-coverage area", "precision_coverage_auc", "{:.3f}")):
         lines.append(f"| {label} | " + " | ".join(fmt.format(summary[m][k]) for m in methods) + " |")
     return "\n".join(lines)
 
@@ -130,6 +132,30 @@ def plot_confidence(rows: Sequence[dict], epsilon: float, units: str, path: Path
     axes[0][0].set_ylabel("confidence that error < epsilon")
     axes[0][0].legend(loc="center right", fontsize=7)
     fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def plot_precision_coverage(rows: Sequence[dict], path: Path, title: str) -> None:
+    """Accuracy of the accepted answers against the fraction accepted, as the confidence cut-off sweeps."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    labels = np.array([r["label"] for r in rows])
+    fig, ax = plt.subplots(figsize=(5.0, 3.8))
+    for m in methods_in(rows):
+        cov, prec, area = precision_coverage(labels, np.array([r[m + ".confidence"] for r in rows]))
+        ax.plot(cov, prec, color=COLOURS.get(m, "k"), label=f"{PRETTY.get(m, m)} (area {area:.3f})")
+    ax.axhline(np.mean(labels), color="k", ls=":", lw=0.8, label="fraction within epsilon")
+    ax.set_xlabel("coverage (fraction of estimates accepted)")
+    ax.set_ylabel("precision (accepted and within epsilon)")
+    ax.set_ylim(0, 1.02)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="lower left")
+    ax.set_title(title, fontsize=9)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
