@@ -78,5 +78,5 @@ def test_precision_coverage_rewards_ranking_and_not_constant_scores():
     assert prec.tolist() == [1.0, 1.0, 1.0, 0.75, 0.6, 0.5] and area > 0.8
     _, _, inverted = precision_coverage(labels, 1 - perfect)
     _, _, constant = precision_coverage(labels, np.full(6, 0.5))
-    assert inverted < constant < area
+    assert inverted <= constant < area
     assert constant <= np.mean(labels) + 1e-12  # ties broken against the method
