@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import platform
+import sys
 
 
 def machine_info() -> dict:
@@ -17,13 +18,9 @@ def machine_info() -> dict:
     except OSError:
         pass
     gpu = None
-    try:
-        import torch
-
-        if torch.cuda.is_available():
-            gpu = torch.cuda.get_device_name(0)
-    except ImportError:
-        pass
+    torch = sys.modules.get("torch")  # only when something already loaded it: importing torch costs seconds
+    if torch is not None and torch.cuda.is_available():
+        gpu = torch.cuda.get_device_name(0)
     import cv2
     import numpy as np
 
