@@ -183,6 +183,8 @@ def main() -> None:
     ap.add_argument("--suites", nargs="*", default=["new", "existing"], choices=["new", "existing"])
     ap.add_argument("--timeout", type=float, default=600.0, help="seconds per pytest run")
     ap.add_argument("--out", default=str(REPO / "benchmarks/results/mutation_check.json"))
+    ap.add_argument("--update", action="store_true",
+                    help="replace only the rows of the mutations run in an existing --out file (each row keeps its commit)")
     args = ap.parse_args()
 
     from verf.evaluation.machine import machine_info
@@ -207,7 +209,12 @@ def main() -> None:
             print(f"baseline {suite}/{which}: {len(deselect[(suite, which)])} failing test(s) deselected", flush=True)
         return deselect[(suite, which)]
 
+    previous = json.loads(Path(args.out).read_text()) if args.update and Path(args.out).exists() else None
+
     def write(results: list[dict], done: bool) -> dict:
+        if previous is not None:  # earlier rows first, in their order; the rows run now replace theirs
+            now = {r["name"] for r in results}
+            results = [r for r in previous["mutations"] if r["name"] not in now] + results
         applied = [r for r in results if r["status"] == "applied"]
         summary = {w: {"killed": sum(r[w]["killed"] for r in applied), "applied": len(applied)} for w in args.suites}
         if {"new", "existing"} <= set(args.suites):
@@ -216,10 +223,13 @@ def main() -> None:
         out = {
             "command": " ".join([Path(sys.executable).name, *sys.argv]),
             "commit": commit,
+            "earlier_runs": ([] if previous is None else previous.get("earlier_runs", []) + [
+                {k: previous[k] for k in ("command", "commit") if k in previous}]),
             "machine": machine_info(),
             "complete": done,
             "suites": SUITES,
-            "deselected_baseline_failures": {f"{s}/{w}": v for (s, w), v in deselect.items()},
+            "deselected_baseline_failures": {**({} if previous is None else previous["deselected_baseline_failures"]),
+                                             **{f"{s}/{w}": v for (s, w), v in deselect.items()}},
             "summary": summary,
             "mutations": results,
         }
@@ -232,7 +242,8 @@ def main() -> None:
         path = work / m.path
         original = path.read_text()
         count = original.count(m.old)
-        row = {"name": m.name, "suite": m.suite, "file": m.path, "what": m.why, "old": m.old, "new": m.new}
+        row = {"name": m.name, "suite": m.suite, "file": m.path, "what": m.why, "old": m.old, "new": m.new,
+               "commit": commit}
         if count != 1:
             row["status"] = f"not applied: the original text occurs {count} times in {m.path} at {commit[:10]}"
             results.append(row)

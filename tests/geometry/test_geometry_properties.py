@@ -71,8 +71,13 @@ def test_essential_from_pose_satisfies_the_epipolar_constraint(seed, angle, base
     lines = np.column_stack([p1, np.ones(len(p1))]) @ F.T
     normal = lines[:, :2] / np.linalg.norm(lines[:, :2], axis=1, keepdims=True)
     d = rng.uniform(0.5, 5.0, len(p1))
-    s = sampson_distance(F, p1, p2 + d[:, None] * normal)
+    q2 = p2 + d[:, None] * normal
+    s = sampson_distance(F, p1, q2)
     assert np.all(s > 0.05 * d) and np.all(s <= d * (1 + 1e-6))
+    # It is symmetric in the two images (F^T maps image 2 to lines in image 1), and strictly below d: the
+    # first-order error is shared between both images, unlike the distance to the epipolar line in image 2.
+    np.testing.assert_allclose(sampson_distance(F.T, q2, p1), s, rtol=1e-9)
+    assert np.all(s < d * (1 - 1e-6))
 
 
 @PROPS

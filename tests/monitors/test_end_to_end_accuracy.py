@@ -19,6 +19,10 @@ they must catch):
 | PnP |offset - true offset| / eps, median / p90 | - | 0.09 / 0.20 | - |
 | PnP corrected / original position error, median (error > 0.5 eps) | - | 0.07 | - |
 
+A second, smaller draw uses the protocol's rotation variant (60 tests, seed 12, up to 1 deg of rotation
+error; VERF-Light and VERF-PnP): measured accuracy 0.95 / 1.00 (0.93-0.95 / 0.95-0.98 on seeds 13, 14),
+mean confidence above 2 eps 0.004 / 0.000 (< 0.016), direction error median 3.4 / 2.6 deg.
+
 A bug that inverts a confidence, flips the direction's sign, renders the test image at the
 wrong distance or compares to the wrong epsilon moves at least one of these far past its bound.
 """
@@ -43,6 +47,7 @@ MAX_BRIER = {"verf-light": 0.09, "verf-pnp": 0.07, "disparity": 0.15}
 MIN_CONF_CLEAR_IN = {"verf-light": 0.80, "verf-pnp": 0.97, "disparity": 0.70}
 MAX_CONF_CLEAR_OUT = {"verf-light": 0.05, "verf-pnp": 0.02, "disparity": 0.12}
 MIN_COVERAGE = 0.85  # share of tests verified; room for a few honest "cannot verify" answers
+ROTATION = dict(n_tests=60, seed=12, min_accuracy=0.85, max_conf_clear_out=0.08)
 
 
 @pytest.fixture(scope="module")
@@ -54,6 +59,19 @@ def runs(tiny_scene):
     out = []
     for t in tests:
         image = scene.sensor_image(t.world_from_gt, np.random.default_rng([SEED, t.index]))
+        out.append((t, {name: m.check(image, t.world_from_est, scene.intrinsics, t.epsilon, scene.map)
+                        for name, m in monitors.items()}))
+    return out
+
+
+@pytest.fixture(scope="module")
+def rotation_runs(tiny_scene):
+    """VERF-Light and VERF-PnP on the rotation variant: (test, {method: verdict})."""
+    scene, seed = tiny_scene, ROTATION["seed"]
+    monitors = {m.name: m for m in (VerfLight(), VerfPnP())}
+    out = []
+    for t in generate_tests(scene.views, scene.epsilon, ROTATION["n_tests"], seed=seed, rotation=True):
+        image = scene.sensor_image(t.world_from_gt, np.random.default_rng([seed, t.index]))
         out.append((t, {name: m.check(image, t.world_from_est, scene.intrinsics, t.epsilon, scene.map)
                         for name, m in monitors.items()}))
     return out
@@ -146,3 +164,19 @@ def test_pnp_correction_moves_towards_the_truth(runs):
     ratio = np.array(after) / np.array(before)
     assert len(ratio) >= 40
     assert np.median(ratio) < 0.25, np.sort(ratio)
+
+
+@pytest.mark.parametrize("method", ["verf-light", "verf-pnp"])
+def test_rotation_error_in_the_estimate(rotation_runs, method):
+    """Up to 1 deg of rotation error: the decision, the clear rejects and the direction still hold."""
+    assert max(t.rotation_error_deg for t, _ in rotation_runs) > 0.5
+    labels = np.array([t.label for t, _ in rotation_runs])
+    decided = np.array([vs[method].verified and vs[method].accepted for _, vs in rotation_runs])
+    assert np.mean(decided == labels) >= ROTATION["min_accuracy"]
+    err = np.array([t.position_error / t.epsilon for t, _ in rotation_runs])
+    q = np.array([vs[method].confidence for _, vs in rotation_runs])
+    assert q[err > 2.0].mean() <= ROTATION["max_conf_clear_out"], q[err > 2.0]
+    angles = [angle_deg(vs[method].direction_world, true_offset(t)) for t, vs in rotation_runs
+              if t.position_error > 0.5 * t.epsilon and vs[method].verified and vs[method].direction_world is not None]
+    assert len(angles) >= MIN_COVERAGE * np.sum(err > 0.5)
+    assert np.median(angles) < 8.0 and np.mean(np.array(angles) < 20.0) >= 0.9, np.sort(angles)
