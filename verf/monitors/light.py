@@ -126,6 +126,10 @@ class VerfLight(ObservingMonitor):
         with sw.stage("geometry"):
             test_from_est = invert(world_from_test) @ T_est
             R_t, t_t = test_from_est[:3, :3], test_from_est[:3, 3]
+            if not np.linalg.norm(t_t) > 0:
+                return unverified(self.name, eps, f"cannot verify at this epsilon: a move of {eps:g} is below the "
+                                  "floating-point resolution of the estimate's position", cfg.cutoff,
+                                  times=sw.finish(), **common)
             # E_est,test is known exactly from the two rendered poses; it equals E_est,gt up to scale.
             F = fundamental_from_essential(essential_from_pose(R_t, t_t / np.linalg.norm(t_t)), K, K)
             keep = inside & (sampson_distance(F, pts, p_test) < cfg.essential.threshold_px)
