@@ -21,6 +21,7 @@ from collections import OrderedDict
 from dataclasses import dataclass
 
 import cv2
+import numba
 import numpy as np
 
 from verf.camera import Intrinsics, pixel_grid, real_number
@@ -247,32 +248,55 @@ class MeshMap:
         out[~hit] = np.asarray(m.background, dtype=np.float32)
         idx = np.nonzero(hit)[0]
         if idx.size:
-            f = prim[idx]
-            p = T[:3, 3] + d[idx] * depth[idx, None]
-            ax = self._axis[f]
-            # Planar coordinates on the face's dominant world plane.
-            a = np.where(ax == 0, p[:, 1], p[:, 0])
-            b = np.where(ax == 2, p[:, 1], p[:, 2])
-            footprint = depth[idx] * np.linalg.norm(d[idx], axis=1) / intrinsics.fx  # world units per pixel
-            # Foreshortening: a grazing surface has a larger footprint along one axis.
-            cos_inc = np.abs(np.einsum("ij,ij->i", self._normals[f], d[idx])) / np.linalg.norm(d[idx], axis=1)
-            footprint = np.maximum(footprint / np.maximum(cos_inc, 0.2), 1e-12)
-            detail = np.zeros((idx.size, 3), dtype=np.float32)
-            off = m.face_texture_offset[f]
-            for layer in m.layers:
-                c, s = np.cos(np.radians(layer.rotation_deg)), np.sin(np.radians(layer.rotation_deg))
-                ua = (c * a - s * b) * layer.texels_per_unit + layer.offset[0] + off[:, 0]
-                vb = (s * a + c * b) * layer.texels_per_unit + layer.offset[1] + off[:, 1]
-                ua = np.mod(ua, self._tex_size).astype(np.float32)
-                vb = np.mod(vb, self._tex_size).astype(np.float32)
-                sample = _sample_points(self._tex, ua, vb)
-                texel = 1.0 / layer.texels_per_unit
-                # Fully visible when a texel spans >= 2 pixels, gone below 0.7 pixel.
-                alpha = np.clip((texel / footprint - 0.7) / 1.3, 0.0, 1.0).astype(np.float32)
-                detail += (layer.weight * alpha)[:, None] * sample
-            colour = self._face_colour[f] * (1.0 + m.texture_contrast * detail)
-            out[idx] = colour
-        return np.clip(out, 0.0, 1.0).reshape(intrinsics.height, intrinsics.width, 3)
+            layers = np.array([[l.texels_per_unit, l.weight, l.offset[0], l.offset[1], np.radians(l.rotation_deg)]
+                               for l in m.layers], dtype=np.float64)
+            _shade(out, idx, prim, np.ascontiguousarray(T[:3, 3], dtype=np.float64), d, depth, self._axis,
+                   self._normals, np.ascontiguousarray(m.face_texture_offset, dtype=np.float64), layers, self._tex,
+                   self._face_colour, float(m.texture_contrast), float(intrinsics.fx))
+        return out.reshape(intrinsics.height, intrinsics.width, 3)
+
+
+@numba.njit(cache=True, nogil=True)
+def _shade(out, idx, prim, origin, d, depth, axis, normals, face_offset, layers, tex, face_colour, contrast, fx):
+    """Shade the hit pixels in place: face colour times (1 + texture detail), clipped to [0, 1].
+
+    Texture lies on each face's dominant world plane, sampled bilinearly with wrap-around at
+    several scales; a layer whose texels are smaller than the pixel footprint (foreshortened
+    by the incidence angle) fades out, like mip-mapping. A compiled loop, because the same
+    arithmetic in numpy makes a dozen full-image temporaries per layer (it was 60 % of a render).
+    """
+    size = tex.shape[0]
+    for j in range(idx.size):
+        i = idx[j]
+        f = prim[i]
+        dx, dy, dz = d[i, 0], d[i, 1], d[i, 2]
+        t = depth[i]
+        px, py, pz = origin[0] + dx * t, origin[1] + dy * t, origin[2] + dz * t
+        ax = axis[f]
+        a = py if ax == 0 else px
+        b = py if ax == 2 else pz
+        dn = np.sqrt(dx * dx + dy * dy + dz * dz)
+        cos_inc = abs(normals[f, 0] * dx + normals[f, 1] * dy + normals[f, 2] * dz) / dn
+        footprint = max(t * dn / fx / max(cos_inc, 0.2), 1e-12)  # world units per pixel
+        r = g = bl = 0.0
+        for k in range(layers.shape[0]):
+            tpu, weight = layers[k, 0], layers[k, 1]
+            c, s = np.cos(layers[k, 4]), np.sin(layers[k, 4])
+            ua = np.float32(((c * a - s * b) * tpu + layers[k, 2] + face_offset[f, 0]) % size)
+            vb = np.float32(((s * a + c * b) * tpu + layers[k, 3] + face_offset[f, 1]) % size)
+            x0, y0 = int(np.floor(ua)), int(np.floor(vb))
+            wx, wy = ua - x0, vb - y0
+            x0, y0 = x0 % size, y0 % size
+            x1, y1 = (x0 + 1) % size, (y0 + 1) % size
+            # Fully visible when a texel spans >= 2 pixels, gone below 0.7 pixel.
+            alpha = min(max(((1.0 / tpu) / footprint - 0.7) / 1.3, 0.0), 1.0) * weight
+            w00, w01, w10, w11 = (1 - wx) * (1 - wy), wx * (1 - wy), (1 - wx) * wy, wx * wy
+            r += alpha * (w00 * tex[y0, x0, 0] + w01 * tex[y0, x1, 0] + w10 * tex[y1, x0, 0] + w11 * tex[y1, x1, 0])
+            g += alpha * (w00 * tex[y0, x0, 1] + w01 * tex[y0, x1, 1] + w10 * tex[y1, x0, 1] + w11 * tex[y1, x1, 1])
+            bl += alpha * (w00 * tex[y0, x0, 2] + w01 * tex[y0, x1, 2] + w10 * tex[y1, x0, 2] + w11 * tex[y1, x1, 2])
+        out[i, 0] = min(max(face_colour[f, 0] * (1.0 + contrast * r), 0.0), 1.0)
+        out[i, 1] = min(max(face_colour[f, 1] * (1.0 + contrast * g), 0.0), 1.0)
+        out[i, 2] = min(max(face_colour[f, 2] * (1.0 + contrast * bl), 0.0), 1.0)
 
 
 def save_mesh(mesh: TexturedMesh, path: str | os.PathLike) -> None:
