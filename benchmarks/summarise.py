@@ -26,6 +26,120 @@ def machine_line(m: dict) -> str:
     return f"{m['cpu']}, {m['cores']} cores, GPU: {m.get('gpu') or 'none'}"
 
 
+def pct(x) -> str:
+    return "-" if x is None else f"{100 * x:.1f} %"
+
+
+def round_two() -> list[str]:
+    """This round's results: hardened monitors, fusion, faults, fuzzing, runs, splat maps, mutations."""
+    out = ["# This round", ""]
+    r = load("round2_tables.json")
+    if r is not None:
+        out += ["## Scene tables with this round's monitors", "",
+                "Sensor gate, forward-backward flow, resolution checks, verf-fused. "
+                f"Command per row: `{r['command']}`. {r['note']}", "",
+                "| scene, variant (tests) | method | accuracy | AUROC | ECE | false accepts | false rejects | coverage "
+                "| precision-coverage area |", "|---|---|---|---|---|---|---|---|---|"]
+        for run in r["runs"]:
+            for m, ms in run["summary"].items():
+                out.append(f"| {run['scene']}, {run['variant']} ({ms['n']}) | {m} | {pct(ms['accuracy'])} | "
+                           f"{ms['auroc']:.3f} | {ms['ece']:.3f} | {pct(ms['false_accept_rate'])} | "
+                           f"{pct(ms['false_reject_rate'])} | {pct(ms['coverage'])} | {ms['precision_coverage_auc']:.3f} |")
+        out += [f"Machine: {machine_line(r['machine'])}.", ""]
+    fe = load("fused_eval.json")
+    if fe is not None:
+        cal = fe["calibration"]
+        out += ["## verf-fused: fitted on the built-in scenes, scored on scenes it never saw", "",
+                f"Command: `{fe['command']}`  ", f"Machine: {machine_line(fe['machine'])}", "",
+                f"Fitted on {', '.join(cal['fitted_on'])} ({cal['n_calibration']} tests; half fit the logistic model, "
+                f"half set the conformal threshold {cal['conformal_threshold']:.4f} at alpha {cal['alpha']:g}).", "",
+                "| run folder | role | tests | accuracy | AUROC | ECE | Brier | false accepts (0.5) | false accepts "
+                "(conformal) | positives accepted (conformal) |", "|---|---|---|---|---|---|---|---|---|---|"]
+        for name, r in fe["folders"].items():
+            out.append(f"| {name} | {r['role']} | {r['n']} | {pct(r['accuracy'])} | {r['auroc']:.3f} | {r['ece']:.3f} | "
+                       f"{r['brier']:.3f} | {pct(r['false_accept_rate'])} | {pct(r['conformal_false_accept_rate'])} | "
+                       f"{pct(r['conformal_accept_rate_of_positives'])} |")
+        out.append("")
+    f = load("faults.json")
+    if f is not None:
+        out += ["## Fault injection", "", f"Command: `{f['command']}`  ", f"Machine: {machine_line(f['machine'])}; "
+                f"{f['n_tests_per_source']} protocol tests per source, each with every fault; wall time "
+                f"{f['wall_seconds'] / 60:.0f} min.", "",
+                "FAR: accepted while the error is at least epsilon, over those tests; for faults marked (any), the "
+                "image no longer shows the true pose, so the figure is the accept rate over all tests. The bar: "
+                "no fault raises the false-accept rate above the clean one, and (any) faults are never accepted.", ""]
+        for src, v in f["per_source"].items():
+            out += [f"### {src}", "", v["table_markdown"], "",
+                    f"Bar failures: {', '.join(f['bar_failures'][src]) or 'none'}", ""]
+    z = load("fuzz.json")
+    if z is not None:
+        c = z["counts"]
+        out += ["## Fuzzing the public boundary", "", f"Command: `{z['command']}`  ",
+                f"Machine: {machine_line(z['machine'])}; {z['seconds'] / 60:.0f} min; "
+                f"{z['examples_total']} examples ({z['monitor_check_calls']} monitor checks), complete: {z['complete']}", "",
+                "| untyped exceptions | non-finite numbers in a verdict | broken invariants | constant frames accepted "
+                "| CLI tracebacks |", "|---|---|---|---|---|",
+                f"| {c['untyped_exceptions']} | {c['non_finite_verdicts']} | {c['invariant_violations']} | "
+                f"{c['constant_frame_accepts']} | {c['cli_tracebacks']} |", ""]
+    d = load("drift_runs.json")
+    if d is not None:
+        out += ["## Monitoring a run: built-in drift runs", "", f"Command: `{d['command']}`  ",
+                f"Machine: {machine_line(d['machine'])}", "",
+                "| run | frames | bad spans (peak error) | detection delay | frames to clear | false alarms per 100 "
+                "frames under 0.8 eps | missed | dropout reported blind | bar |", "|---|---|---|---|---|---|---|---|---|"]
+        for name, run in d["runs"].items():
+            sc = run["score"]
+            spans = ", ".join(f"{b['first_frame']}-{b['last_frame']} ({b['peak_error_over_epsilon']:.2f} eps)"
+                              for b in sc["bad_spans"])
+            out.append(f"| {name} | {run['frames']} | {spans} | {sc['detection_delay_frames']} | {sc['frames_to_clear']} "
+                       f"| {sc['false_alarms_per_100_frames']:.1f} | {sc['missed_spans']} | "
+                       f"{sc['dropout']['reported_blind']} | {'passed' if run['bar']['passed'] else 'failed'} |")
+        out += ["", "![room-drift](results/figures/room-drift_timeline.png)", "",
+                "![terrain-drift](results/figures/terrain-drift_timeline.png)", ""]
+    g = load("gaussians_render.json")
+    if g is not None:
+        out += ["## Gaussian-splat maps", "", f"Render time, command: `{g['command']}`  ",
+                f"Machine: {machine_line(g['machine'])} (shared with other jobs while it ran)", "",
+                "| Gaussians | threads | median (s) | peak memory (MB) |", "|---|---|---|---|"]
+        for x in g["renders"]:
+            out.append(f"| {x['gaussians']} | {x['threads']} | {x['median_s']:.2f} | {x['peak_rss_mb']:.0f} |")
+        v = g.get("verf_light_check_300k")
+        if v:
+            out += ["", f"A full VERF-Light check with {v['gaussians']} Gaussians: median {v['median_s']:.2f} s."]
+        out += ["", "![render time](results/gaussians_render.png)", "",
+                "The real files (INRIA `.ply`, web `.splat`) rendered from views around their centroid:", "",
+                "![ply](results/gaussians_real_point_cloud_iter7000.png)", "", "![splat](results/gaussians_real_model.png)", ""]
+        for scene in ("room", "terrain"):
+            t = load(f"gaussians/{scene}_splat_results.json")
+            if t is None:
+                continue
+            for variant, vv in t["variants"].items():
+                out += [f"### {scene} with the splat map ({t['source'].get('map', '')}), {variant}", "",
+                        f"Command: `{t['command']}`", "", vv["table_markdown"], ""]
+    mc = load("mutation_check.json")
+    if mc is not None:
+        sm = mc["summary"]
+        out += ["## Mutation check", "", f"Command: `{mc['command']}` (complete: {mc['complete']})", "",
+                f"Mutations killed by the new tests: {sm['new']['killed']} of {sm['new']['applied']}; by the tests "
+                f"before this round: {sm['existing']['killed']} of {sm['existing']['applied']}.", "",
+                "| mutation | where | killed (new tests) | killed (earlier tests) |", "|---|---|---|---|"]
+        for m in mc["mutations"]:
+            if m.get("status") != "applied":
+                continue
+            out.append(f"| {m['name']}: {m['what']} | {m['file']} | {m['new']['killed']} | {m['existing']['killed']} |")
+        out.append("")
+    lat = load("latency.json")
+    if lat is not None and "own_work_in_dis_flows" in lat:
+        out += ["## Latency as a ratio to one DIS flow", "", f"Command: `{lat['command']}`  ",
+                f"Machine: {machine_line(lat['machine'])}", "",
+                f"One bare DIS-medium flow in the same run: {lat['bare_dis_medium_flow']['median_ms']:.1f} ms (median).", "",
+                "| method | own work (median ms) | in DIS flows |", "|---|---|---|"]
+        for m, ratio in lat["own_work_in_dis_flows"].items():
+            out.append(f"| {m} | {lat['per_method'][m]['monitor']['median_ms']:.1f} | {ratio:.2f} |")
+        out.append("")
+    return out
+
+
 def main() -> None:
     out = ["# Benchmark results", "",
            "Generated by `benchmarks/summarise.py` from the JSON files beside it; each section names the command "
@@ -95,6 +209,7 @@ def main() -> None:
         out += [f"## {name.stem}", "", f"Command: `{r['command']}`  ", f"Machine: {machine_line(r['machine'])}", ""]
         for var, v in r["variants"].items():
             out += [f"### {var}", "", v["table_markdown"], ""]
+    out += round_two()
     (HERE / "RESULTS.md").write_text("\n".join(out))
     print(f"wrote {HERE / 'RESULTS.md'}")
 
