@@ -2,12 +2,24 @@
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
 from verf.errors import DatasetError
+
+
+def file_sha256(path: str | Path) -> str:
+    """The SHA-256 of a file: a map's identity in results files."""
+    import hashlib
+
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 20), b""):
+            h.update(block)
+    return h.hexdigest()
 
 
 def photo_source(dataset: str | Path, map_path: str | Path, sensor_views: Literal["train", "held-out"] = "held-out",
@@ -25,9 +37,19 @@ def photo_source(dataset: str | Path, map_path: str | Path, sensor_views: Litera
     views = ds.held_out_indices() if sensor_views == "held-out" else ds.train_indices()
     if len(views) == 0:
         raise DatasetError(f"{ds.name}: no {sensor_views} views to use as sensor images")
+    fitted_on = (getattr(scene_map, "meta", None) or {}).get("train_indices")
+    if sensor_views == "held-out":
+        if fitted_on is None:
+            print(f"verf: warning: map {map_path} does not record the views it was fitted on, so it cannot be checked "
+                  "that the held-out views were kept out of fitting", file=sys.stderr)
+        elif seen := sorted(set(int(i) for i in views) & set(int(i) for i in fitted_on)):
+            raise DatasetError(f"map {map_path} was fitted on views {seen}, which --sensor-views held-out would use as "
+                               "sensor images; refit it with `verf map-fit` (which holds out every 8th view) or use "
+                               "--sensor-views train")
     src = PhotoSource(
         name=ds.name, epsilon=float(epsilon), units=ds.units, views=np.asarray(ds.world_from_cam), map=scene_map,
         images=list(ds.images), intrinsics=list(ds.intrinsics), sensor_indices=[int(i) for i in views],
-        notes=f"{len(ds)} posed photos from {dataset}, map {map_path}, {sensor_views} sensor views",
+        notes=f"{len(ds)} posed photos from {dataset}, map {map_path} (sha256 {file_sha256(map_path)[:16]}), "
+              f"{sensor_views} sensor views",
     )
     return src, [int(i) for i in views]

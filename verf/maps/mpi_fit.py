@@ -274,7 +274,10 @@ class _Budget:
         return f
 
 
-def _save(mpi: MPIMap, path: Path, config: MPIFitConfig, dataset: PosedImages, step: int, seconds: float) -> None:
+def _save(mpi: MPIMap, path: Path, config: MPIFitConfig, dataset: PosedImages, step: int, seconds: float,
+          train_indices: np.ndarray | None = None) -> None:
+    if train_indices is not None:  # so that an evaluation can refuse held-out views the map has seen
+        mpi.meta["train_indices"] = [int(i) for i in train_indices]
     mpi.meta.update({
         "steps": step,
         "seconds": seconds,
@@ -359,7 +362,7 @@ def fit_mpi(
                 bar.set_postfix(loss=f"{recent:.5f}", psnr=f"{-10 * math.log10(max(recent, 1e-12)):.2f}", lr=f"{lr:.3g}")
             bar.update(1)
             if time.perf_counter() - last_save > config.checkpoint_every_s:
-                _save(mpi, out_path, config, dataset, step, budget.seconds())
+                _save(mpi, out_path, config, dataset, step, budget.seconds(), idx)
                 last_save = time.perf_counter()
     except KeyboardInterrupt:
         interrupted = True
@@ -367,7 +370,7 @@ def fit_mpi(
         bar.close()
         mpi.alpha.requires_grad_(False)
         mpi.color.requires_grad_(False)
-        _save(mpi, out_path, config, dataset, step, budget.seconds())
+        _save(mpi, out_path, config, dataset, step, budget.seconds(), idx)
     if interrupted:
         raise KeyboardInterrupt(f"fit_mpi interrupted at step {step}; state saved to {out_path}")
     recent = float(np.mean(history[-100:])) if history else float("nan")
