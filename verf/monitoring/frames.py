@@ -14,6 +14,7 @@ import numpy as np
 
 from verf.camera import Intrinsics
 from verf.errors import InvalidInputError
+from verf.monitors.base import strict_jsonable
 from verf.monitoring.alerts import AlertConfig, Decision
 
 MONITOR_NAMES = ("verf-light", "verf-pnp", "disparity")
@@ -132,21 +133,7 @@ class FrameResult:
 
         d = asdict(self)
         d["state"] = self.state
-        return _strict(d)
-
-
-def _strict(x):
-    if isinstance(x, dict):
-        return {k: _strict(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_strict(v) for v in x]
-    if isinstance(x, (float, np.floating)):
-        return float(x) if math.isfinite(float(x)) else None
-    if isinstance(x, np.integer):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
+        return strict_jsonable(d)
 
 
 class FrameChecker:

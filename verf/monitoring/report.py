@@ -57,20 +57,9 @@ def write_frames_csv(results: Sequence[FrameResult], methods: Sequence[str], pat
 
 
 def write_json_strict(obj, path: Path) -> None:
-    def clean(x):
-        if isinstance(x, dict):
-            return {k: clean(v) for k, v in x.items()}
-        if isinstance(x, (list, tuple)):
-            return [clean(v) for v in x]
-        if isinstance(x, (float, np.floating)):
-            return float(x) if math.isfinite(float(x)) else None
-        if isinstance(x, np.integer):
-            return int(x)
-        if isinstance(x, np.bool_):
-            return bool(x)
-        return x
+    from verf.monitors.base import strict_jsonable
 
-    path.write_text(json.dumps(clean(obj), indent=2, allow_nan=False) + "\n")
+    path.write_text(json.dumps(strict_jsonable(obj), indent=2, allow_nan=False) + "\n")
 
 
 def _shade(ax, t, flags, colour, alpha, hatch=None, label=None):
