@@ -58,7 +58,11 @@ def test_bad_inputs_raise_typed_errors(monitor, tiny_room):
 
 @pytest.mark.parametrize("monitor", MONITORS, ids=lambda m: m.name)
 def test_textureless_scene_cannot_verify_with_a_reason(monitor):
-    img = np.random.default_rng(0).uniform(0, 1, (96, 128, 3)).astype(np.float32)  # the camera sees texture
+    import cv2
+
+    blobs = cv2.GaussianBlur(np.random.default_rng(0).uniform(0, 1, (96, 128)).astype(np.float32), (0, 0), 2.0)
+    blobs = (blobs - blobs.min()) / (blobs.max() - blobs.min())
+    img = np.repeat(blobs[..., None], 3, axis=2)  # the camera sees texture; the map shows none
     v = monitor.check(img, np.eye(4), CAM, 0.05, FlatMap())
     assert not v.verified and not v.accepted
     assert v.confidence == 0.0
