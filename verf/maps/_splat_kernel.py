@@ -20,7 +20,7 @@ The image formation is the reference 3DGS one (Kerbl et al. 2023, INRIA's
    tile, and a tile stops when all its pixels are done.
 
 Pixel (u, v) (integers) is the centre of the pixel in row v, column u, and the camera
-ray of a pixel passes through ``K^-1 [u, v, 1]`` (PROTOCOL.md).
+ray of a pixel passes through ``K^-1 [u, v, 1]`` (docs/conventions.md).
 
 Everything is float64 inside; the inputs may be float32. All functions are compiled with
 ``cache=True`` (once per machine, then loaded from numba's cache, once per process).
@@ -252,15 +252,30 @@ def _tile(t, ntx, offsets, ids, xy, conic, opacities, rgb, depth, box, width, he
         ca, cb, cc = conic[g, 0], conic[g, 1], conic[g, 2]
         op = np.float64(opacities[g])
         r, gr, b, z = rgb[g, 0], rgb[g, 1], rgb[g, 2], depth[g]
+        # Below this exponent alpha < 1/255 or the pixel is outside 3 sigma: skip it without exp().
+        if op < ALPHA_MIN:
+            continue
+        p_min = max(-0.5 * SIGMA_EXTENT * SIGMA_EXTENT, math.log(ALPHA_MIN / op))
+        m = -2.0 * p_min  # Mahalanobis^2 bound
         for py in range(gy0, gy1 + 1):
             dy = v - py
-            for px in range(gx0, gx1 + 1):
+            # Pixels of this row inside the ellipse ca dx^2 + 2 cb dx dy + cc dy^2 <= m (dx = u - px),
+            # widened by a hair: the per-pixel test below decides, this only bounds the loop.
+            disc = (cb * dy) ** 2 - ca * (cc * dy * dy - m)
+            if disc < 0.0:
+                continue
+            sq = math.sqrt(disc)
+            lo = u - (-cb * dy + sq) / ca
+            hi = u - (-cb * dy - sq) / ca
+            rx0 = max(gx0, int(math.ceil(lo - 1e-6)))
+            rx1 = min(gx1, int(math.floor(hi + 1e-6)))
+            for px in range(rx0, rx1 + 1):
                 i = (py - y0) * tw + (px - x0)
                 if done[i]:
                     continue
                 dx = u - px
                 power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
-                if power > 0.0 or power < -0.5 * SIGMA_EXTENT * SIGMA_EXTENT:
+                if power > 0.0 or power < p_min:
                     continue
                 alpha = op * math.exp(power)
                 if alpha > ALPHA_MAX:
