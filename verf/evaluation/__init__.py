@@ -10,7 +10,7 @@ from typing import Literal
 from verf.evaluation.machine import machine_info
 from verf.evaluation.protocol import TestCase, generate_tests
 from verf.evaluation.report import (
-    latency_markdown, plot_confidence, plot_correction, plot_precision_coverage, run_folder, summarise_rows, table_markdown, table_text,
+    latency_markdown, short_units, plot_confidence, plot_correction, plot_precision_coverage, run_folder, summarise_rows, table_markdown, table_text,
     write_csv, write_json,
 )
 from verf.evaluation.runner import METHODS, MonitorSet, run_tests
@@ -48,10 +48,10 @@ def evaluate(source: EvalSource, config: EvaluateConfig, out: str | Path, comman
             summary = summarise_rows(rows)
             write_csv(rows, tmp / f"results_{variant}.csv")
             plot_confidence(rows, source.epsilon, source.units, tmp / "figures" / f"confidence_{variant}.png",
-                            f"{source.name}, {variant} variant, {len(rows)} tests, epsilon {source.epsilon:g} {source.units}")
+                            f"{source.name}, {variant} variant, {len(rows)} tests, epsilon {source.epsilon:g} {short_units(source.units)}")
             plot_precision_coverage(rows, tmp / "figures" / f"precision_coverage_{variant}.png",
                                     f"{source.name}, {variant} variant, {len(rows)} tests")
-            has_corr = plot_correction(rows, source.epsilon, source.units, tmp / "figures" / f"pnp_correction_{variant}.png")
+            has_corr = plot_correction(rows, source.epsilon, short_units(source.units), tmp / "figures" / f"pnp_correction_{variant}.png")
             results["variants"][variant] = {"summary": summary, "table_markdown": table_markdown(summary),
                                             "table_text": table_text(summary), "rows": rows, "has_correction_figure": has_corr}
         results["wall_seconds"] = time.time() - t0

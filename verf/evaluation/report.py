@@ -106,6 +106,12 @@ def latency_markdown(summary: dict) -> str:
     return "\n".join(lines)
 
 
+def short_units(units: str) -> str:
+    """The units for a figure's labels: without any parenthesised detail (that goes in report.md)."""
+    short = units.split(" (")[0].strip()
+    return short if len(short) <= 24 else "scene units"
+
+
 def plot_confidence(rows: Sequence[dict], epsilon: float, units: str, path: Path, title: str) -> None:
     import matplotlib
 
@@ -113,6 +119,7 @@ def plot_confidence(rows: Sequence[dict], epsilon: float, units: str, path: Path
     import matplotlib.pyplot as plt
 
     methods = methods_in(rows)
+    units = short_units(units)
     err = np.array([r["position_error"] for r in rows])
     fig, axes = plt.subplots(1, len(methods), figsize=(4.2 * len(methods), 3.6), sharey=True, squeeze=False)
     for ax, m in zip(axes[0], methods):
