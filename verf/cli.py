@@ -151,7 +151,7 @@ def evaluate(
     return 0
 
 
-def demo(out: Path = Path("runs/demo"), n_tests: int = 50, seed: int = 0, workers: int = 0) -> int:
+def demo(out: Path = Path("runs/demo"), n_tests: int = 40, seed: int = 0, workers: int = 0) -> int:
     """The main job on a built-in default: build the room scene, run the protocol's tests with every monitor, print the table.
 
     Needs no data download and no GPU; under a minute on two cores. The full-size run is
