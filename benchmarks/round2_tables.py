@@ -33,7 +33,9 @@ def main() -> None:
                          "map": r["source"].get("map"), "summary": {m: {k: s[k] for k in (
                              "n", "accuracy", "auroc", "ece", "brier", "false_accept_rate", "false_reject_rate",
                              "coverage", "precision_coverage_auc", "tp", "tn", "fp", "fn", "unverified")}
-                             for m, s in v["summary"].items()}})
+                             for m, s in v["summary"].items() if m != "verf-fused"}})
+    # verf-fused is scored by benchmarks/fused_eval.py with the calibration that ships (a run folder may hold an
+    # older one).
     out = {"command": "verf evaluate RUN --scene S --n-tests N --variants V (each run's own command is in 'runs')",
            "note": args.note, "machine": machine, "runs": runs}
     (RESULTS / "round2_tables.json").write_text(json.dumps(out, indent=2))
