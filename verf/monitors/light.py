@@ -56,6 +56,11 @@ class LightConfig:
     min_inlier_fraction: float = 0.25
     """Fewer epipolar inliers than this fraction of the consistently tracked points: cannot verify
     (the sensor image does not show the mapped scene from anywhere near the estimate)."""
+    min_final_fraction: float = 0.5
+    """Fewer final points (n'') than this fraction of the epipolar inliers (n'): cannot verify. The test image is an
+    exact render on the estimated epipolar geometry, so a right E keeps most points (at least 72 % in every clean
+    test of room, terrain and LLFF); losing most of them means E fits the image but not the map (a mirrored frame,
+    another view of a repetitive scene)."""
     min_epsilon_shift_sigma: float = 1.0
     """An epsilon move must shift the image by at least this many sigma_px (median over the points), or the
     answer is "cannot verify at this epsilon": below one sigma of flow noise, the noise decides, not the geometry
@@ -135,9 +140,11 @@ class VerfLight(ObservingMonitor):
             keep = inside & (sampson_distance(F, pts, p_test) < cfg.essential.threshold_px)
             keep &= cheirality_mask(R_t, t_t, normalise(pts, K), normalise(p_test, K))
             n2 = int(keep.sum())
-            if n2 < cfg.min_inliers:
-                return unverified(self.name, eps, f"too few points survive the test-image filters ({n2} < "
-                                  f"{cfg.min_inliers})", cfg.cutoff, n_final=n2, times=sw.finish(), **common)
+            need = max(cfg.min_inliers, cfg.min_final_fraction * len(pts))
+            if n2 < need:
+                return unverified(self.name, eps, f"too few points survive the test-image filters ({n2} of "
+                                  f"{len(pts)}, at least {need:.0f} needed): the epipolar geometry fits the image "
+                                  "but not the map", cfg.cutoff, n_final=n2, times=sw.finish(), **common)
             r = pts[keep]
             r_inf = points_at_infinity(R_rel, K, K, r)
             v_gt = np.linalg.norm(project_onto_epipolar_lines(fundamental_from_essential(rel.E, K, K), r, p_gt[keep])
