@@ -112,3 +112,32 @@ def test_every_verdict_on_a_real_frame_is_finite_json(tiny):
     for v in check_frame(MONITORS, tiny.sensor_image(T, rng), _far_estimate(T, 2 * EPS), tiny.intrinsics, EPS, tiny.map):
         d = json.loads(json.dumps(v.to_dict(), allow_nan=False))
         assert math.isfinite(d["confidence"]) and 0.0 <= d["confidence"] <= 1.0
+
+
+class _LaterRendersShifted:
+    """A map whose renders after the first are shifted 3 px down: inconsistent with its own geometry."""
+
+    def __init__(self, scene_map):
+        self.map, self.calls = scene_map, 0
+
+    def render(self, intrinsics, world_from_cam):
+        self.calls += 1
+        img = self.map.render(intrinsics, world_from_cam)
+        return img if self.calls == 1 else np.ascontiguousarray(np.roll(img, 3, axis=0))
+
+
+def test_epipolar_geometry_that_fits_the_image_but_not_the_map_is_cannot_verify(tiny):
+    """The test image is an exact render: when most epipolar inliers fail it, E is not the map's geometry.
+
+    Without this rule, view 10 below is verified and accepted (confidence 0.57) on the broken map,
+    with only 25 of 103 inliers left.
+    """
+    rng = np.random.default_rng(5)
+    K = tiny.intrinsics
+    for view in (1, 4, 7, 10):
+        T = tiny.views[view]
+        v = VerfLight().check(tiny.sensor_image(T, rng), _far_estimate(T, 0.6 * EPS), K, EPS,
+                              _LaterRendersShifted(tiny.map))
+        if view in (1, 10):
+            assert not v.verified and "fits the image but not the map" in v.reason, (view, v.reason)
+        assert not (v.verified and v.n_final < 0.5 * v.n_inliers)
