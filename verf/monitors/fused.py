@@ -127,9 +127,10 @@ class VerfFused:
                               f"verf-pnp: {pnp.reason})", self.cutoff, n_features=light.n_features, times=times)
         p = self.calibration.probability(features(light, pnp))
         src = pnp if pnp.verified else light
+        # The conformal bound counts scores above the threshold, so it accepts strictly above it.
+        accepted = p > self.cutoff if self.config.operating_point == "conformal" else p >= self.cutoff
         return Verdict(
-            method=self.name, confidence=p, accepted=p >= self.cutoff if self.config.operating_point == "calibrated"
-            else p > self.cutoff, epsilon=light.epsilon, n_features=src.n_features, n_inliers=src.n_inliers,
+            method=self.name, confidence=p, accepted=accepted, epsilon=light.epsilon, n_features=src.n_features, n_inliers=src.n_inliers,
             n_final=src.n_final, direction_world=src.direction_world, offset_world=pnp.offset_world,
             offset_norm=pnp.offset_norm, rotation_error_deg=src.rotation_error_deg,
             corrected_world_from_cam=pnp.corrected_world_from_cam, times=times,

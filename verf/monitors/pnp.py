@@ -67,10 +67,6 @@ class VerfPnP(ObservingMonitor):
 
     def decide(self, obs: Observation, scene_map, sw: Stopwatch) -> Verdict:
         cfg, eps = self.config, obs.epsilon
-        if not math.isfinite(cfg.baseline_factor * eps) or not np.all(np.isfinite(obs.world_from_est[:3, 3] + 
-                                                                                    cfg.baseline_factor * eps)):
-            return unverified(self.name, eps, f"epsilon {eps:g} is too large for a stereo baseline in this map's units",
-                              cfg.cutoff, n_features=obs.n_features, times=sw.finish())
         X, valid, baseline = self._triangulate(obs, scene_map, sw)
         n1 = int(valid.sum())
         if n1 < cfg.min_points:
