@@ -17,13 +17,21 @@ Method = Literal["verf-light", "verf-pnp", "disparity", "all"]
 FlowName = Literal["dis", "dis-fast", "dis-ultrafast", "farneback", "raft", "raft-small"]
 
 
+def _flow_config(flow, raft_weights):  # interim, replaced by config subcommands
+    from verf.flow import RaftConfig, flow_preset
+
+    if flow.startswith("raft"):
+        return RaftConfig(weights_path=raft_weights, variant="small" if flow == "raft-small" else "large")
+    return flow_preset(flow)
+
+
 def _monitors(method: Method, flow: FlowName, raft_weights: str | None, validate_correction: bool = False):
     from verf.monitors import (
         DisparityCheck, DisparityConfig, FlowSettings, LightConfig, PnPMonitorConfig, VerfLight, VerfPnP,
     )
 
-    fs = FlowSettings(backend=flow, raft_weights=raft_weights)
-    backend = fs.build()
+    fs = FlowSettings(backend=_flow_config(flow, raft_weights))
+    backend = fs.setup()
     out = []
     if method in ("verf-light", "all"):
         out.append(VerfLight(LightConfig(flow=fs), flow=backend))
@@ -116,8 +124,8 @@ def evaluate(
     from verf.evaluation import EvaluateConfig, MonitorSet, SceneSource, evaluate as run
     from verf.monitors import DisparityConfig, FlowSettings, LightConfig, PnPMonitorConfig
 
-    fs = FlowSettings(backend=flow, raft_weights=raft_weights)
-    fs.build()  # fail early on a bad backend
+    fs = FlowSettings(backend=_flow_config(flow, raft_weights))
+    fs.setup()  # fail early on a bad backend
     monitors = MonitorSet(LightConfig(flow=fs), PnPMonitorConfig(flow=fs), DisparityConfig(flow=fs), tuple(methods))
     cfg = EvaluateConfig(n_tests=n_tests, seed=seed, variants=tuple(variants), workers=workers, monitors=monitors)
     view_indices = None

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from verf.errors import InvalidImageError, InvalidInputError
-from verf.flow import DISConfig, DISFlow, FarnebackFlow, make_flow, sample_flow
+from verf.flow import DISConfig, DISFlow, FarnebackConfig, FarnebackFlow, RaftConfig, flow_preset, sample_flow
 from verf.scenes.textures import detail_texture
 
 
@@ -35,10 +35,29 @@ def test_sample_flow_is_bilinear():
 
 
 def test_backend_names_and_errors():
-    assert make_flow("dis").name == "dis" and make_flow("farneback").name == "farneback"
+    assert DISConfig().setup().name == "dis" and FarnebackConfig().setup().name == "farneback"
+    assert flow_preset("dis-fast") == DISConfig("fast") and flow_preset("farneback").setup().name == "farneback"
+    assert DISConfig(variational_iterations=2).setup()._dis.getVariationalRefinementIterations() == 2
     with pytest.raises(InvalidInputError, match="unknown flow backend"):
-        make_flow("lucas")
-    with pytest.raises(InvalidInputError, match="preset"):
-        make_flow("dis-slow")
+        flow_preset("lucas")
     with pytest.raises(InvalidImageError):
         DISFlow().flow(np.zeros((10, 10, 3), np.float32), np.zeros((11, 10, 3), np.float32))
+
+
+def test_flow_settings_hold_a_typed_backend_that_sets_up():
+    from verf.errors import BackendUnavailableError
+    from verf.monitors import FlowSettings
+
+    assert isinstance(FlowSettings().setup(), DISFlow)
+    assert isinstance(FlowSettings(backend=FarnebackConfig(levels=3)).setup(), FarnebackFlow)
+    assert hash(FlowSettings(backend=RaftConfig(variant="small")))  # hashable: monitors share observations by it
+    with pytest.raises(BackendUnavailableError, match="weights"):
+        FlowSettings(backend=RaftConfig()).setup()
+
+
+def test_choosing_raft_does_not_import_torch():
+    import subprocess
+    import sys
+
+    code = "import sys, verf.flow, verf.monitors; verf.flow.RaftConfig(variant='small'); print('torch' in sys.modules)"
+    assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.strip() == "False"

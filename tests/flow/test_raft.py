@@ -158,7 +158,7 @@ def test_odd_size_is_padded(small_flow: RaftFlow) -> None:
 
 
 def test_same_file_twice_gives_identical_flow(small_weights: Path, small_flow: RaftFlow) -> None:
-    again = RaftConfig(weights_path=small_weights, variant="small", iterations=2, device="cpu").build()
+    again = RaftConfig(weights_path=small_weights, variant="small", iterations=2, device="cpu").setup()
     im0, im1 = _images(64, 96)
     np.testing.assert_array_equal(small_flow.flow(im0, im1), again.flow(im0, im1))
 
@@ -188,7 +188,7 @@ def test_no_weights_path(variant: str, file: str) -> None:
         RaftFlow(None, variant=variant)  # type: ignore[arg-type]
     assert file in str(info.value)
     with pytest.raises(BackendUnavailableError):
-        RaftConfig().build()
+        RaftConfig().setup()
 
 
 def test_missing_file(tmp_path: Path) -> None:

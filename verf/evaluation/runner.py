@@ -62,7 +62,7 @@ _STATE: dict = {}
 
 def _build_state(source, monitors: "MonitorSet", seed: int) -> None:
     flows = {m.flow for m in (monitors.light, monitors.pnp, monitors.disparity)}
-    shared = monitors.light.flow.build() if len(flows) == 1 else None  # one backend object for all monitors
+    shared = monitors.light.flow.setup() if len(flows) == 1 else None  # one backend object for all monitors
     _STATE.update(source=source, monitors=monitors.build(flow=shared), seed=seed)
 
 

@@ -1,34 +1,43 @@
 """Dense optical flow backends and sparse sampling.
 
-DIS (default) and Farneback come from OpenCV; RAFT (``verf.flow.raft``) needs
-torch and a local weights file and is imported lazily.
+A backend is chosen by its config: ``FlowConfig`` is the union of every backend's config, and
+``config.setup()`` returns the backend (a :class:`FlowBackend`). DIS (default) and Farneback come
+from OpenCV; RAFT (``verf.flow.raft``) needs torch and a local weights file, and imports torch only
+in ``setup()``. A new backend is one config dataclass with ``setup()`` and one member of the union;
+on the command line each member is a subcommand (``...flow.backend:dis``, ``:farneback``, ``:raft``).
 """
+
+from typing import Annotated, Literal, Union
+
+import tyro
 
 from verf.flow.base import FlowBackend
 from verf.flow.classical import DISConfig, DISFlow, FarnebackConfig, FarnebackFlow
 from verf.flow.features import FeatureConfig, good_features, sample_flow
+from verf.flow.raft import RaftConfig
 
-__all__ = [
-    "FlowBackend", "DISConfig", "DISFlow", "FarnebackConfig", "FarnebackFlow", "FeatureConfig", "good_features",
-    "sample_flow", "make_flow",
+FlowConfig = Union[
+    Annotated[DISConfig, tyro.conf.subcommand("dis")],
+    Annotated[FarnebackConfig, tyro.conf.subcommand("farneback")],
+    Annotated[RaftConfig, tyro.conf.subcommand("raft")],
 ]
+"""Any flow backend's config (use it as a field type; the default is usually ``DISConfig()``)."""
+
+FlowPreset = Literal["dis", "dis-fast", "dis-ultrafast", "farneback"]
 
 
-def make_flow(name: str, raft_weights: str | None = None) -> FlowBackend:
-    """A flow backend by name: 'dis', 'dis-fast', 'dis-ultrafast', 'farneback' or 'raft' (needs weights)."""
+def flow_preset(name: str) -> DISConfig | FarnebackConfig:
+    """The config of a classical backend by short name (for commands that take a name, e.g. ``verf monitor --flow``)."""
     from verf.errors import InvalidInputError
 
-    if name in ("dis", "dis-medium"):
-        return DISFlow(DISConfig("medium"))
-    if name.startswith("dis-"):
-        preset = name.split("-", 1)[1]
-        if preset not in ("ultrafast", "fast", "medium"):
-            raise InvalidInputError(f"unknown DIS preset {preset!r}; use ultrafast, fast or medium")
-        return DISFlow(DISConfig(preset))  # type: ignore[arg-type]
-    if name == "farneback":
-        return FarnebackFlow()
-    if name in ("raft", "raft-large", "raft-small"):
-        from verf.flow.raft import RaftFlow
+    presets = {"dis": DISConfig("medium"), "dis-fast": DISConfig("fast"), "dis-ultrafast": DISConfig("ultrafast"),
+               "farneback": FarnebackConfig()}
+    if name not in presets:
+        raise InvalidInputError(f"unknown flow backend {name!r}; choose one of {', '.join(presets)}")
+    return presets[name]
 
-        return RaftFlow(raft_weights, variant="small" if name == "raft-small" else "large")
-    raise InvalidInputError(f"unknown flow backend {name!r}; choose dis, dis-fast, dis-ultrafast, farneback or raft")
+
+__all__ = [
+    "FlowBackend", "FlowConfig", "DISConfig", "DISFlow", "FarnebackConfig", "FarnebackFlow", "RaftConfig",
+    "FeatureConfig", "good_features", "sample_flow", "flow_preset", "FlowPreset",
+]

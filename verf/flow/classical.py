@@ -37,7 +37,8 @@ class DISConfig:
     variational_iterations: int | None = None
     """Override the preset's variational refinement iterations (None keeps the preset's)."""
 
-    def build(self) -> "DISFlow":
+    def setup(self) -> "DISFlow":
+        """The backend."""
         return DISFlow(self)
 
 
@@ -66,13 +67,20 @@ class FarnebackConfig:
     """OpenCV's Farneback polynomial-expansion flow: slower and less accurate than DIS, kept as a cross-check."""
 
     pyr_scale: float = 0.5
+    """Scale between pyramid levels (< 1)."""
     levels: int = 5
+    """Pyramid levels, the original image included."""
     winsize: int = 21
+    """Averaging window, pixels: larger is more robust to noise and blurs motion edges."""
     iterations: int = 5
+    """Iterations at each pyramid level."""
     poly_n: int = 7
+    """Neighbourhood of the polynomial expansion, pixels (5 or 7)."""
     poly_sigma: float = 1.5
+    """Gaussian standard deviation of the polynomial expansion (1.1 for poly_n 5, 1.5 for 7)."""
 
-    def build(self) -> "FarnebackFlow":
+    def setup(self) -> "FarnebackFlow":
+        """The backend."""
         return FarnebackFlow(self)
 
 

@@ -153,8 +153,10 @@ class FrameChecker:
         self.intrinsics = intrinsics
         self.scene_map = scene_map
         self.config = config
-        fs = FlowSettings(backend=config.flow)
-        flow = fs.build()
+        from verf.flow import flow_preset
+
+        fs = FlowSettings(backend=flow_preset(config.flow))
+        flow = fs.setup()
         build = {
             "verf-light": lambda: VerfLight(LightConfig(flow=fs), flow=flow),
             "verf-pnp": lambda: VerfPnP(PnPMonitorConfig(flow=fs), flow=flow),

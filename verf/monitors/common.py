@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from verf.camera import Intrinsics
-from verf.flow import FeatureConfig, FlowBackend, good_features, make_flow, sample_flow
+from verf.flow import DISConfig, FeatureConfig, FlowBackend, FlowConfig, good_features, sample_flow
 from verf.flow.classical import to_gray_u8
 from verf.monitors.base import StageTimes, Stopwatch, Verdict, render_checked, unverified
 
@@ -25,10 +25,9 @@ from verf.monitors.base import StageTimes, Stopwatch, Verdict, render_checked, u
 class FlowSettings:
     """Which dense flow the monitor uses, the sparse points it samples, and the flow consistency check."""
 
-    backend: str = "dis"
-    """Dense flow: dis (OpenCV DIS medium), dis-fast, dis-ultrafast, farneback, raft, raft-small."""
-    raft_weights: str | None = None
-    """Local path of torchvision RAFT weights (.pth); needed only for backend raft."""
+    backend: FlowConfig = DISConfig()
+    """Dense flow backend: DISConfig (OpenCV DIS, default medium), FarnebackConfig or RaftConfig (needs a local
+    weights file); its ``setup()`` makes the backend."""
     features: FeatureConfig = field(default_factory=FeatureConfig)
     forward_backward_px: float | None = 0.7
     """Forward-backward consistency (Sundaram, Brox and Keutzer 2010): drop a point whose flow w (render ->
@@ -39,8 +38,9 @@ class FlowSettings:
     """Fewer forward-backward-consistent points than this fraction of the features: cannot verify
     (the image does not show what the map shows at the estimate)."""
 
-    def build(self) -> FlowBackend:
-        return make_flow(self.backend, self.raft_weights)
+    def setup(self) -> FlowBackend:
+        """The dense flow backend."""
+        return self.backend.setup()
 
 
 @dataclass(frozen=True)
@@ -205,7 +205,7 @@ class ObservingMonitor:
 
     def __init__(self, config, flow: FlowBackend | None = None):
         self.config = config
-        self.flow = flow if flow is not None else config.flow.build()
+        self.flow = flow if flow is not None else config.flow.setup()
 
     def check(self, sensor_image: np.ndarray, world_from_est: np.ndarray, intrinsics: Intrinsics, epsilon: float,
               scene_map) -> Verdict:
