@@ -18,9 +18,13 @@ _DIS_PRESETS = {
 
 
 def to_gray_u8(image: np.ndarray) -> np.ndarray:
-    """float32 RGB [0, 1] (H, W, 3) -> uint8 grey (H, W)."""
-    u8 = np.clip(image * 255.0 + 0.5, 0, 255).astype(np.uint8)
-    return cv2.cvtColor(u8, cv2.COLOR_RGB2GRAY)
+    """float32 RGB [0, 1] (H, W, 3) -> uint8 grey (H, W), rounded.
+
+    Grey first, in float, then one saturating conversion: a tenth of the time of scaling three
+    channels in numpy (it ran eight times per check).
+    """
+    gray = cv2.cvtColor(np.asarray(image, np.float32), cv2.COLOR_RGB2GRAY)
+    return cv2.convertScaleAbs(np.clip(gray, 0.0, 1.0, out=gray), alpha=255.0)
 
 
 def _check_pair(image0: np.ndarray, image1: np.ndarray) -> None:
