@@ -39,6 +39,7 @@ composited back to front with the over operator.
 from __future__ import annotations
 
 import json
+import math
 import os
 import pickle
 import zipfile
@@ -46,9 +47,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from numba import njit
 
 from verf.camera import Intrinsics
 from verf.errors import InvalidInputError, MapLoadError
@@ -241,7 +244,65 @@ class MPIMap:
     # ------------------------------------------------------------------ rendering
 
     def render(self, intrinsics: Intrinsics, world_from_cam: np.ndarray) -> np.ndarray:
-        """RGB float32 (intrinsics.height, intrinsics.width, 3) in [0, 1] of the camera at world_from_cam."""
+        """RGB float32 (intrinsics.height, intrinsics.width, 3) in [0, 1] of the camera at world_from_cam.
+
+        On the CPU each plane's RGBA logits are warped by OpenCV (``cv2.warpPerspective``, bilinear, over only the
+        bounding box of the pixels the plane covers), squashed by torch's sigmoid and composited back to front by a
+        compiled loop over exactly the pixels the torch path counts as on the plane (:func:`_plane_spans`). On a GPU
+        the torch path (:meth:`render_reference`) runs. The two agree to about 1e-5 (tests/maps/test_mpi.py).
+        """
+        if not isinstance(intrinsics, Intrinsics):
+            raise InvalidInputError(f"intrinsics must be an Intrinsics, got {type(intrinsics).__name__}")
+        T = check_pose(world_from_cam, "world_from_cam")
+        if self.device.type != "cpu":
+            return self.render_reference(intrinsics, T)
+        h, w = intrinsics.shape
+        Hinv = self.geometry.homographies_to_ref(intrinsics, T)
+        if np.any(Hinv[0]) and not _in_front(Hinv[0], w, h):
+            # The camera is beyond the farthest plane, which the torch path samples at the pixels' raw (not
+            # projected) coordinates there; such a pose is far outside any map, so the slow path is fine.
+            return self.render_reference(intrinsics, T)
+        tex, far_mean = self._cpu_textures()
+        ref = self.geometry.ref_intrinsics
+        # reference pixels -> texels (the textures span the reference image and may be coarser while a fit runs)
+        to_texel = np.diag([(tex.shape[2] - 1) / (ref.width - 1), (tex.shape[1] - 1) / (ref.height - 1), 1.0])
+        if np.any(Hinv[0]):
+            far = _warp(tex[0], to_texel @ Hinv[0], 0, 0, w, h)
+            out = np.ascontiguousarray(torch.from_numpy(far[..., 1:]).sigmoid().numpy())
+        else:  # the camera sits on the farthest plane: its mean colour
+            out = np.ascontiguousarray(np.broadcast_to(far_mean, (h, w, 3)))
+        lo, hi = np.empty(h, np.int64), np.empty(h, np.int64)
+        for i in range(1, self.planes):  # back to front
+            if not np.any(Hinv[i]):  # edge-on: covers nothing
+                continue
+            v0, v1, u0, u1 = _plane_spans(Hinv[i], ref.width, ref.height, w, h, lo, hi)
+            if v1 <= v0:
+                continue
+            rgba = _warp(tex[i], to_texel @ Hinv[i], u0, v0, u1 - u0, v1 - v0)
+            torch.from_numpy(rgba).sigmoid_()
+            _over(out, rgba, lo, hi, u0, v0, v1)
+        return np.clip(out, 0.0, 1.0, out=out)
+
+    def _cpu_textures(self) -> tuple[np.ndarray, np.ndarray]:
+        """(per-plane RGBA logits (D, h, w, 4) float32, the farthest plane's mean colour (3,) float32).
+
+        One 4-channel texture per plane (its alpha and its colour group's rgb, channels last) so that one OpenCV warp
+        samples all four at once; cached, and rebuilt when a texture is replaced or changed in place (torch's
+        version counter), as a fit does.
+        """
+        key = (id(self.alpha), self.alpha._version, id(self.color), self.color._version)
+        cached = getattr(self, "_cpu_cache", None)
+        if cached is None or cached[0] != key:
+            a, c = self.alpha.detach(), self.color.detach()
+            group = torch.as_tensor((np.arange(self.planes) * self.color_groups) // self.planes)
+            rgba = torch.cat([a, c[group]], dim=1).permute(0, 2, 3, 1).contiguous().numpy()
+            far_mean = torch.sigmoid(c[0]).mean(dim=(1, 2)).numpy().astype(np.float32)
+            cached = self._cpu_cache = (key, (rgba, far_mean))
+        return cached[1]
+
+    def render_reference(self, intrinsics: Intrinsics, world_from_cam: np.ndarray) -> np.ndarray:
+        """:meth:`render` with torch ``grid_sample``, plane by plane back to front (the GPU path, and the
+        reference the CPU kernel is tested against)."""
         if not isinstance(intrinsics, Intrinsics):
             raise InvalidInputError(f"intrinsics must be an Intrinsics, got {type(intrinsics).__name__}")
         T = check_pose(world_from_cam, "world_from_cam")
@@ -352,6 +413,119 @@ def composite(alpha: torch.Tensor, rgb: torch.Tensor) -> torch.Tensor:
     trans = torch.cumprod(torch.cat([torch.ones_like(one_minus[:1]), one_minus[:-1]], dim=0), dim=0)
     weights = alpha * torch.flip(trans, dims=[0])
     return (weights.unsqueeze(1) * rgb).sum(dim=0)
+
+
+# --------------------------------------------------------------------------- the CPU render kernel
+
+
+def _in_front(Hinv: np.ndarray, w: int, h: int) -> bool:
+    """Whether every pixel centre of a w x h image is in front of the plane's camera (third coordinate > 1e-8).
+
+    The third coordinate is linear in (u, v), so its minimum over the image is at a corner.
+    """
+    z = Hinv[2, 0] * np.array([0.0, w - 1.0, 0.0, w - 1.0]) + Hinv[2, 1] * np.array([0.0, 0.0, h - 1.0, h - 1.0])
+    return bool(np.all(z + Hinv[2, 2] > 1e-8))
+
+
+def _warp(tex: np.ndarray, Hinv: np.ndarray, u0: int, v0: int, w: int, h: int) -> np.ndarray:
+    """Bilinear samples (h, w, C) of tex (hr, wr, C) at ``Hinv [u0 + u, v0 + v, 1]`` (border clamped).
+
+    OpenCV 5 interpolates float32 images in floating point (no fixed-point weights): it matches
+    ``grid_sample(align_corners=True, padding_mode="border")`` to float32 rounding of the coordinates.
+    """
+    shift = np.array([[1.0, 0.0, u0], [0.0, 1.0, v0], [0.0, 0.0, 1.0]])
+    return cv2.warpPerspective(tex, Hinv @ shift, (int(w), int(h)), flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                               borderMode=cv2.BORDER_REPLICATE)
+
+
+@njit(cache=True)
+def _on_plane(H, u, v, sx, sy):  # pragma: no cover (compiled)
+    """The torch path's test, to the same float64 operations: pixel (u, v) pulls back onto the texture."""
+    z = H[2, 0] * u + H[2, 1] * v + H[2, 2]
+    if not z > 1e-8:
+        return False
+    gx = (H[0, 0] * u + H[0, 1] * v + H[0, 2]) / z * sx - 1.0
+    gy = (H[1, 0] * u + H[1, 1] * v + H[1, 2]) / z * sy - 1.0
+    return abs(gx) <= 1.0 and abs(gy) <= 1.0
+
+
+@njit(cache=True)
+def _plane_spans(H, wr, hr, w, h, lo, hi):  # pragma: no cover (compiled)
+    """Per row v, the pixels [lo[v], hi[v]) that plane homography H (target -> reference) puts on the texture.
+
+    On the texture means in front of the camera (z > 1e-8) and inside the reference image [0, wr-1] x [0, hr-1]
+    (wr x hr: the reference camera's size, which the textures span); with z > 0 these are
+    five half-planes in (u, v), so each row's set is one interval. It is solved in float64 and its ends are then
+    moved to where :func:`_on_plane` (the torch path's own test) changes, so the pixel sets are identical.
+    Returns the bounding box (v0, v1, u0, u1) of the covered pixels (v1 <= v0 when none).
+    """
+    sx, sy = 2.0 / (wr - 1), 2.0 / (hr - 1)
+    v0, v1, u0, u1 = h, 0, w, 0
+    for v in range(h):
+        fv = float(v)
+        lo_f, hi_f = 0.0, w - 1.0
+        # f(u) = A u + B >= 0 for: z - 1e-8, x, (wr-1) z - x, y, (hr-1) z - y  (x, y, z: rows of H [u, v, 1])
+        za, zb = H[2, 0], H[2, 1] * fv + H[2, 2]
+        xa, xb = H[0, 0], H[0, 1] * fv + H[0, 2]
+        ya, yb = H[1, 0], H[1, 1] * fv + H[1, 2]
+        empty = False
+        for k in range(5):
+            if k == 0:
+                A, B = za, zb - 1e-8
+            elif k == 1:
+                A, B = xa, xb
+            elif k == 2:
+                A, B = (wr - 1) * za - xa, (wr - 1) * zb - xb
+            elif k == 3:
+                A, B = ya, yb
+            else:
+                A, B = (hr - 1) * za - ya, (hr - 1) * zb - yb
+            if A > 0.0:
+                lo_f = max(lo_f, -B / A)
+            elif A < 0.0:
+                hi_f = min(hi_f, -B / A)
+            elif B < 0.0:
+                empty = True
+        a, b = 0, 0
+        if not empty and lo_f <= hi_f + 2.0:
+            c0 = int(max(0.0, min(w - 1.0, math.floor(lo_f) - 1.0)))
+            c1 = int(max(0.0, min(w - 1.0, math.ceil(hi_f) + 1.0)))
+            # the float solve is within a pixel of the exact ends: find them with the torch path's test
+            a = c0
+            while a <= c1 and not _on_plane(H, float(a), fv, sx, sy):
+                a += 1
+            if a <= c1:
+                while a > 0 and _on_plane(H, float(a - 1), fv, sx, sy):
+                    a -= 1
+                b = c1
+                while b >= a and not _on_plane(H, float(b), fv, sx, sy):
+                    b -= 1
+                b += 1
+                while b < w and _on_plane(H, float(b), fv, sx, sy):
+                    b += 1
+            else:
+                a = 0
+        lo[v], hi[v] = a, b
+        if b > a:
+            v0, v1, u0, u1 = min(v0, v), max(v1, v + 1), min(u0, a), max(u1, b)
+    return v0, v1, u0, u1
+
+
+@njit(cache=True)
+def _over(out, rgba, lo, hi, u0, v0, v1):  # pragma: no cover (compiled)
+    """Composite one plane over out (h, w, 3) on rows v0..v1-1, pixels lo[v]..hi[v]-1: ``out += a (rgb - out)``.
+
+    rgba (v1 - v0, *, 4) holds the plane's sigmoid-ed samples of the box starting at pixel (u0, v0).
+    """
+    for v in range(v0, v1):
+        r = rgba[v - v0]
+        o = out[v]
+        for u in range(lo[v], hi[v]):
+            p = r[u - u0]
+            a = p[0]
+            o[u, 0] += a * (p[1] - o[u, 0])
+            o[u, 1] += a * (p[2] - o[u, 1])
+            o[u, 2] += a * (p[3] - o[u, 2])
 
 
 # --------------------------------------------------------------------------- loading
