@@ -308,3 +308,58 @@ def test_construction_checks_the_tensors_too():
         MPIMap(m.geometry, torch.empty(2, 1, 61, 81, device="meta"), m.color, device="cpu")
     with pytest.raises(InvalidInputError, match="MPIGeometry"):
         MPIMap("geometry", m.alpha, m.color, device="cpu")
+
+
+# --- issue 11: the CPU render (OpenCV warps, compiled compositing) equals the torch path ---------------------------
+
+
+def _random_map(tex_w: int, tex_h: int, seed: int = 0) -> MPIMap:
+    """Six planes, two colour groups, rough random logits (sharp edges test the sampling, not smoothness)."""
+    g = torch.Generator().manual_seed(seed)
+    alpha = torch.randn(6, 1, tex_h, tex_w, generator=g) * 3.0 - 1.0
+    color = torch.randn(2, 3, tex_h, tex_w, generator=g) * 2.0
+    geometry = MPIGeometry(REF_POSE, REF_K, np.array([10.0, 7.0, 5.0, 3.5, 2.5, 1.2]))
+    return MPIMap(geometry, alpha, color, device="cpu")
+
+
+def _poses() -> list[np.ndarray]:
+    """Poses whose plane borders cross the image, with planes behind the camera, on the camera, and none of these."""
+    rng = np.random.default_rng(3)
+    poses = [REF_POSE]
+    for _ in range(6):
+        poses.append(REF_POSE @ make_pose(axis_angle(rng.normal(size=3), rng.uniform(0.02, 0.4)), rng.normal(size=3) * 0.6))
+    poses.append(REF_POSE @ make_pose(np.eye(3), [0.3, -0.2, 2.0]))  # between planes: the nearest two are behind it
+    poses.append(REF_POSE @ make_pose(axis_angle(np.array([0.0, 1.0, 0.0]), 1.2), [0.5, 0.0, 1.0]))  # planes seen obliquely
+    poses.append(REF_POSE @ make_pose(np.eye(3), [0.1, 0.1, 3.5]))  # on a plane: seen edge-on
+    return poses
+
+
+@pytest.mark.parametrize("tex_w, tex_h", [(81, 61), (21, 16)])  # full size, and coarse as during a fit
+def test_cpu_render_equals_the_torch_path(tex_w, tex_h):
+    mpi = _random_map(tex_w, tex_h)
+    K = Intrinsics(55.0, 57.0, 33.1, 24.6, 70, 50)
+    for T in _poses():
+        fast, ref = mpi.render(K, T), mpi.render_reference(K, T)
+        assert fast.dtype == np.float32 and fast.shape == (50, 70, 3)
+        np.testing.assert_allclose(fast, ref, atol=1e-4, rtol=0)
+        assert np.abs(fast - ref).mean() < 1e-6
+
+
+def test_cpu_render_beyond_the_farthest_plane_and_on_it():
+    mpi = _random_map(81, 61)
+    for z in (10.0, 12.0):  # on the farthest plane (its mean colour), and behind it (the torch path's sampling)
+        T = REF_POSE @ make_pose(np.eye(3), [0.2, 0.0, z])
+        np.testing.assert_allclose(mpi.render(REF_K, T), mpi.render_reference(REF_K, T), atol=1e-4, rtol=0)
+
+
+def test_cpu_render_sees_textures_changed_in_place():
+    mpi = _random_map(81, 61)
+    before = mpi.render(REF_K, REF_POSE)
+    with torch.no_grad():
+        mpi.color.add_(1.0)  # as an optimiser step does
+    after = mpi.render(REF_K, REF_POSE)
+    assert np.abs(after - before).max() > 0.01
+    np.testing.assert_allclose(after, mpi.render_reference(REF_K, REF_POSE), atol=1e-4, rtol=0)
+    mpi.alpha = torch.full_like(mpi.alpha, -30.0)  # replaced, as a resolution step does: only the far plane shows
+    np.testing.assert_allclose(mpi.render(REF_K, REF_POSE), torch.sigmoid(mpi.color[0]).permute(1, 2, 0).numpy(),
+                               atol=1e-5)
