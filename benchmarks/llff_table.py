@@ -38,13 +38,15 @@ def main() -> None:
     from verf.datasets.evaluation import photo_source
     from verf.evaluation.machine import machine_info
     from verf.evaluation.protocol import generate_tests
-    from verf.evaluation.report import _jsonable, plot_confidence, summarise_rows, table_markdown, table_text, write_csv
+    from verf.evaluation.report import plot_confidence, summarise_rows, table_markdown, table_text, write_csv
     from verf.evaluation.runner import MonitorSet, run_tests
+    from verf.monitors.base import strict_jsonable
 
     methods = ("disparity", "verf-pnp", "verf-light", "verf-light-true-e")
     for protocol in args.protocols:
         t0 = time.time()
-        rows: list[dict] = []
+        rows: list = []  # TestResult, numbered over all scenes
+        scene_of: list[str] = []
         per_scene = {}
         for k, scene in enumerate(args.scenes):
             n = args.n_tests // len(args.scenes) + (1 if k < args.n_tests % len(args.scenes) else 0)
@@ -53,8 +55,8 @@ def main() -> None:
             scene_rows = run_tests(src, tests, MonitorSet(methods=methods), args.seed + k, args.workers,
                                    desc=f"{scene} {protocol}")
             for r in scene_rows:
-                r["scene"] = scene
-                r["test"] = len(rows) + r["test"]
+                r.test = len(rows) + r.test
+            scene_of += [scene] * len(scene_rows)
             per_scene[scene] = summarise_rows(scene_rows)
             rows.extend(scene_rows)
         summary = summarise_rows(rows)
@@ -62,7 +64,7 @@ def main() -> None:
         if out.exists():
             shutil.rmtree(out)
         (out / "figures").mkdir(parents=True)
-        write_csv(rows, out / "results.csv")
+        write_csv([{**r.to_row(), "scene": s} for r, s in zip(rows, scene_of)], out / "results.csv")
         fig = out / "figures" / "confidence.png"
         plot_confidence(rows, 0.05, "NeRF units", fig, f"LLFF ({', '.join(args.scenes)}), {protocol} views, {len(rows)} tests")
         (RESULTS / "figures").mkdir(parents=True, exist_ok=True)
@@ -71,7 +73,7 @@ def main() -> None:
                "scenes": args.scenes, "maps": str(args.maps), "wall_seconds": time.time() - t0,
                "variants": {"translation": {"summary": summary, "table_markdown": table_markdown(summary)}},
                "per_scene": {s: {m: {"accuracy": v["accuracy"], "n": v["n"]} for m, v in ps.items()} for s, ps in per_scene.items()}}
-        (RESULTS / f"llff_{protocol}.json").write_text(json.dumps(_jsonable(res), indent=2))
+        (RESULTS / f"llff_{protocol}.json").write_text(json.dumps(strict_jsonable(res), indent=2))
         print(f"\nLLFF, {protocol} views:\n{table_text(summary)}")
         for s, ps in res["per_scene"].items():
             print(f"  {s}: " + ", ".join(f"{m} {100 * v['accuracy']:.1f} %" for m, v in ps.items()))

@@ -21,13 +21,15 @@ def main() -> None:
     ap.add_argument("--note", default="")
     args = ap.parse_args()
     from verf.evaluation.report import summarise_rows
+    from verf.evaluation.runner import TestResult
 
     runs, machine = [], None
     for folder in args.folders:
         r = json.loads((folder / "results.json").read_text())
         machine = r["machine"]
         for variant, v in r["variants"].items():
-            v["summary"] = summarise_rows(v["rows"])  # the metrics of this version, from the run's own rows
+            methods = v.get("methods") or list(v["summary"])
+            v["summary"] = summarise_rows([TestResult.from_row(row, methods) for row in v["rows"]])  # this version's metrics, from the run's own rows
             runs.append({"scene": r["source"]["name"], "variant": variant, "command": r["command"],
                          "monitor_config": r["config"].get("monitors"), "seed": r["config"].get("seed"),
                          "map": r["source"].get("map"), "summary": {m: {k: s[k] for k in (

@@ -28,7 +28,7 @@ def main() -> None:
     args = ap.parse_args()
 
     from verf.evaluation import EvaluateConfig, MonitorSet, SceneSource, evaluate
-    from verf.evaluation.report import _jsonable
+    from verf.monitors.base import strict_jsonable
     from verf.scenes import build_scene
 
     for name in args.scenes:
@@ -42,7 +42,7 @@ def main() -> None:
         slim["variants"] = {var: {"summary": v["summary"], "table_markdown": v["table_markdown"]}
                             for var, v in res["variants"].items()}
         RESULTS.mkdir(parents=True, exist_ok=True)
-        (RESULTS / f"scene_{name}.json").write_text(json.dumps(_jsonable(slim), indent=2))
+        (RESULTS / f"scene_{name}.json").write_text(json.dumps(strict_jsonable(slim), indent=2))
         import shutil
 
         (RESULTS / "figures").mkdir(exist_ok=True)

@@ -57,12 +57,69 @@ def test_errors_are_one_clear_line(exported, capsys, mutate, message):
     assert message in err and "Traceback" not in err
 
 
-def test_help_explains_every_option(capsys):
+def _help(capsys, *argv) -> str:
     with pytest.raises(SystemExit):
-        main(["evaluate", "--help"])
-    out = capsys.readouterr().out
-    for opt in ("--n-tests", "--seed", "--variants", "--methods", "--workers", "--flow", "--dataset", "--map"):
-        assert opt in out
+        main([*argv, "--help"])
+    return " ".join(capsys.readouterr().out.split())  # tyro wraps long lines
+
+
+def test_help_explains_every_option(capsys, monkeypatch):
+    monkeypatch.setenv("COLUMNS", "200")
+    out = _help(capsys, "evaluate")
+    for opt in ("--scene", "--dataset", "--map", "--sensor-views", "--n-tests", "--seed", "--variants", "--methods",
+                "--workers", "--executor", "--ray-address", "--light.sigma-px", "--light.cutoff",
+                "--light.essential.threshold-px", "--pnp.pnp.threshold-px", "--pnp.validate-correction",
+                "--disparity.cutoff", "--light.flow.forward-backward-px", "light.flow.backend:raft",
+                "pnp.flow.backend:farneback", "disparity.flow.backend:dis"):
+        assert opt in out, opt
+    assert "verf scene export" not in out and "verf map fit" not in out
+    raft = _help(capsys, "evaluate", "out", "light.flow.backend:raft")
+    for opt in ("--light.flow.backend.weights-path", "--light.flow.backend.variant", "--light.flow.backend.iterations",
+                "--light.flow.backend.device"):
+        assert opt in raft, opt
+
+
+def test_map_fit_help_lists_every_fit_parameter_with_its_docstring(capsys, monkeypatch):
+    import dataclasses
+
+    from verf.maps.mpi_fit import MPIFitConfig
+
+    monkeypatch.setenv("COLUMNS", "200")
+    out = _help(capsys, "map-fit")
+    for f in dataclasses.fields(MPIFitConfig):
+        assert "--" + f.name.replace("_", "-") in out, f.name
+    assert "Number of fronto-parallel planes" in out and "--held-out" in out and "--resume" in out
+
+
+def test_evaluate_options_reach_the_config(monkeypatch, tmp_path):
+    import verf.evaluation as ev
+    from verf.flow import FarnebackConfig, RaftConfig
+
+    seen = {}
+
+    def fake_run(source, config, out, **kw):
+        seen["config"] = config
+        return {"variants": {}}
+
+    monkeypatch.setattr(ev, "evaluate", fake_run)
+    monkeypatch.setattr("verf.flow.raft.RaftConfig.setup", lambda self: FarnebackConfig().setup())  # no weights here
+    rc = main(["evaluate", str(tmp_path / "run"), "--scene", "tiny", "--n-tests", "3", "--methods", "verf-light",
+               "verf-pnp", "--light.sigma-px", "0.7", "--pnp.pnp.threshold-px", "3", "--executor", "ray",
+               "--ray-address", "auto", "light.flow.backend:raft", "--light.flow.backend.variant", "small",
+               "--light.flow.backend.iterations", "4", "pnp.flow.backend:farneback", "--pnp.flow.backend.levels", "3"])
+    assert rc == 0
+    c = seen["config"]
+    assert c.n_tests == 3 and c.executor == "ray" and c.ray_address == "auto"
+    assert c.monitors.methods == ("verf-light", "verf-pnp") and c.monitors.light.sigma_px == 0.7
+    assert c.monitors.pnp.pnp.threshold_px == 3.0
+    assert c.monitors.light.flow.backend == RaftConfig(variant="small", iterations=4)
+    assert c.monitors.pnp.flow.backend == FarnebackConfig(levels=3)
+
+
+def test_map_fit_bad_budget_is_one_clear_line(tmp_path, capsys):
+    rc = main(["map-fit", str(tmp_path), str(tmp_path / "m.pt"), "--minutes", "None"])
+    err = capsys.readouterr().err
+    assert rc == 1 and "budget" in err and "Traceback" not in err
 
 
 def test_demo_prints_the_table_of_its_report(tmp_path, capsys):

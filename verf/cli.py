@@ -1,6 +1,8 @@
-"""The ``verf`` command line: check, demo, evaluate, altitude, scene export, map fit."""
+"""The ``verf`` command line: check, demo, evaluate, altitude, scene-export, map-fit, monitor.
 
-from __future__ import annotations
+Each command's options are the fields of the config dataclasses it runs (``EvaluateConfig``, ``MonitorSet``,
+``LightConfig``, ``MPIFitConfig``, ...), so ``verf COMMAND --help`` lists every parameter with its docstring.
+"""
 
 import json
 import shlex
@@ -12,34 +14,11 @@ import numpy as np
 import tyro
 
 from verf.errors import VerfError
+from verf.evaluation import EvaluateConfig
+from verf.evaluation.runner import METHODS, MonitorSet
+from verf.monitors import DisparityConfig, LightConfig, PnPMonitorConfig
 
-Method = Literal["verf-light", "verf-pnp", "disparity", "all"]
-FlowName = Literal["dis", "dis-fast", "dis-ultrafast", "farneback", "raft", "raft-small"]
-
-
-def _flow_config(flow, raft_weights):  # interim, replaced by config subcommands
-    from verf.flow import RaftConfig, flow_preset
-
-    if flow.startswith("raft"):
-        return RaftConfig(weights_path=raft_weights, variant="small" if flow == "raft-small" else "large")
-    return flow_preset(flow)
-
-
-def _monitors(method: Method, flow: FlowName, raft_weights: str | None, validate_correction: bool = False):
-    from verf.monitors import (
-        DisparityCheck, DisparityConfig, FlowSettings, LightConfig, PnPMonitorConfig, VerfLight, VerfPnP,
-    )
-
-    fs = FlowSettings(backend=_flow_config(flow, raft_weights))
-    backend = fs.setup()
-    out = []
-    if method in ("verf-light", "all"):
-        out.append(VerfLight(LightConfig(flow=fs), flow=backend))
-    if method in ("verf-pnp", "all"):
-        out.append(VerfPnP(PnPMonitorConfig(flow=fs, validate_correction=validate_correction), flow=backend))
-    if method in ("disparity", "all"):
-        out.append(DisparityCheck(DisparityConfig(flow=fs), flow=backend))
-    return out
+CheckMethod = Literal["verf-light", "verf-pnp", "disparity", "verf-fused", "all"]
 
 
 def check(
@@ -49,37 +28,41 @@ def check(
     epsilon: Annotated[float, tyro.conf.arg(metavar="EPSILON")],
     map: Annotated[str, tyro.conf.arg(metavar="MAP")],
     /,
-    method: Method = "all",
-    flow: FlowName = "dis",
-    raft_weights: str | None = None,
-    validate_correction: bool = False,
+    method: CheckMethod = "all",
+    light: LightConfig = LightConfig(),
+    pnp: PnPMonitorConfig = PnPMonitorConfig(),
+    disparity: DisparityConfig = DisparityConfig(),
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
 ) -> int:
     """Check one pose estimate: is the camera that took IMAGE within EPSILON of POSE?
+
+    Every monitor parameter can be set (e.g. --light.sigma-px, --pnp.validate-correction); a monitor's flow
+    backend is a subcommand, e.g. `light.flow.backend:raft --light.flow.backend.weights-path FILE`.
 
     Args:
         image: The sensor image (PNG/JPEG), taken at the unknown true pose.
         pose: The estimate, world_from_cam 4x4 in the OpenCV camera frame: a .json ({"world_from_cam": [[...]]}) or a text file of 16 numbers.
         intrinsics: A JSON file {fx, fy, cx, cy, width, height} or "fx,fy,cx,cy,width,height" (pixels, OpenCV centres).
         epsilon: Position tolerance, in the map's units.
-        map: The scene map: a .npz mesh map (from `verf scene export`), a .pt learned map (from `verf map fit`), a 3D Gaussian Splatting .ply (INRIA format) or .splat, or builtin:NAME.
-        method: Which monitor(s) to run.
-        flow: Dense optical flow backend.
-        raft_weights: Local torchvision RAFT weights file, for --flow raft.
-        validate_correction: VERF-PnP: accept its corrected pose only if VERF-Light finds it within epsilon.
+        map: The scene map: a .npz mesh map (from `verf scene-export`), a .pt learned map (from `verf map-fit`), a 3D Gaussian Splatting .ply (INRIA format) or .splat, or builtin:NAME.
+        method: Which monitor(s) to run: all is verf-light, verf-pnp and disparity; verf-fused combines verf-light and verf-pnp.
+        light: VERF-Light.
+        pnp: VERF-PnP.
+        disparity: Disparity Check.
         json_output: Print the verdicts as JSON instead of text.
     """
     from verf.io import load_map, read_image, read_intrinsics, read_pose
+    from verf.monitors.base import strict_jsonable
 
+    methods = {"all": METHODS, "verf-fused": ("verf-light", "verf-pnp", "verf-fused")}.get(method, (method,))
+    monitors = MonitorSet(light=light, pnp=pnp, disparity=disparity, methods=methods).build()
     intr = read_intrinsics(intrinsics)
     img = read_image(image)
     T = read_pose(str(pose))
     scene_map = load_map(map)
-    verdicts = [m.check(img, T, intr, epsilon, scene_map) for m in _monitors(method, flow, raft_weights, validate_correction)]
+    verdicts = list(monitors.verdicts(img, T, intr, epsilon, scene_map).values())
     if json_output:
-        from verf.evaluation.report import _jsonable
-
-        print(json.dumps(_jsonable([v.to_dict() for v in verdicts]), indent=2))
+        print(json.dumps(strict_jsonable([v.to_dict() for v in verdicts]), indent=2))
     else:
         for v in verdicts:
             print(v.summary())
@@ -89,57 +72,46 @@ def check(
 def evaluate(
     out: Annotated[Path, tyro.conf.arg(metavar="OUT")],
     /,
-    scene: str | None = "room",
+    scene: str = "room",
     dataset: Path | None = None,
     map: Path | None = None,
     sensor_views: Literal["train", "held-out"] = "held-out",
     epsilon: float = 0.05,
-    n_tests: int = 1000,
-    seed: int = 0,
-    variants: tuple[Literal["translation", "rotation"], ...] = ("translation", "rotation"),
-    methods: tuple[Literal["disparity", "verf-pnp", "verf-light", "verf-light-paper", "verf-light-true-e", "verf-fused"], ...] = ("disparity", "verf-pnp", "verf-light", "verf-fused"),
-    workers: int = 0,
-    flow: FlowName = "dis",
-    raft_weights: str | None = None,
+    config: Annotated[EvaluateConfig, tyro.conf.arg(name="")] = EvaluateConfig(),
     overwrite: bool = False,
 ) -> int:
     """Run the evaluation protocol (docs/protocol.md) and write a run folder with the paper's table, metrics, figures and report.md.
+
+    Every monitor parameter can be set (e.g. --light.sigma-px, --pnp.pnp.threshold-px); a monitor's flow
+    backend is a subcommand, e.g. `light.flow.backend:raft --light.flow.backend.weights-path FILE` (then
+    `pnp.flow.backend:...` and `disparity.flow.backend:...` for the others). `--executor ray` runs the tests on a
+    Ray cluster (see --ray-address) with the same results as the local processes.
 
     Args:
         out: Run folder to create (refused if it exists and is not empty, unless --overwrite).
         scene: A built-in scene: room, room-far, terrain or tiny. Ignored when --dataset is given.
         dataset: A photo dataset (LLFF scene folder, NeX scene folder or transforms.json) to evaluate instead of a built-in scene.
-        map: The learned map of the dataset (from `verf map fit`); required with --dataset. With a built-in scene: a map file to check against instead of the scene's mesh map, or `gaussians` for the scene's mesh converted to a Gaussian-splat map.
+        map: The learned map of the dataset (from `verf map-fit`); required with --dataset. With a built-in scene: a map file to check against instead of the scene's mesh map, or `gaussians` for the scene's mesh converted to a Gaussian-splat map.
         sensor_views: With --dataset: draw sensor images from the views the map was trained on (train) or from the held-out views (every 8th).
         epsilon: With --dataset: position tolerance in the dataset's units (0.05 is the paper's 5 cm in LLFF's NeRF units). Built-in scenes use their own.
-        n_tests: Tests per variant.
-        seed: Seed of the test generator and sensor noise.
-        variants: translation (the paper's), rotation (adds up to 1 deg of rotation error), or both.
-        methods: Monitors to run: verf-light-paper is VERF-Light without rotation compensation (the paper's), verf-light-true-e is given the true essential matrix (a study, not a monitor), verf-fused combines verf-light and verf-pnp.
-        workers: Parallel processes (0: every core).
-        flow: Dense optical flow backend for every monitor.
-        raft_weights: Local torchvision RAFT weights file, for --flow raft.
+        config: The tests, how they run, and the monitors.
         overwrite: Replace an existing run folder.
     """
-    from verf.evaluation import EvaluateConfig, MonitorSet, SceneSource, evaluate as run
-    from verf.monitors import DisparityConfig, FlowSettings, LightConfig, PnPMonitorConfig
+    from verf.evaluation import SceneSource, evaluate as run
 
-    fs = FlowSettings(backend=_flow_config(flow, raft_weights))
-    fs.setup()  # fail early on a bad backend
-    monitors = MonitorSet(LightConfig(flow=fs), PnPMonitorConfig(flow=fs), DisparityConfig(flow=fs), tuple(methods))
-    cfg = EvaluateConfig(n_tests=n_tests, seed=seed, variants=tuple(variants), workers=workers, monitors=monitors)
+    config.monitors.build()  # fail early on a bad monitor set or flow backend
     view_indices = None
     if dataset is not None:
         from verf.datasets.evaluation import photo_source
 
         if map is None:
-            raise VerfError("--dataset needs --map (a learned map made with `verf map fit`)")
+            raise VerfError("--dataset needs --map (a learned map made with `verf map-fit`)")
         source, view_indices = photo_source(dataset, map, sensor_views, epsilon)
     else:
         from verf.scenes import build_scene
 
         print(f"building scene {scene} ...", file=sys.stderr)
-        built = build_scene(scene or "room")
+        built = build_scene(scene)
         scene_map = None
         if map is not None and str(map) == "gaussians":
             from verf.maps.gaussians_from_mesh import cached_scene_splat_map
@@ -151,9 +123,9 @@ def evaluate(
 
             scene_map = load_map(str(map))
         source = SceneSource(built, scene_map=scene_map)
-    results = run(source, cfg, out, command=_command_line(), overwrite=overwrite, view_indices=view_indices)
+    results = run(source, config, out, command=_command_line(), overwrite=overwrite, view_indices=view_indices)
     for variant, v in results["variants"].items():
-        print(f"\n{source.name}, {variant} variant ({n_tests} tests):")
+        print(f"\n{source.name}, {variant} variant ({config.n_tests} tests):")
         print(v["table_text"])
     print(f"\nreport: {out / 'report.md'}\nfigures: {out / 'figures'}")
     return 0
@@ -242,24 +214,48 @@ def scene_export(name: Annotated[str, tyro.conf.arg(metavar="NAME")], out: Annot
     return 0
 
 
-def map_fit(dataset: Annotated[Path, tyro.conf.arg(metavar="DATASET")], out: Annotated[Path, tyro.conf.arg(metavar="OUT")], /, minutes: float = 20.0, held_out: bool = True, resume: bool = False) -> int:
-    """Fit a learned map (multiplane image) to posed photos and save it as one file.
+def _map_fit_command():
+    """`verf map-fit`, built only when it runs: its config lives beside the fitting code, which imports torch."""
+    from verf.maps.mpi_fit import MPIFitConfig
+
+    def map_fit(
+        dataset: Annotated[Path, tyro.conf.arg(metavar="DATASET")],
+        out: Annotated[Path, tyro.conf.arg(metavar="OUT")],
+        /,
+        fit: Annotated[MPIFitConfig, tyro.conf.arg(name="")] = MPIFitConfig(),
+        held_out: bool = True,
+        resume: bool = False,
+    ) -> int:
+        from verf.datasets import load_dataset
+        from verf.maps.mpi_fit import fit_mpi
+
+        ds = load_dataset(dataset)
+        train = ds.train_indices() if held_out else list(range(len(ds.world_from_cam)))
+        fit_mpi(ds, fit, out, train_indices=train, progress=True, resume=resume)
+        print(f"map written to {out}")
+        return 0
+
+    map_fit.__doc__ = _MAP_FIT_DOC
+    return map_fit
+
+
+_MAP_FIT_DOC = """Fit a learned map (multiplane image) to posed photos and save it as one file.
 
     Args:
         dataset: An LLFF scene folder, a NeX scene folder, or a transforms.json (or its folder).
         out: The map file to write (.pt); written atomically, so an interrupt leaves the last checkpoint.
-        minutes: Training time budget.
+        fit: How the map is built and fitted.
         held_out: Keep every 8th view out of training (the protocol's held-out sensor views).
         resume: Continue from an existing file at OUT.
     """
-    from verf.datasets import load_dataset
-    from verf.maps.mpi_fit import MPIFitConfig, fit_mpi
 
-    ds = load_dataset(dataset)
-    train = ds.train_indices() if held_out else list(range(len(ds.world_from_cam)))
-    fit_mpi(ds, MPIFitConfig(minutes=minutes), out, train_indices=train, progress=True, resume=resume)
-    print(f"map written to {out}")
-    return 0
+
+def _map_fit_listing(dataset: Annotated[Path, tyro.conf.arg(metavar="DATASET")],
+                     out: Annotated[Path, tyro.conf.arg(metavar="OUT")], /) -> int:
+    raise AssertionError("main() builds the real command when map-fit runs")
+
+
+_map_fit_listing.__doc__ = _MAP_FIT_DOC
 
 
 def _command_line() -> str:
@@ -267,17 +263,19 @@ def _command_line() -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else list(argv)
+    chosen = next((a for a in args if not a.startswith("-")), None)
     commands = {
         "check": check,
         "demo": demo,
         "evaluate": evaluate,
         "altitude": altitude,
         "scene-export": scene_export,
-        "map-fit": map_fit,
+        "map-fit": _map_fit_command() if chosen == "map-fit" else _map_fit_listing,
         "monitor": __import__("verf.monitoring.cli", fromlist=["monitor"]).monitor,
     }
     try:
-        rc = tyro.extras.subcommand_cli_from_dict(commands, args=argv, prog="verf",
+        rc = tyro.extras.subcommand_cli_from_dict(commands, args=args, prog="verf",
                                                   description="verf: run-time verification of camera pose estimates.")
     except VerfError as e:
         print(f"verf: error: {e}", file=sys.stderr)

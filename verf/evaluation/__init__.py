@@ -5,15 +5,13 @@ from __future__ import annotations
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import Annotated, Literal
+
+import tyro
 
 from verf.evaluation.machine import machine_info
 from verf.evaluation.protocol import TestCase, generate_tests
-from verf.evaluation.report import (
-    latency_markdown, short_units, plot_confidence, plot_correction, plot_precision_coverage, run_folder, summarise_rows, table_markdown, table_text,
-    write_csv, write_json,
-)
-from verf.evaluation.runner import METHODS, MonitorSet, run_tests
+from verf.evaluation.runner import METHODS, Executor, MethodResult, MonitorSet, TestResult, run_tests
 from verf.evaluation.sources import EvalSource, PhotoSource, SceneSource
 
 
@@ -28,13 +26,27 @@ class EvaluateConfig:
     variants: tuple[Literal["translation", "rotation"], ...] = ("translation", "rotation")
     """translation: the paper's (position error only); rotation: also up to 1 deg of rotation error."""
     workers: int = 0
-    """Parallel processes; 0 uses every core."""
-    monitors: MonitorSet = field(default_factory=MonitorSet)
+    """Parallel workers; 0 uses every core (with --executor ray: every CPU of the Ray cluster)."""
+    executor: Executor = "process"
+    """Where the tests run: process (a pool of local processes) or ray (Ray actors, on a local Ray or a cluster;
+    needs the ray extra: pip install 'verf[ray]'). Both give identical results for one seed."""
+    ray_address: str | None = None
+    """With --executor ray: None starts a local Ray on this machine; "auto" joins the cluster this machine belongs
+    to (started with `ray start`); "ray://HOST:10001" connects to a remote cluster's head. verf must be installed
+    on every node."""
+    monitors: Annotated[MonitorSet, tyro.conf.arg(name="")] = field(default_factory=MonitorSet)
+    """The monitors and their parameters (on the command line without a prefix: --methods, --light.cutoff, ...)."""
 
 
 def evaluate(source: EvalSource, config: EvaluateConfig, out: str | Path, command: str = "", overwrite: bool = False,
              progress: bool = True, view_indices: list[int] | None = None) -> dict:
-    """Run the protocol on a source and write the run folder ``out``. Returns the summary per variant."""
+    """Run the protocol on a source and write the run folder ``out``. Returns what results.json holds: the
+    summary per variant, with its rows (``TestResult.to_jsonable``)."""
+    from verf.evaluation.report import (
+        plot_confidence, plot_correction, plot_precision_coverage, run_folder, short_units, summarise_rows, table_markdown,
+        table_text, write_csv, write_json,
+    )
+
     results: dict = {"command": command, "source": source.describe(), "machine": machine_info(),
                      "config": asdict(config), "variants": {}}
     t0 = time.time()
@@ -44,16 +56,17 @@ def evaluate(source: EvalSource, config: EvaluateConfig, out: str | Path, comman
             tests = generate_tests(source.views, source.epsilon, config.n_tests, config.seed,
                                    rotation=(variant == "rotation"), view_indices=view_indices)
             rows = run_tests(source, tests, config.monitors, config.seed, config.workers, progress,
-                             desc=f"{source.name} {variant}")
+                             desc=f"{source.name} {variant}", executor=config.executor, ray_address=config.ray_address)
             summary = summarise_rows(rows)
-            write_csv(rows, tmp / f"results_{variant}.csv")
+            write_csv([r.to_row() for r in rows], tmp / f"results_{variant}.csv")
             plot_confidence(rows, source.epsilon, source.units, tmp / "figures" / f"confidence_{variant}.png",
                             f"{source.name}, {variant} variant, {len(rows)} tests, epsilon {source.epsilon:g} {short_units(source.units)}")
             plot_precision_coverage(rows, tmp / "figures" / f"precision_coverage_{variant}.png",
                                     f"{source.name}, {variant} variant, {len(rows)} tests")
             has_corr = plot_correction(rows, source.epsilon, short_units(source.units), tmp / "figures" / f"pnp_correction_{variant}.png")
             results["variants"][variant] = {"summary": summary, "table_markdown": table_markdown(summary),
-                                            "table_text": table_text(summary), "rows": rows, "has_correction_figure": has_corr}
+                                            "table_text": table_text(summary), "methods": list(config.monitors.methods),
+                                            "rows": [r.to_jsonable() for r in rows], "has_correction_figure": has_corr}
         results["wall_seconds"] = time.time() - t0
         write_json(results, tmp / "results.json")
         (tmp / "report.md").write_text(report_markdown(results))
@@ -61,6 +74,8 @@ def evaluate(source: EvalSource, config: EvaluateConfig, out: str | Path, comman
 
 
 def report_markdown(results: dict) -> str:
+    from verf.evaluation.report import latency_markdown
+
     src, m = results["source"], results["machine"]
     lines = [f"# verf evaluation: {src['name']}", "", f"Command: `{results['command']}`", "",
              f"Source: {src.get('description') or src.get('notes') or src['kind']} ({src['views']} views, "
@@ -96,4 +111,4 @@ def report_markdown(results: dict) -> str:
 
 
 __all__ = ["EvaluateConfig", "evaluate", "generate_tests", "TestCase", "MonitorSet", "run_tests", "SceneSource",
-           "PhotoSource", "EvalSource", "METHODS", "machine_info"]
+           "PhotoSource", "EvalSource", "METHODS", "machine_info", "TestResult", "MethodResult", "Executor"]

@@ -10,7 +10,7 @@ import numpy as np
 from verf.evaluation.machine import machine_info
 from verf.evaluation.protocol import TestCase
 from verf.evaluation.report import COLOURS, PRETTY, methods_in, run_folder, write_csv, write_json
-from verf.evaluation.runner import MonitorSet, run_tests
+from verf.evaluation.runner import MonitorSet, TestResult, run_tests
 from verf.evaluation.sources import SceneSource
 from verf.poses import make_pose
 
@@ -25,17 +25,17 @@ def fixed_error_tests(views: np.ndarray, epsilon: float, error: float, seed: int
     return tests
 
 
-def plot_altitude(rows: list[dict], path: Path, error: float, epsilon: float) -> None:
+def plot_altitude(rows: list[TestResult], path: Path, error: float, epsilon: float) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    alt = np.array([r["altitude"] for r in rows]) / 1000.0
+    alt = np.array([r.altitude for r in rows]) / 1000.0
     order = np.argsort(alt)
     fig, ax = plt.subplots(figsize=(6.5, 3.8))
     for m in methods_in(rows):
-        conf = np.array([r[m + ".confidence"] for r in rows])
+        conf = np.array([r.methods[m].confidence for r in rows])
         ax.plot(alt[order], conf[order], "-o", ms=2.5, lw=1, color=COLOURS.get(m, "k"), label=PRETTY.get(m, m))
     ax.axhline(0.5, color="k", ls=":", lw=0.8, label="0.5 cut-off")
     ax.set_xlabel("altitude above ground (km)")
@@ -58,17 +58,17 @@ def altitude_experiment(out: str | Path, error_m: float = 15.0, seed: int = 0, w
     tests = fixed_error_tests(scene.views, scene.epsilon, error_m, seed)
     with run_folder(out, overwrite=overwrite) as tmp:
         rows = run_tests(source, tests, MonitorSet(), seed, workers, progress, desc="altitude")
-        write_csv(rows, tmp / "results.csv")
+        write_csv([r.to_row() for r in rows], tmp / "results.csv")
         plot_altitude(rows, tmp / "altitude.png", error_m, scene.epsilon)
-        alt = np.array([r["altitude"] for r in rows])
+        alt = np.array([r.altitude for r in rows])
         bands = [(0, 1000), (1000, 4000), (4000, 9000)]
         summary = {}
         for m in methods_in(rows):
-            acc = np.array([r[m + ".accepted"] for r in rows])
+            acc = np.array([r.methods[m].accepted for r in rows])
             summary[m] = {f"{lo / 1000:g}-{hi / 1000:g} km": float(acc[(alt >= lo) & (alt < hi)].mean()) for lo, hi in bands}
             summary[m]["all"] = float(acc.mean())
         write_json({"command": command, "machine": machine_info(), "error_m": error_m, "epsilon": scene.epsilon,
-                    "accept_rate_by_altitude": summary, "rows": rows}, tmp / "results.json")
+                    "accept_rate_by_altitude": summary, "rows": [r.to_jsonable() for r in rows]}, tmp / "results.json")
         lines = ["# Altitude experiment (terrain scene)", "", f"Command: `{command}`", "",
                  f"Every one of the {len(rows)} ascent views, estimate displaced {error_m:g} m in a random direction, "
                  f"epsilon {scene.epsilon:g} m: every estimate is correct, so the right answer is always 'accept'.", "",

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import csv
 import json
-import math
 import os
 import shutil
 from contextlib import contextmanager
@@ -19,6 +18,8 @@ import numpy as np
 
 from verf.errors import InvalidInputError
 from verf.evaluation.metrics import latency_stats, precision_coverage, summarise
+from verf.evaluation.runner import TestResult
+from verf.monitors.base import strict_jsonable
 
 PRETTY = {"disparity": "Disparity Check", "verf-pnp": "VERF-PnP", "verf-light": "VERF-Light",
           "verf-light-true-e": "VERF-Light, true E", "verf-light-paper": "VERF-Light (paper)", "verf-fused": "verf-fused"}
@@ -26,33 +27,36 @@ COLOURS = {"disparity": "tab:gray", "verf-pnp": "tab:blue", "verf-light": "tab:o
            "verf-light-paper": "tab:brown", "verf-fused": "tab:purple"}
 
 
-def methods_in(rows: Sequence[dict]) -> list[str]:
-    return [k[: -len(".confidence")] for k in rows[0] if k.endswith(".confidence")]
+def methods_in(results: Sequence[TestResult]) -> list[str]:
+    """The methods of a list of results (those of its first test)."""
+    return list(results[0].methods) if results else []
 
 
-def summarise_rows(rows: Sequence[dict]) -> dict:
-    labels = np.array([r["label"] for r in rows])
+def summarise_rows(results: Sequence[TestResult]) -> dict:
+    """The report's metrics per method."""
+    labels = np.array([r.label for r in results])
+    err = np.array([r.position_error for r in results], float)
     out = {}
-    for m in methods_in(rows):
-        conf = np.array([r[m + ".confidence"] for r in rows])
-        acc = np.array([r[m + ".accepted"] for r in rows])
+    for m in methods_in(results):
+        rs = [r.methods[m] for r in results]
+        conf = np.array([x.confidence for x in rs])
+        acc = np.array([x.accepted for x in rs])
         s = summarise(labels, conf, acc)
-        s["unverified"] = int(sum(not r[m + ".verified"] for r in rows))
-        s["coverage"] = 1.0 - s["unverified"] / max(len(rows), 1)
+        s["unverified"] = int(sum(not x.verified for x in rs))
+        s["coverage"] = 1.0 - s["unverified"] / max(len(rs), 1)
         s["precision_coverage_auc"] = precision_coverage(labels, conf)[2]
-        lat = {st: latency_stats([r[f"{m}.t_{st}"] for r in rows]) for st in ("render", "flow", "geometry", "total")}
-        lat["monitor"] = latency_stats([r[f"{m}.t_total"] - r[f"{m}.t_render"] for r in rows])
+        lat = {st: latency_stats([getattr(x, "t_" + st) for x in rs]) for st in ("render", "flow", "geometry", "total")}
+        lat["monitor"] = latency_stats([x.t_total - x.t_render for x in rs])
         s["latency"] = lat
-        d = np.array([r[m + ".direction_error_deg"] for r in rows], float)
+        d = np.array([x.direction_error_deg for x in rs], float)
         if np.isfinite(d).any():
             s["direction_error_deg_median"] = float(np.nanmedian(d))
         if m == "verf-pnp":
-            off = np.array([r[m + ".offset_norm"] for r in rows], float)
-            err = np.array([r["position_error"] for r in rows], float)
+            off = np.array([x.offset_norm for x in rs], float)
             ok = np.isfinite(off)
             if ok.any():
                 s["offset_relative_error_median"] = float(np.median(np.abs(off[ok] - err[ok]) / np.maximum(err[ok], 1e-12)))
-            corr = np.array([r[m + ".corrected_error"] for r in rows], float)
+            corr = np.array([x.corrected_error for x in rs], float)
             okc = np.isfinite(corr)
             if okc.any():
                 s["corrected_error_median"] = float(np.median(corr[okc]))
@@ -112,7 +116,7 @@ def short_units(units: str) -> str:
     return short if len(short) <= 24 else "scene units"
 
 
-def plot_confidence(rows: Sequence[dict], epsilon: float, units: str, path: Path, title: str) -> None:
+def plot_confidence(rows: Sequence[TestResult], epsilon: float, units: str, path: Path, title: str) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -120,12 +124,12 @@ def plot_confidence(rows: Sequence[dict], epsilon: float, units: str, path: Path
 
     methods = methods_in(rows)
     units = short_units(units)
-    err = np.array([r["position_error"] for r in rows])
+    err = np.array([r.position_error for r in rows])
     fig, axes = plt.subplots(1, len(methods), figsize=(4.2 * len(methods), 3.6), sharey=True, squeeze=False)
     for ax, m in zip(axes[0], methods):
-        conf = np.array([r[m + ".confidence"] for r in rows])
-        acc = np.array([r[m + ".accepted"] for r in rows])
-        lab = np.array([r["label"] for r in rows])
+        conf = np.array([r.methods[m].confidence for r in rows])
+        acc = np.array([r.methods[m].accepted for r in rows])
+        lab = np.array([r.label for r in rows])
         wrong = acc != lab
         ax.scatter(err[~wrong], conf[~wrong], s=6, alpha=0.6, color=COLOURS.get(m, "k"), label="correct decision")
         ax.scatter(err[wrong], conf[wrong], s=12, marker="x", color="tab:red", label="wrong decision")
@@ -144,17 +148,17 @@ def plot_confidence(rows: Sequence[dict], epsilon: float, units: str, path: Path
     plt.close(fig)
 
 
-def plot_precision_coverage(rows: Sequence[dict], path: Path, title: str) -> None:
+def plot_precision_coverage(rows: Sequence[TestResult], path: Path, title: str) -> None:
     """Accuracy of the accepted answers against the fraction accepted, as the confidence cut-off sweeps."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    labels = np.array([r["label"] for r in rows])
+    labels = np.array([r.label for r in rows])
     fig, ax = plt.subplots(figsize=(5.0, 3.8))
     for m in methods_in(rows):
-        cov, prec, area = precision_coverage(labels, np.array([r[m + ".confidence"] for r in rows]))
+        cov, prec, area = precision_coverage(labels, np.array([r.methods[m].confidence for r in rows]))
         ax.plot(cov, prec, color=COLOURS.get(m, "k"), label=f"{PRETTY.get(m, m)} (area {area:.3f})")
     ax.axhline(np.mean(labels), color="k", ls=":", lw=0.8, label="fraction within epsilon")
     ax.set_xlabel("coverage (fraction of estimates accepted)")
@@ -168,17 +172,17 @@ def plot_precision_coverage(rows: Sequence[dict], path: Path, title: str) -> Non
     plt.close(fig)
 
 
-def plot_correction(rows: Sequence[dict], epsilon: float, units: str, path: Path) -> bool:
+def plot_correction(rows: Sequence[TestResult], epsilon: float, units: str, path: Path) -> bool:
     """The paper's appendix: position error before and after VERF-PnP's correction."""
-    if not rows or "verf-pnp.corrected_error" not in rows[0]:
+    if not rows or "verf-pnp" not in rows[0].methods:
         return False
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    before = np.array([r["position_error"] for r in rows])
-    after = np.array([r["verf-pnp.corrected_error"] for r in rows], float)
+    before = np.array([r.position_error for r in rows])
+    after = np.array([r.methods["verf-pnp"].corrected_error for r in rows], float)
     ok = np.isfinite(after)
     if not ok.any():
         return False
@@ -200,29 +204,17 @@ def plot_correction(rows: Sequence[dict], epsilon: float, units: str, path: Path
 
 
 def write_csv(rows: Sequence[dict], path: Path) -> None:
+    """Flat rows (``TestResult.to_row()``, possibly with columns added) as CSV."""
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=list(rows[0]))
         w.writeheader()
         w.writerows(rows)
 
 
-def _jsonable(x):
-    if isinstance(x, dict):
-        return {k: _jsonable(v) for k, v in x.items()}
-    if isinstance(x, (list, tuple)):
-        return [_jsonable(v) for v in x]
-    if isinstance(x, (np.floating, float)):
-        return None if not math.isfinite(float(x)) else float(x)
-    if isinstance(x, (np.integer,)):
-        return int(x)
-    if isinstance(x, np.bool_):
-        return bool(x)
-    return x
-
-
 def write_json(obj, path: Path) -> None:
+    """Strict JSON (non-finite numbers as null; paths as strings)."""
     with open(path, "w") as f:
-        json.dump(_jsonable(obj), f, indent=2)
+        json.dump(strict_jsonable(obj), f, indent=2, allow_nan=False, default=str)
 
 
 @contextmanager

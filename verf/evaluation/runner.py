@@ -1,11 +1,16 @@
-"""Run the protocol's tests with every monitor, in parallel over the local cores."""
+"""Run the protocol's tests with every monitor: in this process, over the local cores, or on a Ray cluster.
+
+A test's result depends only on the source, the monitor set, the seed and the test itself (its sensor
+noise is drawn from ``default_rng([seed, test.index])``), so every executor gives the same results.
+"""
 
 from __future__ import annotations
 
+import math
 import multiprocessing as mp
 import os
-from dataclasses import dataclass, field
-from typing import Sequence
+from dataclasses import dataclass, field, fields
+from typing import Iterator, Literal, Protocol, Sequence, runtime_checkable
 
 import numpy as np
 from tqdm import tqdm
@@ -13,8 +18,42 @@ from tqdm import tqdm
 from verf.evaluation.protocol import TestCase
 from verf.evaluation.sources import EvalSource
 from verf.monitors import DisparityCheck, DisparityConfig, LightConfig, PnPMonitorConfig, VerfLight, VerfPnP, check_frame
+from verf.monitors.base import Verdict, strict_jsonable
 
-METHODS = ("disparity", "verf-pnp", "verf-light")
+Method = Literal["disparity", "verf-pnp", "verf-light", "verf-light-paper", "verf-light-true-e", "verf-fused"]
+METHODS: tuple[Method, ...] = ("disparity", "verf-pnp", "verf-light")
+ALL_METHODS: tuple[Method, ...] = METHODS + ("verf-light-paper", "verf-light-true-e", "verf-fused")
+Executor = Literal["process", "ray"]
+
+
+# --------------------------------------------------------------------------------------------------
+# The monitors
+# --------------------------------------------------------------------------------------------------
+
+
+@runtime_checkable
+class PerTestMonitor(Protocol):
+    """A method whose monitor depends on the test's truth: ``for_test`` builds the monitor for one test.
+
+    Only the evaluation has the truth, so such a method is a study, never a run-time monitor.
+    """
+
+    def for_test(self, test: TestCase): ...
+
+
+class TrueEssentialStudy:
+    """verf-light-true-e: VERF-Light given each test's exact relative pose instead of estimating it from the
+    points (the paper's "true E" study: how good VERF-Light would be with a perfect essential matrix)."""
+
+    def __init__(self, config: LightConfig, flow):
+        self.config, self.flow = config, flow
+
+    def for_test(self, test: TestCase) -> VerfLight:
+        from verf.monitors.light import known_relative_pose
+
+        gt_from_est = np.linalg.inv(test.world_from_gt) @ test.world_from_est
+        return VerfLight(self.config, flow=self.flow,
+                         relative_pose=known_relative_pose(gt_from_est, self.config.essential.threshold_px))
 
 
 @dataclass(frozen=True)
@@ -22,13 +61,18 @@ class MonitorSet:
     """The monitors' configurations: one set for every scene (docs/protocol.md)."""
 
     light: LightConfig = field(default_factory=LightConfig)
+    """VERF-Light (also used by verf-light-paper, verf-light-true-e and verf-fused)."""
     pnp: PnPMonitorConfig = field(default_factory=PnPMonitorConfig)
+    """VERF-PnP (also used by verf-fused)."""
     disparity: DisparityConfig = field(default_factory=DisparityConfig)
-    methods: tuple[str, ...] = METHODS
-    """Which monitors to run, of ALL_METHODS: disparity, verf-pnp, verf-light, verf-light-paper (no rotation
-    compensation), verf-light-true-e (the paper's true-E study) and verf-fused (needs verf-light and verf-pnp)."""
+    """Disparity Check, the paper's baseline."""
+    methods: tuple[Method, ...] = METHODS
+    """Which monitors to run: disparity, verf-pnp, verf-light; verf-light-paper is VERF-Light without rotation
+    compensation (the paper's); verf-light-true-e is given each test's true relative pose (a study of the
+    evaluation, not a monitor); verf-fused combines verf-light and verf-pnp (list both)."""
 
-    def build(self, flow=None) -> dict:
+    def build(self) -> "Monitors":
+        """The monitors, one flow backend per distinct flow config (set up once, shared)."""
         from dataclasses import replace
 
         from verf.errors import InvalidInputError
@@ -36,41 +80,195 @@ class MonitorSet:
 
         if "verf-fused" in self.methods and not {"verf-light", "verf-pnp"} <= set(self.methods):
             raise InvalidInputError("verf-fused combines verf-light and verf-pnp: list both among the methods")
-        out = {}
+        if len(set(self.methods)) != len(self.methods) or not self.methods:
+            raise InvalidInputError(f"list each method once (at least one), got {self.methods}")
+        backends: dict = {}
+
+        def flow(config):
+            if config.flow.backend not in backends:
+                backends[config.flow.backend] = config.flow.setup()
+            return backends[config.flow.backend]
+
+        frame: dict = {}
         for m in self.methods:
             if m == "disparity":
-                out[m] = DisparityCheck(self.disparity, flow=flow)
+                frame[m] = DisparityCheck(self.disparity, flow=flow(self.disparity))
             elif m == "verf-pnp":
-                out[m] = VerfPnP(self.pnp, flow=flow)
-            elif m in ("verf-light", "verf-light-true-e"):
-                out[m] = VerfLight(self.light, flow=flow)
+                frame[m] = VerfPnP(self.pnp, flow=flow(self.pnp))
+            elif m == "verf-light":
+                frame[m] = VerfLight(self.light, flow=flow(self.light))
             elif m == "verf-light-paper":
-                out[m] = VerfLight(replace(self.light, compensate_rotation=False), flow=flow)
-            elif m == "verf-fused":
-                out[m] = VerfFused(FusedConfig(light=self.light, pnp=self.pnp), flow=flow)
-            else:
-                raise InvalidInputError(f"unknown method {m!r}; choose from {ALL_METHODS}")
-        return out
+                frame[m] = VerfLight(replace(self.light, compensate_rotation=False), flow=flow(self.light))
+            elif m == "verf-light-true-e":
+                frame[m] = TrueEssentialStudy(self.light, flow(self.light))
+            elif m != "verf-fused":
+                raise InvalidInputError(f"unknown method {m!r}; choose from {', '.join(ALL_METHODS)}")
+        fused = (VerfFused(FusedConfig(light=self.light, pnp=self.pnp), flow=flow(self.light))
+                 if "verf-fused" in self.methods else None)
+        return Monitors(self.methods, frame, fused)
 
 
-ALL_METHODS = METHODS + ("verf-light-paper", "verf-light-true-e", "verf-fused")
+class Monitors:
+    """A MonitorSet's monitors, built: ``verdicts`` runs them all on one frame."""
+
+    def __init__(self, methods: Sequence[str], frame: dict, fused=None):
+        self.methods = tuple(methods)
+        self.frame = frame
+        """The monitors that look at the frame, by method (a PerTestMonitor is built for each test)."""
+        self.fused = fused
+        """verf-fused, which combines the verdicts of verf-light and verf-pnp, or None."""
+
+    def verdicts(self, image: np.ndarray, world_from_est: np.ndarray, intrinsics, epsilon: float, scene_map,
+                 test: TestCase | None = None) -> dict[str, Verdict]:
+        """Every method's verdict on one frame, in the order of ``methods``; rendering, gating and tracking once
+        per shared setting (``verf.monitors.check_frame``). ``test`` is needed only by a PerTestMonitor."""
+        from verf.errors import InvalidInputError
+
+        monitors = []
+        for name, m in self.frame.items():
+            if isinstance(m, PerTestMonitor):
+                if test is None:
+                    raise InvalidInputError(f"{name} needs the test's true pose: it runs only in an evaluation")
+                m = m.for_test(test)
+            monitors.append(m)
+        out = dict(zip(self.frame, check_frame(monitors, image, world_from_est, intrinsics, epsilon, scene_map)))
+        if self.fused is not None:
+            out["verf-fused"] = self.fused.combine(out["verf-light"], out["verf-pnp"])
+        return {m: out[m] for m in self.methods}
 
 
-_STATE: dict = {}
-"""Per-process state of the workers: the source, the monitors and the seed (set by the pool initializer)."""
+# --------------------------------------------------------------------------------------------------
+# Results
+# --------------------------------------------------------------------------------------------------
 
 
-def _build_state(source, monitors: "MonitorSet", seed: int) -> None:
-    flows = {m.flow for m in (monitors.light, monitors.pnp, monitors.disparity)}
-    shared = monitors.light.flow.setup() if len(flows) == 1 else None  # one backend object for all monitors
-    _STATE.update(source=source, monitors=monitors.build(flow=shared), seed=seed)
+def _angle_deg(a: Sequence[float] | None, b: np.ndarray) -> float:
+    if a is None or np.linalg.norm(b) == 0:
+        return float("nan")
+    a = np.asarray(a, float)
+    return float(np.degrees(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1.0, 1.0))))
 
 
-def _init_worker(source: EvalSource | None = None, monitors: MonitorSet | None = None, seed: int = 0) -> None:
+def _num(x) -> float:
+    return float("nan") if x is None else float(x)
+
+
+@dataclass
+class MethodResult:
+    """One method's verdict on one test, with what the report needs of it (NaN where it does not apply)."""
+
+    confidence: float
+    accepted: bool
+    verified: bool
+    reason: str
+    """Why it could not verify; empty when it could."""
+    n: int
+    """Good features on the render at the estimate."""
+    n1: int
+    """n': epipolar inliers (VERF-Light) / triangulated points (VERF-PnP)."""
+    n2: int
+    """n'': the points that vote."""
+    direction_error_deg: float
+    """Angle between the estimated and the true direction from the estimate to the truth."""
+    est_rotation_deg: float
+    """Estimated rotation between the estimate and the sensor camera."""
+    offset_norm: float
+    """VERF-PnP: length of the estimated offset."""
+    corrected_error: float
+    """VERF-PnP: position error of the corrected pose."""
+    median_flow_test_px: float
+    offset_std: float
+    n_flow_consistent: float
+    t_render: float
+    t_flow: float
+    t_geometry: float
+    t_total: float
+
+    @classmethod
+    def from_verdict(cls, v: Verdict, test: TestCase) -> "MethodResult":
+        x_gt, x_est = test.world_from_gt[:3, 3], test.world_from_est[:3, 3]
+        corrected = float("nan")
+        if v.corrected_world_from_cam is not None:
+            corrected = float(np.linalg.norm(np.asarray(v.corrected_world_from_cam)[:3, 3] - x_gt))
+        return cls(
+            confidence=float(v.confidence), accepted=bool(v.accepted), verified=bool(v.verified), reason=v.reason or "",
+            n=v.n_features, n1=v.n_inliers, n2=v.n_final, direction_error_deg=_angle_deg(v.direction_world, x_gt - x_est),
+            est_rotation_deg=_num(v.rotation_error_deg), offset_norm=_num(v.offset_norm), corrected_error=corrected,
+            median_flow_test_px=_num(v.extras.get("median_flow_test_px")), offset_std=_num(v.extras.get("offset_std")),
+            n_flow_consistent=_num(v.extras.get("n_flow_consistent")),
+            t_render=v.times.render, t_flow=v.times.flow, t_geometry=v.times.geometry, t_total=v.times.total,
+        )
+
+
+_METHOD_FIELDS = [f.name for f in fields(MethodResult)]
+
+
+@dataclass
+class TestResult:
+    """One test of the protocol and every method's result on it."""
+
+    __test__ = False  # not a pytest test class
+
+    test: int
+    view: int
+    regime: str
+    position_error: float
+    error_over_epsilon: float
+    rotation_error_deg: float
+    label: bool
+    """Ground truth: the estimate is within epsilon."""
+    altitude: float | None
+    methods: dict[str, MethodResult]
+    """By method name, in the order of the MonitorSet's methods."""
+
+    def to_row(self) -> dict:
+        """A flat CSV row: the test's columns, then METHOD.FIELD for each method."""
+        row = {f.name: getattr(self, f.name) for f in fields(self) if f.name != "methods"}
+        for name, r in self.methods.items():
+            for k in _METHOD_FIELDS:
+                row[f"{name}.{k}"] = getattr(r, k)
+        return row
+
+    def to_jsonable(self) -> dict:
+        """The row for strict JSON (results.json's rows): non-finite numbers are null."""
+        return strict_jsonable(self.to_row())
+
+    @classmethod
+    def from_row(cls, row: dict, methods: Sequence[str]) -> "TestResult":
+        """Back from ``to_row`` / ``to_jsonable`` (e.g. the rows of an earlier results.json) for the given methods."""
+        def num(x):
+            return float("nan") if x is None or x == "" else float(x)
+
+        def flag(x):
+            return x in (True, "True", "true", 1, "1")
+
+        ms = {}
+        for m in methods:
+            vals = {k: row[f"{m}.{k}"] for k in _METHOD_FIELDS}
+            for k in ("accepted", "verified"):
+                vals[k] = flag(vals[k])
+            for k in ("n", "n1", "n2"):
+                vals[k] = int(num(vals[k])) if math.isfinite(num(vals[k])) else 0
+            vals["reason"] = vals["reason"] or ""
+            for k in _METHOD_FIELDS:
+                if k not in ("accepted", "verified", "n", "n1", "n2", "reason"):
+                    vals[k] = num(vals[k])
+            ms[m] = MethodResult(**vals)
+        alt = row.get("altitude")
+        return cls(test=int(row["test"]), view=int(row["view"]), regime=str(row["regime"]),
+                   position_error=num(row["position_error"]), error_over_epsilon=num(row["error_over_epsilon"]),
+                   rotation_error_deg=num(row["rotation_error_deg"]), label=flag(row["label"]),
+                   altitude=None if alt in (None, "") else float(alt), methods=ms)
+
+
+# --------------------------------------------------------------------------------------------------
+# Running the tests
+# --------------------------------------------------------------------------------------------------
+
+
+def _single_threaded() -> None:
+    """One thread per worker process: the workers are the parallelism."""
     import cv2
-
-    if source is not None and monitors is not None:
-        _build_state(source, monitors, seed)
 
     cv2.setNumThreads(1)
     try:
@@ -81,84 +279,128 @@ def _init_worker(source: EvalSource | None = None, monitors: MonitorSet | None =
         pass
 
 
-def _angle_deg(a: Sequence[float] | None, b: np.ndarray) -> float:
-    if a is None or np.linalg.norm(b) == 0:
-        return float("nan")
-    a = np.asarray(a, float)
-    return float(np.degrees(np.arccos(np.clip(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)), -1.0, 1.0))))
+class Worker:
+    """Runs tests: holds the source, the monitor set and the seed, and builds the monitors on first use.
+
+    Picklable (the built monitors stay behind), so it travels to worker processes and Ray actors,
+    which each build their own monitors once.
+    """
+
+    def __init__(self, source: EvalSource, monitors: MonitorSet, seed: int):
+        self.source, self.monitor_set, self.seed = source, monitors, seed
+        self._monitors: Monitors | None = None
+
+    def __getstate__(self):
+        return {"source": self.source, "monitor_set": self.monitor_set, "seed": self.seed}
+
+    def __setstate__(self, state):
+        self.__init__(state["source"], state["monitor_set"], state["seed"])
+
+    @property
+    def monitors(self) -> Monitors:
+        if self._monitors is None:
+            self._monitors = self.monitor_set.build()
+        return self._monitors
+
+    def __call__(self, test: TestCase) -> TestResult:
+        """One test, every method."""
+        source = self.source
+        rng = np.random.default_rng([self.seed, test.index])
+        image = source.sensor_image(test.view, rng)
+        verdicts = self.monitors.verdicts(image, test.world_from_est, source.intrinsics_of(test.view), test.epsilon,
+                                          source.map, test=test)
+        return TestResult(test=test.index, view=test.view, regime=test.regime, position_error=test.position_error,
+                          error_over_epsilon=test.position_error / test.epsilon,
+                          rotation_error_deg=test.rotation_error_deg, label=bool(test.label),
+                          altitude=source.altitude_of(test.view),
+                          methods={m: MethodResult.from_verdict(v, test) for m, v in verdicts.items()})
+
+    run = __call__  # the name a Ray actor method is called by
 
 
-def run_one(test: TestCase) -> dict:
-    """One test, every monitor. Uses the source and monitors of this process (_STATE)."""
-    source: EvalSource = _STATE["source"]
-    monitors = _STATE["monitors"]
-    seed = _STATE["seed"]
-    rng = np.random.default_rng([seed, test.index])
-    intr = source.intrinsics_of(test.view)
-    image = source.sensor_image(test.view, rng)
-    x_gt, x_est = test.world_from_gt[:3, 3], test.world_from_est[:3, 3]
-    row: dict = {
-        "test": test.index, "view": test.view, "regime": test.regime, "position_error": test.position_error,
-        "error_over_epsilon": test.position_error / test.epsilon, "rotation_error_deg": test.rotation_error_deg,
-        "label": bool(test.label), "altitude": source.altitude_of(test.view),
-    }
-    names = [m for m in monitors if m != "verf-fused"]  # verf-fused combines the verdicts of two of them
-    frame_monitors = [monitors[m] for m in names]
-    if "verf-light-true-e" in monitors:  # the paper's true-E study: the same monitor, given the exact gt_from_est
-        from verf.monitors.light import VerfLight, known_relative_pose
+_process_worker: Worker | None = None
+"""The Worker of a pool process, set once by the pool's initializer (a pool task can only reach it so)."""
 
-        m = monitors["verf-light-true-e"]
-        gt_from_est = np.linalg.inv(test.world_from_gt) @ test.world_from_est
-        frame_monitors[names.index("verf-light-true-e")] = VerfLight(
-            m.config, flow=m.flow, relative_pose=known_relative_pose(gt_from_est, m.config.essential.threshold_px))
-    verdicts = check_frame(frame_monitors, image, test.world_from_est, intr, test.epsilon, source.map)
-    if "verf-fused" in monitors:
-        names.append("verf-fused")
-        verdicts.append(monitors["verf-fused"].combine(verdicts[names.index("verf-light")],
-                                                       verdicts[names.index("verf-pnp")]))
-    for name, v in zip(names, verdicts):
-        p = name + "."
-        row[p + "confidence"] = v.confidence
-        row[p + "accepted"] = bool(v.accepted)
-        row[p + "verified"] = bool(v.verified)
-        row[p + "reason"] = v.reason or ""
-        row[p + "n"], row[p + "n1"], row[p + "n2"] = v.n_features, v.n_inliers, v.n_final
-        row[p + "direction_error_deg"] = _angle_deg(v.direction_world, x_gt - x_est)
-        row[p + "est_rotation_deg"] = np.nan if v.rotation_error_deg is None else v.rotation_error_deg
-        row[p + "offset_norm"] = np.nan if v.offset_norm is None else v.offset_norm
-        corrected = np.nan
-        if v.corrected_world_from_cam is not None:
-            corrected = float(np.linalg.norm(np.asarray(v.corrected_world_from_cam)[:3, 3] - x_gt))
-        row[p + "corrected_error"] = corrected
-        for key in ("median_flow_test_px", "offset_std", "n_flow_consistent"):
-            row[p + key] = float(v.extras.get(key, np.nan))
-        for stage in ("render", "flow", "geometry", "total"):
-            row[p + "t_" + stage] = getattr(v.times, stage)
-    return row
+
+def _init_process(worker: Worker) -> None:
+    global _process_worker
+    _single_threaded()
+    _process_worker = worker
+    worker.monitors  # build them once, before the first test
+
+
+def _run_in_process(test: TestCase) -> TestResult:
+    assert _process_worker is not None, "the pool initializer sets the worker"
+    return _process_worker(test)
+
+
+def _run_process_pool(worker: Worker, tests: Sequence[TestCase], workers: int) -> Iterator[TestResult]:
+    # spawn, not fork: a forked child can deadlock on thread pools (OpenBLAS, OpenCV) that the
+    # parent started. Each worker receives the source once and builds its own ray-casting structure.
+    ctx = mp.get_context("spawn")
+    with ctx.Pool(workers, initializer=_init_process, initargs=(worker,)) as pool:
+        yield from pool.imap_unordered(_run_in_process, tests, chunksize=2)
+
+
+class _RayWorker:
+    """A Ray actor around a Worker: built once per actor, then runs tests."""
+
+    def __init__(self, worker: Worker):
+        _single_threaded()
+        self.worker = worker
+        worker.monitors
+
+    def run(self, test: TestCase) -> TestResult:
+        return self.worker(test)
+
+
+def _run_ray(worker: Worker, tests: Sequence[TestCase], workers: int, address: str | None) -> Iterator[TestResult]:
+    from verf.errors import BackendUnavailableError
+
+    try:
+        import ray
+        from ray.util import ActorPool
+    except ImportError:
+        raise BackendUnavailableError("--executor ray needs Ray; install it with: pip install 'verf[ray]'") from None
+    if not ray.is_initialized():
+        # None: a local Ray on this machine; "auto": the cluster this machine is part of; "ray://HOST:10001": a
+        # remote cluster's client server. verf must be installed on every node (same version).
+        ray.init(address=address, include_dashboard=False, log_to_driver=False)
+    n = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
+    n = min(n, len(tests))
+    actor = ray.remote(num_cpus=1)(_RayWorker)
+    ref = ray.put(worker)  # the source travels once to the object store, not once per actor
+    pool = ActorPool([actor.remote(ref) for _ in range(n)])
+    yield from pool.map_unordered(lambda a, t: a.run.remote(t), list(tests))
 
 
 def run_tests(source: EvalSource, tests: Sequence[TestCase], monitors: MonitorSet, seed: int, workers: int = 0,
-              progress: bool = True, desc: str = "tests") -> list[dict]:
-    """Every test with every monitor; rows in test order. workers=0 uses every core, 1 runs in this process."""
-    workers = workers or os.cpu_count() or 1
-    _build_state(source, monitors, seed)
+              progress: bool = True, desc: str = "tests", executor: Executor = "process",
+              ray_address: str | None = None) -> list[TestResult]:
+    """Every test with every monitor; results in test order.
+
+    executor "process": a pool of local processes (workers=0: every core; 1, or fewer than 4 tests: in this
+    process). "ray": Ray actors, on a local Ray (ray_address None, unless Ray is already initialised) or a
+    cluster ("auto", "ray://HOST:10001"); workers=0 uses every CPU of the cluster.
+    """
+    worker = Worker(source, monitors, seed)
+    worker.monitors  # fail here, not in every worker, on a bad monitor set or flow backend
     bar = tqdm(total=len(tests), desc=desc, disable=not progress, unit="test", dynamic_ncols=True)
-    rows: list[dict] = []
+    if executor == "ray":
+        results_iter = _run_ray(worker, tests, workers, ray_address)
+    elif executor == "process":
+        n = workers or os.cpu_count() or 1
+        results_iter = map(worker, tests) if n == 1 or len(tests) < 4 else _run_process_pool(worker, tests, n)
+    else:
+        from verf.errors import InvalidInputError
+
+        raise InvalidInputError(f"unknown executor {executor!r}; choose process or ray")
+    results: list[TestResult] = []
     try:
-        if workers == 1 or len(tests) < 4:
-            for t in tests:
-                rows.append(run_one(t))
-                bar.update()
-        else:
-            # spawn, not fork: a forked child can deadlock on thread pools (OpenBLAS, OpenCV) that the
-            # parent started. Each worker receives the source once and builds its own ray-casting structure.
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(workers, initializer=_init_worker, initargs=(source, monitors, seed)) as pool:
-                for row in pool.imap_unordered(run_one, tests, chunksize=2):
-                    rows.append(row)
-                    bar.update()
+        for r in results_iter:
+            results.append(r)
+            bar.update()
     finally:
         bar.close()
-        _STATE.clear()
-    rows.sort(key=lambda r: r["test"])
-    return rows
+    results.sort(key=lambda r: r.test)
+    return results

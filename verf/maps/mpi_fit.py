@@ -98,7 +98,7 @@ class MPIFitConfig:
     seed: int = 0
     """Seed of the ray sampling and the patch positions."""
     checkpoint_every_s: float = 60.0
-    """Seconds between checkpoints (each written atomically to ``out_path``)."""
+    """Seconds between checkpoints (each written atomically to the output file, OUT of `verf map-fit`)."""
     device: str | None = None
     """Torch device; None: CUDA when available, else CPU."""
 
