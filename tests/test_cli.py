@@ -30,6 +30,15 @@ def test_check_text_and_json(exported, capsys):
     assert rc == 2  # a 3-epsilon error is not accepted by every monitor
 
 
+def test_check_takes_monitor_configs_and_a_flow_backend_subcommand(exported, capsys):
+    d = exported
+    rc = main(["check", str(d / "sensor_0.png"), str(d / "pose_near_0.json"), str(d / "intrinsics.json"), "0.05",
+               str(d / "map.npz"), "--method", "verf-fused", "--light.cutoff", "0.4", "--json",
+               "light.flow.backend:farneback", "--light.flow.backend.winsize", "15"])
+    verdicts = json.loads(capsys.readouterr().out)
+    assert [v["method"] for v in verdicts] == ["verf-light", "verf-pnp", "verf-fused"] and rc in (0, 2)
+
+
 def test_true_pose_is_accepted_by_verf(exported, capsys):
     d = exported
     rc = main(["check", str(d / "sensor_0.png"), str(d / "pose_near_0.json"), str(d / "intrinsics.json"), "0.05",

@@ -46,14 +46,22 @@ class TrueEssentialStudy:
     points (the paper's "true E" study: how good VERF-Light would be with a perfect essential matrix)."""
 
     def __init__(self, config: LightConfig, flow):
-        self.config, self.flow = config, flow
+        self.config = config
+        self._light = VerfLight(config, flow=flow)  # built once; each test gets a copy with its own estimator
+
+    @property
+    def flow(self):
+        return self._light.flow
 
     def for_test(self, test: TestCase) -> VerfLight:
+        import copy
+
         from verf.monitors.light import known_relative_pose
 
         gt_from_est = np.linalg.inv(test.world_from_gt) @ test.world_from_est
-        return VerfLight(self.config, flow=self.flow,
-                         relative_pose=known_relative_pose(gt_from_est, self.config.essential.threshold_px))
+        monitor = copy.copy(self._light)
+        monitor.relative_pose = known_relative_pose(gt_from_est, self.config.essential.threshold_px)
+        return monitor
 
 
 @dataclass(frozen=True)
