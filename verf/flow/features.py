@@ -21,6 +21,7 @@ class FeatureConfig:
     min_distance: float = 8.0
     """Minimum distance between points, pixels."""
     block_size: int = 5
+    """Window of the corner (minimum-eigenvalue) measure, pixels."""
     border: int = 6
     """Points closer than this to the image edge are dropped (flow is poor there)."""
 
