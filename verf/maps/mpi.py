@@ -17,9 +17,10 @@ with their knots on every 2^k-th reference pixel (``level_sizes``), so doubling
 them is exact and the geometry never changes.
 
 Why an MPI (and not a radiance field) on this machine: rendering an image is
-``D`` bilinear texture look-ups per pixel (no network, no ray marching), which
-takes about 0.2 s for 32 planes at 504x378 on one CPU thread, and training on
-random ray batches needs only the same look-ups and their gradients.
+``D`` bilinear texture look-ups per pixel (no network, no ray marching), and
+training on random ray batches needs only the same look-ups and their gradients.
+32 planes at 504x378 render in about 0.05 s on one CPU thread
+(benchmarks/mpi_check_time.py; the torch path below took 0.2-0.27 s).
 
 Rendering (pixel convention of docs/conventions.md)
 ---------------------------------------------------
@@ -34,6 +35,27 @@ marks a plane point behind the target camera. Reference pixel u maps to the norm
 ``grid_sample`` coordinate ``2 u / (W_ref - 1) - 1`` with ``align_corners=True``,
 so texel centres sit exactly on OpenCV's integer pixel centres. Planes are then
 composited back to front with the over operator.
+
+The CPU render (:meth:`MPIMap.render`) computes the same image in four steps per plane, each
+chosen by measurement (one thread, fern, 32 planes; the torch path spent half its time building
+the float64 sampling grid):
+
+1. ``_plane_spans``: the pixels on the plane (in front of the camera and inside the texture)
+   are five half-planes in (u, v), so each row's set is one interval, solved in float64 and its
+   ends snapped with the torch path's own per-pixel test: the same pixel set, in O(rows).
+2. ``cv2.warpPerspective`` of the plane's 4-channel (alpha + rgb) logit texture, channels last,
+   over only the bounding box of those pixels: one C++ pass samples all four channels with
+   shared weights. OpenCV 5 interpolates float32 in floating point, not in 1/32-pixel fixed
+   point, so it matches ``grid_sample`` to float32 rounding of the coordinates.
+3. torch's vectorised sigmoid in place (the logits are squashed after interpolation, as before).
+4. ``_over``: a compiled loop applies ``out += a (rgb - out)`` on the interval of each row.
+
+Measured and not used: early termination (on fern fewer than 0.5 % of pixels are ever behind a
+transmittance of 1e-6), skipping transparent planes (no plane's alpha is negligible anywhere),
+a compiled per-pixel loop doing all of it front to back (scalar ``exp``, no SIMD: 2x slower
+than this). The 4-channel textures are built on the first render and cached
+(:meth:`MPIMap._cpu_textures`): D x h x w x 16 bytes, 195 MB for 32 planes of 741x513, beside
+the map's own 84 MB.
 """
 
 from __future__ import annotations
