@@ -8,7 +8,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
-from verf.errors import InvalidImageError
+from verf.errors import InvalidImageError, InvalidInputError
 
 _DIS_PRESETS = {
     "ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST,
@@ -38,8 +38,28 @@ class DISConfig:
 
     preset: Literal["ultrafast", "fast", "medium"] = "medium"
     """Speed/accuracy preset; 'medium' measured best for the monitor (benchmarks/flow_backends.py)."""
+    finest_scale: int | None = None
+    """Override the preset's finest pyramid level (0: full resolution, 1: half, 2: quarter; None keeps the
+    preset's: medium 1, fast and ultrafast 2). The flow's cost and precision are set mostly here."""
+    patch_size: int | None = None
+    """Override the preset's patch size, pixels (8 in every preset)."""
+    patch_stride: int | None = None
+    """Override the preset's patch stride, pixels (medium 3, fast and ultrafast 4)."""
+    gradient_descent_iterations: int | None = None
+    """Override the preset's inverse-search iterations per patch (medium 25, fast 16, ultrafast 12)."""
     variational_iterations: int | None = None
-    """Override the preset's variational refinement iterations (None keeps the preset's)."""
+    """Override the preset's variational refinement iterations (medium and fast 5, ultrafast 0)."""
+
+    def __post_init__(self) -> None:
+        bounds = {"finest_scale": (0, 6), "patch_size": (2, 64), "patch_stride": (1, 64),
+                  "gradient_descent_iterations": (1, 1000), "variational_iterations": (0, 1000)}
+        for name, (lo, hi) in bounds.items():
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi):
+                raise InvalidInputError(f"DISConfig.{name} must be an integer in [{lo}, {hi}] or None, got {v!r}")
+        if self.patch_stride is not None and self.patch_size is not None and self.patch_stride > self.patch_size:
+            raise InvalidInputError(f"DISConfig.patch_stride ({self.patch_stride}) must not exceed patch_size "
+                                    f"({self.patch_size}): patches would leave gaps")
 
     def setup(self) -> "DISFlow":
         """The backend."""
@@ -52,8 +72,12 @@ class DISFlow:
     def __init__(self, config: DISConfig = DISConfig()):
         self.config = config
         self._dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[config.preset])
-        if config.variational_iterations is not None:
-            self._dis.setVariationalRefinementIterations(int(config.variational_iterations))
+        for value, setter in ((config.finest_scale, self._dis.setFinestScale), (config.patch_size, self._dis.setPatchSize),
+                              (config.patch_stride, self._dis.setPatchStride),
+                              (config.gradient_descent_iterations, self._dis.setGradientDescentIterations),
+                              (config.variational_iterations, self._dis.setVariationalRefinementIterations)):
+            if value is not None:
+                setter(int(value))
 
     def flow(self, image0: np.ndarray, image1: np.ndarray) -> np.ndarray:
         _check_pair(image0, image1)

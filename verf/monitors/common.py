@@ -26,8 +26,10 @@ class FlowSettings:
     """Which dense flow the monitor uses, the sparse points it samples, and the flow consistency check."""
 
     backend: FlowConfig = DISConfig()
-    """Dense flow backend: DISConfig (OpenCV DIS, default medium), FarnebackConfig or RaftConfig (needs a local
-    weights file); its ``setup()`` makes the backend."""
+    """Dense flow backend, a FlowConfig: dis (OpenCV DIS, the default), farneback, or raft (needs a local weights
+    file); each is its own config, whose ``setup()`` makes the backend."""
+    render_backend: FlowConfig = DISConfig()
+    """Dense flow between two renders of the map (VERF-Light's test image, VERF-PnP's stereo pair)."""
     features: FeatureConfig = field(default_factory=FeatureConfig)
     forward_backward_px: float | None = 0.7
     """Forward-backward consistency (Sundaram, Brox and Keutzer 2010): drop a point whose flow w (render ->
@@ -39,7 +41,7 @@ class FlowSettings:
     (the image does not show what the map shows at the estimate)."""
 
     def setup(self) -> FlowBackend:
-        """The dense flow backend."""
+        """The dense flow backend between the render and the sensor image."""
         return self.backend.setup()
 
 
@@ -206,6 +208,9 @@ class ObservingMonitor:
     def __init__(self, config, flow: FlowBackend | None = None):
         self.config = config
         self.flow = flow if flow is not None else config.flow.setup()
+        """Render <-> sensor image."""
+        self.render_flow = config.flow.render_backend.setup()
+        """Render <-> render."""
 
     def check(self, sensor_image: np.ndarray, world_from_est: np.ndarray, intrinsics: Intrinsics, epsilon: float,
               scene_map) -> Verdict:

@@ -127,7 +127,7 @@ class VerfLight(ObservingMonitor):
         with sw.stage("render"):
             I_test = render_checked(scene_map, obs.intrinsics, world_from_test, "test")
         with sw.stage("flow"):
-            p_test, inside = track(self.flow, obs.render, I_test, pts, obs.intrinsics)
+            p_test, inside = track(self.render_flow, obs.render, I_test, pts, obs.intrinsics)
         with sw.stage("geometry"):
             test_from_est = invert(world_from_test) @ T_est
             R_t, t_t = test_from_est[:3, :3], test_from_est[:3, 3]

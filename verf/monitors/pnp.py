@@ -103,7 +103,7 @@ class VerfPnP(ObservingMonitor):
             with sw.stage("render"):
                 I_right = render_checked(scene_map, obs.intrinsics, world_from_right, "stereo right")
             with sw.stage("flow"):
-                p_right, in_r = track(self.flow, obs.render, I_right, obs.points, obs.intrinsics)
+                p_right, in_r = track(self.render_flow, obs.render, I_right, obs.points, obs.intrinsics)
             with sw.stage("geometry"):
                 X, valid = triangulate_rendered_pair(obs.points, p_right, K, np.eye(3),
                                                      np.array([-baseline, 0.0, 0.0]), cfg.max_triangulation_error_px)
