@@ -347,7 +347,7 @@ def test_cpu_render_equals_the_torch_path(tex_w, tex_h):
 
 def test_cpu_render_beyond_the_farthest_plane_and_on_it():
     mpi = _random_map(81, 61)
-    for z in (10.0, 12.0):  # on the farthest plane (its mean colour), and behind it (the torch path's sampling)
+    for z in (9.99999, 10.0, 12.0):  # just before the farthest plane, on it (its mean colour), behind it
         T = REF_POSE @ make_pose(np.eye(3), [0.2, 0.0, z])
         np.testing.assert_allclose(mpi.render(REF_K, T), mpi.render_reference(REF_K, T), atol=1e-4, rtol=0)
 
