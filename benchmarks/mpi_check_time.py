@@ -10,6 +10,9 @@ cv2.setNumThreads(1):
   image, and the renders each check asked for;
 - one bare DIS-medium flow between the render at the estimate and the photo, as the machine-independent unit.
 
+After the timing, every check is run again on the torch reference render (untimed), and the confidences and
+accept decisions are compared with the timed ones.
+
     .venv/bin/python benchmarks/mpi_check_time.py [--map runs/maps/fern.pt] [--repeats 30]
 """
 
@@ -37,6 +40,16 @@ class CountingMap:
     def render(self, intrinsics, world_from_cam):
         self.renders += 1
         return self.inner.render(intrinsics, world_from_cam)
+
+
+class ReferenceMap:
+    """The map rendered by its torch reference path, to check that the fast render leaves the verdicts alone."""
+
+    def __init__(self, scene_map) -> None:
+        self.inner = scene_map
+
+    def render(self, intrinsics, world_from_cam):
+        return self.inner.render_reference(intrinsics, world_from_cam)
 
 
 def main() -> None:
@@ -76,7 +89,8 @@ def main() -> None:
     for m in monitors.values():  # warm-up
         m.check(src.sensor_image(t0.view, rng), t0.world_from_est, src.intrinsics_of(t0.view), src.epsilon, mpi)
     times: dict[str, list[float]] = {k: [] for k in ("render", "render_reference", "bare_dis_medium_flow")}
-    per = {name: {"check": [], "render": [], "monitor": [], "renders": [], "outcome": []} for name in monitors}
+    per = {name: {"check": [], "render": [], "monitor": [], "renders": [], "outcome": [], "verdict": []}
+           for name in monitors}
     max_diff = []
     for t in tests:
         K, img = src.intrinsics_of(t.view), src.sensor_image(t.view, rng)
@@ -100,6 +114,17 @@ def main() -> None:
             per[name]["monitor"].append(v.times.monitor)
             per[name]["renders"].append(counted.renders)
             per[name]["outcome"].append("unverified" if not v.verified else "accepted" if v.accepted else "rejected")
+            per[name]["verdict"].append((v.confidence, v.accepted))
+    same = {}  # after the timing: the same checks with the torch reference render (not timed)
+    reference_map = ReferenceMap(mpi)
+    for name, m in monitors.items():
+        dq, agree = [], 0
+        for t, (q, acc) in zip(tests, per[name]["verdict"]):
+            v = m.check(src.sensor_image(t.view, rng), t.world_from_est, src.intrinsics_of(t.view), src.epsilon,
+                        reference_map)
+            dq.append(abs(v.confidence - q))
+            agree += int(v.accepted == acc)
+        same[name] = {"max_abs_confidence_diff": float(max(dq)), "same_accept": agree, "tests": len(tests)}
     flow_ms = latency_stats(times["bare_dis_medium_flow"])["median_ms"]
     per_method = {}
     for name, p in per.items():
@@ -110,6 +135,7 @@ def main() -> None:
             "check_with_two_renders": latency_stats(two) if two else None, "checks_with_two_renders": len(two),
             "renders_per_check": {str(n): p["renders"].count(n) for n in sorted(set(p["renders"]))},
             "outcomes": {o: p["outcome"].count(o) for o in sorted(set(p["outcome"]))},
+            "same_checks_with_reference_render": same[name],
         }
         per_method[name]["check_in_dis_flows"] = per_method[name]["check"]["median_ms"] / flow_ms
     size = src.intrinsics_of(views[0]).shape
@@ -139,7 +165,8 @@ def main() -> None:
     for name, r in per_method.items():
         print(f"{name:<11} check median {r['check']['median_ms']:6.1f} ms p95 {r['check']['p95_ms']:6.1f} ms "
               f"(render {r['render_in_check']['median_ms']:.1f}, own work {r['own_work']['median_ms']:.1f}; "
-              f"{r['check_in_dis_flows']:.1f} DIS flows; renders {r['renders_per_check']}; {r['outcomes']})")
+              f"{r['check_in_dis_flows']:.1f} DIS flows; renders {r['renders_per_check']}; {r['outcomes']}); "
+              f"with the reference render: {r['same_checks_with_reference_render']}")
     print(f"written {args.out}")
 
 
