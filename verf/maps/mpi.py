@@ -271,8 +271,8 @@ class MPIMap:
         On the CPU each plane's RGBA logits are warped by OpenCV (``cv2.warpPerspective``, bilinear, over only the
         bounding box of the pixels the plane covers), squashed by torch's sigmoid and composited back to front by a
         compiled loop over exactly the pixels the torch path counts as on the plane (:func:`_plane_spans`). On a GPU
-        the torch path (:meth:`render_reference`) runs. The two agree to about 1e-5 (tests/maps/test_mpi.py).
-        """
+        the torch path (:meth:`render_reference`) runs. The two agree to 1e-4 (tests/maps/test_mpi.py; at most 5e-5
+        on the fern map, from float32 rounding of the sampling coordinates in either path)."""
         if not isinstance(intrinsics, Intrinsics):
             raise InvalidInputError(f"intrinsics must be an Intrinsics, got {type(intrinsics).__name__}")
         T = check_pose(world_from_cam, "world_from_cam")
@@ -312,13 +312,18 @@ class MPIMap:
         samples all four at once; cached, and rebuilt when a texture is replaced or changed in place (torch's
         version counter), as a fit does.
         """
-        key = (id(self.alpha), self.alpha._version, id(self.color), self.color._version)
+        key = (self.alpha, self.alpha._version, self.color, self.color._version)  # the tensors themselves, not id()s
         cached = getattr(self, "_cpu_cache", None)
-        if cached is None or cached[0] != key:
-            a, c = self.alpha.detach(), self.color.detach()
-            group = torch.as_tensor((np.arange(self.planes) * self.color_groups) // self.planes)
-            rgba = torch.cat([a, c[group]], dim=1).permute(0, 2, 3, 1).contiguous().numpy()
-            far_mean = torch.sigmoid(c[0]).mean(dim=(1, 2)).numpy().astype(np.float32)
+        if cached is None or not (cached[0][0] is key[0] and cached[0][2] is key[2]
+                                  and (cached[0][1], cached[0][3]) == (key[1], key[3])):
+            cached = self._cpu_cache = None  # free the old textures before building the new ones
+            a, c = self.alpha.detach().numpy(), self.color.detach().numpy()
+            D, G = self.planes, self.color_groups
+            rgba = np.empty((D, *a.shape[2:], 4), dtype=np.float32)
+            for i in range(D):  # plane by plane: no full-size temporary beside the result
+                rgba[i, ..., 0] = a[i, 0]
+                rgba[i, ..., 1:] = c[i * G // D].transpose(1, 2, 0)
+            far_mean = torch.sigmoid(self.color.detach()[0]).mean(dim=(1, 2)).numpy().astype(np.float32)
             cached = self._cpu_cache = (key, (rgba, far_mean))
         return cached[1]
 
