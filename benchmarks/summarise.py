@@ -166,7 +166,10 @@ def mpi_check_time() -> list[str]:
             f"two over these renders: {r['render_max_abs_diff_to_reference']:.1e}. A full check in DIS flows: "
             + ", ".join(f"{m} {x['check_in_dis_flows']:.1f}" for m, x in r["per_method"].items())
             + "; renders per check: " + ", ".join(f"{m} {x['renders_per_check']}" for m, x in r["per_method"].items())
-            + ".", ""]
+            + ". The same checks on the torch path's renders: "
+            + ", ".join(f"{m} the same accept decision in {s['same_accept']} of {s['tests']}, confidences within "
+                        f"{s['max_abs_confidence_diff']:.4f}" for m, s in
+                        ((m, x["same_checks_with_reference_render"]) for m, x in r["per_method"].items())) + ".", ""]
     return out
 
 
