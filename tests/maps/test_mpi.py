@@ -363,3 +363,14 @@ def test_cpu_render_sees_textures_changed_in_place():
     mpi.alpha = torch.full_like(mpi.alpha, -30.0)  # replaced, as a resolution step does: only the far plane shows
     np.testing.assert_allclose(mpi.render(REF_K, REF_POSE), torch.sigmoid(mpi.color[0]).permute(1, 2, 0).numpy(),
                                atol=1e-5)
+
+
+def test_cpu_render_equals_the_torch_path_at_extreme_poses():
+    """Any rotation, cameras behind, between and a hair away from planes (coordinates near infinity)."""
+    mpi = _random_map(81, 61, seed=1)
+    K = Intrinsics(55.0, 57.0, 33.1, 24.6, 70, 50)
+    rng = np.random.default_rng(5)
+    for _ in range(60):
+        z = rng.choice([3.5 - 1e-9, 3.5 + 1e-7, 2.5 - 1e-6, 1.2 + 1e-5, rng.uniform(-5.0, 9.0)])
+        T = REF_POSE @ make_pose(axis_angle(rng.normal(size=3), rng.uniform(0.0, 3.1)), [*rng.normal(size=2) * 2.0, z])
+        np.testing.assert_allclose(mpi.render(K, T), mpi.render_reference(K, T), atol=1e-4, rtol=0)
