@@ -543,7 +543,7 @@ def _over(out, rgba, lo, hi, u0, v0, v1):  # pragma: no cover (compiled)
     """Composite one plane over out (h, w, 3) on rows v0..v1-1, pixels lo[v]..hi[v]-1: ``out += a (rgb - out)``.
 
     rgba (v1 - v0, *, 4) holds the plane's sigmoid-ed samples of the box starting at pixel (u0, v0); all finite
-    and in [0, 1], so fastmath (fused multiply-adds, 15 % faster here) changes only the last bit.
+    and in [0, 1], so fastmath (fused multiply-adds, about 10 % faster here) changes only the last bit.
     """
     for v in range(v0, v1):
         r = rgba[v - v0]
