@@ -277,3 +277,48 @@ def test_sh_colour_matches_gsplat(degree):
     np.testing.assert_allclose(ours["rgb"][valid], g_rgb[valid], rtol=1e-6, atol=1e-6)
     _, _, _, ref = reference_project(s, CAM, T)
     np.testing.assert_allclose(ref, g_rgb, rtol=1e-6, atol=1e-6)
+
+
+# --------------------------------------------------------------------------- the render as a linear map (colour fit)
+
+
+@pytest.mark.parametrize("seed", [0, 4])
+def test_compositing_weights_reproduce_the_render(seed):
+    """render = sum_g w c_g + (1 - sum w) background, with the kernel's own skip and stop rules."""
+    s = random_scene(seed, degree=0)
+    bg = np.array([0.2, 0.5, 0.9])
+    T = view(seed)
+    m = GaussianMap(s, GaussianRenderConfig(background=tuple(bg), backend="numba"))
+    r = m.render_full(CAM, T)
+    pix, gid, w = m.compositing_weights(CAM, T)
+    P = CAM.width * CAM.height
+    col = np.maximum(0.5 + 0.28209479177387814 * s.sh[:, 0].astype(np.float64), 0.0)
+    out = np.zeros((P, 3))
+    np.add.at(out, pix, w[:, None] * col[gid])
+    sw = np.bincount(pix, w, minlength=P)
+    out += (1.0 - sw)[:, None] * bg
+    np.testing.assert_allclose(np.clip(out, 0, 1).reshape(r.rgb.shape), r.rgb, atol=1e-5)
+    np.testing.assert_allclose(sw.reshape(r.alpha.shape), r.alpha, atol=1e-5)
+    assert (w > 0).all() and len(w) > P  # several Gaussians per pixel
+
+
+def test_colour_fit_recovers_colours_from_renders():
+    """Colours scrambled, then fitted to renders of the true colours at a few poses: the renders match again."""
+    from verf.maps.gaussians_from_mesh import fit_colours
+
+    s = random_scene(2, degree=0)
+    s.opacities[:] = np.clip(s.opacities, 0.3, 1.0)
+    bg = (0.3, 0.3, 0.3)
+    true = GaussianMap(s, GaussianRenderConfig(background=bg))
+    rng = np.random.default_rng(0)
+    sh = s.sh.copy()
+    sh[:, 0] += rng.normal(0, 0.4, sh[:, 0].shape)
+    wrong = GaussianMap(GaussianSplats(s.means, s.quats, s.scales, s.opacities, sh), GaussianRenderConfig(background=bg))
+    poses = np.stack([view(k) for k in range(6)])
+    fitted, info = fit_colours(wrong, poses, lambda T: true.render(CAM, T), CAM, iterations=300, damp=1e-3)
+    fm = GaussianMap(fitted, GaussianRenderConfig(background=bg))
+    for k in (0, 3):
+        before = np.abs(wrong.render(CAM, poses[k]) - true.render(CAM, poses[k])).mean()
+        after = np.abs(fm.render(CAM, poses[k]) - true.render(CAM, poses[k])).mean()
+        assert after < 0.2 * before
+    assert all(a < 0.3 * b for a, b in zip(info["residual_rms_after"], info["residual_rms_before"]))

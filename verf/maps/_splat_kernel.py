@@ -305,3 +305,99 @@ def _tile(t, ntx, offsets, ids, xy, conic, opacities, rgb, depth, box, width, he
             out_rgb[py, px, 2] = acc[i, 2] + Ti * background[2]
             out_depth[py, px] = acc[i, 3]
             out_alpha[py, px] = 1.0 - Ti
+
+
+# --------------------------------------------------------------------------- compositing weights (for fitting)
+
+
+@njit(cache=True)
+def _tile_weights(t, ntx, offsets, ids, xy, conic, opacities, box, width, height, write, start, out_pix, out_gid, out_w):
+    """The weights ``w = alpha T`` that ``_tile`` gives each (pixel, Gaussian) pair of tile t, by the same rules.
+
+    With ``write`` False only counts them; else writes them from ``start`` on. Returns the count.
+    The rendered colour of a pixel is ``sum w c_g + T_final background`` with ``T_final = 1 - sum w``.
+    """
+    ty, tx = t // ntx, t % ntx
+    x0, y0 = tx * TILE, ty * TILE
+    x1, y1 = min(x0 + TILE, width) - 1, min(y0 + TILE, height) - 1
+    tw = x1 - x0 + 1
+    npix = tw * (y1 - y0 + 1)
+    T = np.ones(TILE * TILE)
+    done = np.zeros(TILE * TILE, np.bool_)
+    n_done = 0
+    k = 0
+    for j in range(offsets[t], offsets[t + 1]):
+        g = ids[j]
+        gx0, gy0 = max(box[g, 0], x0), max(box[g, 1], y0)
+        gx1, gy1 = min(box[g, 2], x1), min(box[g, 3], y1)
+        u, v = xy[g, 0], xy[g, 1]
+        ca, cb, cc = conic[g, 0], conic[g, 1], conic[g, 2]
+        op = np.float64(opacities[g])
+        if op < ALPHA_MIN:
+            continue
+        p_min = max(-0.5 * SIGMA_EXTENT * SIGMA_EXTENT, math.log(ALPHA_MIN / op))
+        m = -2.0 * p_min
+        for py in range(gy0, gy1 + 1):
+            dy = v - py
+            disc = (cb * dy) ** 2 - ca * (cc * dy * dy - m)
+            if disc < 0.0:
+                continue
+            sq = math.sqrt(disc)
+            lo = u - (-cb * dy + sq) / ca
+            hi = u - (-cb * dy - sq) / ca
+            rx0 = max(gx0, int(math.ceil(lo - 1e-6)))
+            rx1 = min(gx1, int(math.floor(hi + 1e-6)))
+            for px in range(rx0, rx1 + 1):
+                i = (py - y0) * tw + (px - x0)
+                if done[i]:
+                    continue
+                dx = u - px
+                power = -0.5 * (ca * dx * dx + cc * dy * dy) - cb * dx * dy
+                if power > 0.0 or power < p_min:
+                    continue
+                alpha = op * math.exp(power)
+                if alpha > ALPHA_MAX:
+                    alpha = ALPHA_MAX
+                if alpha < ALPHA_MIN:
+                    continue
+                Ti = T[i]
+                test_T = Ti * (1.0 - alpha)
+                if test_T < T_MIN:
+                    done[i] = True
+                    n_done += 1
+                    continue
+                if write:
+                    out_pix[start + k] = py * width + px
+                    out_gid[start + k] = g
+                    out_w[start + k] = alpha * Ti
+                k += 1
+                T[i] = test_T
+        if n_done == npix:
+            break
+    return k
+
+
+@njit(cache=True, parallel=True)
+def weights(offsets, ids, xy, conic, opacities, box, width, height):
+    """Every (pixel, Gaussian, w) of one render, as flat arrays (pixel = v * width + u), tile by tile.
+
+    The linear map from per-Gaussian colours to the image that ``rasterise`` applies for one view
+    (used to fit colours to target images by least squares).
+    """
+    ntx = (width + TILE - 1) // TILE
+    nty = (height + TILE - 1) // TILE
+    n = ntx * nty
+    dummy_i = np.empty(0, np.int64)
+    dummy_w = np.empty(0, np.float64)
+    counts = np.zeros(n + 1, np.int64)
+    for t in prange(n):
+        counts[t + 1] = _tile_weights(t, ntx, offsets, ids, xy, conic, opacities, box, width, height, False, 0,
+                                      dummy_i, dummy_i, dummy_w)
+    starts = np.cumsum(counts)
+    out_pix = np.empty(starts[-1], np.int64)
+    out_gid = np.empty(starts[-1], np.int64)
+    out_w = np.empty(starts[-1], np.float64)
+    for t in prange(n):
+        _tile_weights(t, ntx, offsets, ids, xy, conic, opacities, box, width, height, True, starts[t],
+                      out_pix, out_gid, out_w)
+    return out_pix, out_gid, out_w

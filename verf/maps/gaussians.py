@@ -482,6 +482,34 @@ class GaussianMap:
         return self._finish(out_rgb, out_d, out_a, len(vis), int(offsets[-1]),
                             {"preprocess": t1 - t0, "sort": t2 - t1, "bin": t3 - t2, "rasterise": t4 - t3})
 
+    def compositing_weights(self, intrinsics: Intrinsics, world_from_cam: np.ndarray):
+        """The render as a linear map of the Gaussians' colours (numba backend, view-independent colours):
+        flat arrays ``pixel`` (v * width + u), ``gaussian``, ``weight`` with
+        ``render[pixel] = sum weight * colour[gaussian] + (1 - sum weight) * background``.
+        For fitting colours to images (:func:`verf.maps.gaussians_from_mesh.fit_colours`)."""
+        from verf.maps import _splat_kernel as kern
+
+        K = intrinsics
+        cam_from_world = invert(check_pose(world_from_cam, "world_from_cam"))
+        threads = _set_threads(self.config.threads)
+        try:
+            s = self.splats
+            n = len(s)
+            W, H = int(K.width), int(K.height)
+            xy, depth, conic, rgb = np.empty((n, 2)), np.empty(n), np.empty((n, 3)), np.empty((n, 3))
+            box, n_tiles = np.empty((n, 4), np.int64), np.empty(n, np.int64)
+            kern.preprocess(s.means, s.quats, s.scales, s.opacities, s.sh, s.sh_degree,
+                            np.ascontiguousarray(cam_from_world, dtype=np.float64),
+                            float(K.fx), float(K.fy), float(K.cx), float(K.cy), W, H,
+                            float(self.config.near), float(self.config.far), float(self.config.eps2d),
+                            xy, depth, conic, rgb, box, n_tiles)
+            vis = np.flatnonzero(n_tiles)
+            order = vis[np.argsort(depth[vis], kind="stable")]
+            offsets, ids = kern.bin_tiles(order, box, n_tiles, W, H)
+            return kern.weights(offsets, ids, xy, conic, s.opacities, box, W, H)
+        finally:
+            _restore_threads(threads)
+
     def _finish(self, rgb, wdepth, alpha, n_visible, n_isect, seconds) -> SplatRender:
         ok = alpha >= max(self.config.depth_alpha_min, 1e-6)
         depth = np.full(alpha.shape, np.inf, np.float32)

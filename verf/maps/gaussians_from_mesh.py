@@ -39,10 +39,24 @@ class MeshToSplatsConfig:
     thickness: float = 0.05
     """Normal standard deviation over spacing."""
     opacity: float = 0.98
+    texture_filter: float = 1.0
+    """The texture layers fade at this multiple of the disk spacing (the disk colours are point samples of the
+    texture: detail finer than about two spacings aliases into features that are not in the mesh render)."""
     frustum_margin: float = 1.3
     """A view 'sees' a spot inside this multiple of its half field of view."""
     max_views: int = 30
     """Views used for the spacing (every k-th of the trajectory), to keep the conversion fast."""
+    fit_poses: int = 120
+    """Poses near the trajectory at which the colours are fitted to the mesh map's renders (0: no fit, the
+    colours stay point samples of the texture)."""
+    fit_iterations: int = 100
+    """Conjugate-gradient iterations of the colour fit."""
+    fit_damp: float = 0.1
+    """Damping of the colour fit towards the sampled colours (Gaussians that no pose sees keep theirs)."""
+    fit_shift_epsilons: float = 2.0
+    """Fit poses are trajectory views moved by up to this many epsilons in a random direction ..."""
+    fit_rotation_deg: float = 1.0
+    """... and turned by up to this angle about a random axis."""
 
 
 def _plane_coords(p: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -53,24 +67,31 @@ def _plane_coords(p: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 
 def _nearest_view_distance(points: np.ndarray, views: np.ndarray, K: Intrinsics, margin: float,
-                           normals: np.ndarray | None = None):
+                           normals: np.ndarray | None = None, radius: np.ndarray | float = 0.0):
     """Distance to the nearest camera centre whose (widened) frustum holds the point; +inf if none.
 
+    With ``radius`` > 0 the point stands for a ball of that radius (a quadtree cell): the
+    frustum test is widened by it and the distance is to the ball's nearest point, so the
+    answer bounds every point of the cell (a cell is not left coarse because its centre lies
+    outside a close view while part of it is inside).
     With ``normals``, also |cos| of the angle between that view's ray and the surface normal.
     """
     out = np.full(len(points), np.inf)
     cos = np.ones(len(points))
+    r = np.broadcast_to(np.asarray(radius, np.float64), (len(points),))
     tx, ty = margin * 0.5 * K.width / K.fx, margin * 0.5 * K.height / K.fy
+    wx, wy = r * np.sqrt(1.0 + tx * tx), r * np.sqrt(1.0 + ty * ty)
     for T in views:
         d = points - T[:3, 3]
         pc = d @ T[:3, :3]  # camera frame: R^T (p - c)
         z = pc[:, 2]
-        ok = (z > 0) & (np.abs(pc[:, 0]) < tx * z) & (np.abs(pc[:, 1]) < ty * z)
-        dist = np.linalg.norm(d, axis=1)
+        ok = (z > -r) & (np.abs(pc[:, 0]) < tx * z + wx) & (np.abs(pc[:, 1]) < ty * z + wy)
+        centre_dist = np.linalg.norm(d, axis=1)
+        dist = np.maximum(centre_dist - r, 0.0)
         better = ok & (dist < out)
         out = np.where(better, dist, out)
         if normals is not None:
-            cos = np.where(better, np.abs(np.einsum("ij,ij->i", d, normals)) / np.maximum(dist, 1e-30), cos)
+            cos = np.where(better, np.abs(np.einsum("ij,ij->i", d, normals)) / np.maximum(centre_dist, 1e-30), cos)
     return out if normals is None else (out, cos)
 
 
@@ -121,7 +142,11 @@ def mesh_to_splats(mesh_map: MeshMap, views: np.ndarray, intrinsics: Intrinsics,
         if level > 0:
             # The spacing the nearest view wants at the cell centre (lifted onto the face's plane).
             p = l1[:, None] * tri[f, 0] + l2[:, None] * tri[f, 1] + l3[:, None] * tri[f, 2]
-            dist = np.concatenate([_nearest_view_distance(p[k:k + chunk], views, intrinsics, cfg.frustum_margin)
+            # The cell's half diagonal on its plane, lifted onto the face (at most sqrt(3) longer): the
+            # refinement test bounds the whole cell, not only its centre.
+            radius = s * np.sqrt(0.5) * np.sqrt(3.0)
+            dist = np.concatenate([_nearest_view_distance(p[k:k + chunk], views, intrinsics, cfg.frustum_margin,
+                                                          radius=radius)
                                    for k in range(0, len(p), chunk)]) if len(p) else np.zeros(0)
             want = np.clip(cfg.pixels_per_gaussian * dist / intrinsics.fx, cfg.min_spacing, cfg.max_spacing)
             leaf = want >= s * 0.999
@@ -181,7 +206,7 @@ def mesh_to_splats(mesh_map: MeshMap, views: np.ndarray, intrinsics: Intrinsics,
     # Texture fades at the disk spacing, or at the nearest view's foreshortened pixel footprint if larger.
     dist, cos = _nearest_view_distance(pts, views, intrinsics, cfg.frustum_margin, n)
     foot = np.where(np.isfinite(dist), dist / intrinsics.fx / np.maximum(cos, 0.2), sp)
-    colour = _mesh_colour(mesh_map, f, pts, pa, pb, np.maximum(sp, foot))
+    colour = _mesh_colour(mesh_map, f, pts, pa, pb, np.maximum(cfg.texture_filter * sp, foot))
     sh = ((colour - 0.5) / SH_C0)[:, None, :]
     return GaussianSplats(pts, quats, scales, np.full(len(f), cfg.opacity), sh, name=f"{mesh.name}-splats")
 
@@ -210,14 +235,101 @@ def _rotmat_to_quat(R: np.ndarray) -> np.ndarray:
     return xyzw[:, [3, 0, 1, 2]]
 
 
+def fit_poses(views: np.ndarray, epsilon: float, cfg: "MeshToSplatsConfig", seed: int = 0) -> np.ndarray:
+    """Poses around a trajectory for the colour fit: random views, each moved by up to
+    ``fit_shift_epsilons * epsilon`` and turned by up to ``fit_rotation_deg`` (seeded), so the fit
+    covers where estimates are rendered and never uses a trajectory pose itself."""
+    from verf.poses import axis_angle
+
+    rng = np.random.default_rng(seed)
+    views = np.asarray(views, np.float64).reshape(-1, 4, 4)
+    out = []
+    # Every view once (in random order) before any twice.
+    picks = np.concatenate([rng.permutation(len(views)) for _ in range(-(-cfg.fit_poses // len(views)))])
+    for k in picks[:cfg.fit_poses]:
+        T = views[k].copy()
+        d = rng.normal(size=3)
+        T[:3, 3] += d / np.linalg.norm(d) * rng.uniform(0.2, 1.0) * cfg.fit_shift_epsilons * epsilon
+        a = rng.normal(size=3)
+        T[:3, :3] = T[:3, :3] @ axis_angle(a / np.linalg.norm(a), np.radians(rng.uniform(0, cfg.fit_rotation_deg)))
+        out.append(T)
+    return np.stack(out)
+
+
+def fit_colours(gmap: GaussianMap, poses: np.ndarray, targets, intrinsics: Intrinsics, iterations: int = 100,
+                damp: float = 0.1, log=None) -> tuple[GaussianSplats, dict]:
+    """Fit the Gaussians' (view-independent) colours so that their renders at ``poses`` match ``targets``.
+
+    A render is linear in the colours for fixed geometry (``render = W c + T_final background``,
+    :meth:`GaussianMap.compositing_weights`), so this is damped linear least squares per channel,
+    started from and damped towards the current colours: the normal equations
+    ``(sum_j W_j^T W_j + damp^2 I) x = sum_j W_j^T r_j`` are accumulated pose by pose (their size
+    does not grow with the number of poses) and solved by Jacobi-preconditioned conjugate gradients.
+    This is what training a 3DGS does to its colours, and it undoes what point-sampled colours get
+    wrong under front-to-back compositing: a coplanar neighbour nearer the camera takes most of a
+    pixel, which shifts the image towards the far side by a sizeable fraction of the disk spacing.
+    ``targets`` is a callable ``pose -> (H, W, 3) image``.
+    """
+    import scipy.sparse as sp
+    from scipy.sparse.linalg import LinearOperator, cg
+
+    s = gmap.splats
+    K = intrinsics
+    P = K.width * K.height
+    N = len(s)
+    bg = np.asarray(gmap.config.background, np.float64)
+    c0 = np.clip(0.5 + SH_C0 * s.sh[:, 0].astype(np.float64), 0.0, 1.0)
+    H = sp.csr_matrix((N, N))
+    rhs = np.zeros((N, 3))
+    rr = np.zeros(3)  # |r0|^2 per channel
+    n_pix = 0
+    for T in poses:
+        pix, gid, w = gmap.compositing_weights(K, T)
+        sw = np.bincount(pix, w, minlength=P)
+        hit = np.flatnonzero(sw > 0)
+        row = np.searchsorted(hit, pix)
+        A = sp.csr_matrix((w, (row, gid)), shape=(len(hit), N))
+        tgt = np.asarray(targets(T), np.float64).reshape(P, 3)[hit]
+        r0 = tgt - (1.0 - sw[hit])[:, None] * bg - A @ c0
+        H = H + (A.T @ A)
+        rhs += A.T @ r0
+        rr += (r0 ** 2).sum(0)
+        n_pix += len(hit)
+    H = (H + sp.identity(N, format="csr") * damp ** 2).tocsr()
+    diag = H.diagonal()
+    M = LinearOperator((N, N), matvec=lambda v: v / diag, dtype=np.float64)
+    c = c0.copy()
+    info = {"poses": len(poses), "normal_matrix_nonzeros": int(H.nnz), "pixels": n_pix,
+            "residual_rms_before": [], "residual_rms_after": []}
+    for ch in range(3):
+        x, _ = cg(H, rhs[:, ch], rtol=1e-6, maxiter=iterations, M=M)
+        c[:, ch] = np.clip(c0[:, ch] + x, 0.0, 1.0)
+        d = c[:, ch] - c0[:, ch]  # the clipped step; |A d - r0|^2 = d^T A^T A d - 2 d^T A^T r0 + |r0|^2
+        after = float(d @ (H @ d) - damp ** 2 * (d @ d) - 2.0 * d @ rhs[:, ch] + rr[ch])
+        info["residual_rms_before"].append(float(np.sqrt(rr[ch] / max(n_pix, 1))))
+        info["residual_rms_after"].append(float(np.sqrt(max(after, 0.0) / max(n_pix, 1))))
+        if log:
+            log(f"colour fit channel {ch}: rms {info['residual_rms_before'][-1]:.4f} -> {info['residual_rms_after'][-1]:.4f}")
+    sh = s.sh.copy()
+    sh[:, 0] = (c - 0.5) / SH_C0
+    return GaussianSplats(s.means, s.quats, s.scales, s.opacities, sh, name=s.name), info
+
+
 def scene_splat_map(scene, config: MeshToSplatsConfig | None = None,
-                    render: GaussianRenderConfig | None = None) -> GaussianMap:
-    """The splat map of a built-in scene: its mesh map converted, over the mesh map's background colour."""
+                    render: GaussianRenderConfig | None = None, log=None) -> GaussianMap:
+    """The splat map of a built-in scene: its mesh map converted, over the mesh map's background colour,
+    with the colours fitted to the mesh map's renders at poses near the trajectory (:func:`fit_colours`)."""
     cfg = config or default_config(scene)
     splats = mesh_to_splats(scene.map, scene.views, scene.intrinsics, cfg)
     rc = render or GaussianRenderConfig(background=tuple(float(x) for x in scene.map.mesh.background),
                                         near=1e-3 * cfg.max_spacing)
-    return GaussianMap(splats, rc)
+    gm = GaussianMap(splats, rc)
+    if cfg.fit_poses > 0:
+        poses = fit_poses(scene.views, scene.epsilon, cfg)
+        fitted, _ = fit_colours(gm, poses, lambda T: scene.map.render(scene.intrinsics, T), scene.intrinsics,
+                                cfg.fit_iterations, cfg.fit_damp, log=log)
+        gm = GaussianMap(fitted, rc)
+    return gm
 
 
 def default_config(scene) -> MeshToSplatsConfig:
