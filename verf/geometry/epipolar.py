@@ -8,8 +8,10 @@ sensor image, the sensor camera's centre in the estimate's frame is -R^T t.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
+
+import math
 
 import cv2
 import numpy as np
@@ -106,17 +108,48 @@ def pose_from_essential(E: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> tuple[
     return R, t / np.linalg.norm(t), m
 
 
+RANSAC_DEFAULTS: dict[str, float] = {"success_prob": 0.9999, "max_iterations": 1000, "min_iterations": 50}
+"""verf's RANSAC options (poselib's own defaults run 1000-100000 iterations: ten times the time for no measured gain)."""
+
+
+def poselib_options(kind: Literal["ransac", "bundle"], given: dict, **fixed) -> dict:
+    """poselib's option dict from a config's pass-through dict, checked against the options poselib knows."""
+    import poselib
+
+    from verf.errors import InvalidInputError
+
+    known = dict(poselib.RansacOptions() if kind == "ransac" else poselib.BundleOptions())
+    unknown = sorted(set(given) - set(known))
+    if unknown:
+        raise InvalidInputError(f"unknown poselib {kind} option(s) {unknown}; poselib knows {sorted(known)}")
+    for key, value in given.items():
+        default = known[key]
+        number = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+        ok = isinstance(value, bool) if isinstance(default, bool) else (
+            isinstance(value, str) if isinstance(default, str) else number)
+        if not ok:
+            raise InvalidInputError(f"poselib {kind} option {key}={value!r} must be of type {type(default).__name__} "
+                                    f"(poselib's default is {default!r})")
+    return {**given, **fixed}
+
+
 @dataclass(frozen=True)
 class EssentialConfig:
-    """5-point essential matrix with locally optimised RANSAC."""
+    """5-point essential matrix with locally optimised RANSAC (poselib), its options passed through as poselib's own."""
 
     backend: Literal["poselib", "opencv"] = "poselib"
     """poselib (LO-RANSAC + bundle refinement) or OpenCV USAC_ACCURATE; see benchmarks/geometry_solvers.py."""
     threshold_px: float = 1.0
     """Inlier threshold on the epipolar (Sampson) error, pixels; also the paper's delta."""
-    confidence: float = 0.9999
-    max_iterations: int = 1000
-    min_iterations: int = 50
+    ransac: dict[str, float] = field(default_factory=lambda: dict(RANSAC_DEFAULTS))
+    """poselib RansacOptions, passed through (max_epipolar_error comes from threshold_px); OpenCV reads
+    success_prob and max_iterations."""
+    bundle: dict[str, float | str] = field(default_factory=dict)
+    """poselib BundleOptions for the final refinement on the inliers, passed through ({} keeps poselib's)."""
+
+    def __post_init__(self) -> None:
+        poselib_options("ransac", self.ransac)
+        poselib_options("bundle", self.bundle)
 
 
 @dataclass
@@ -138,6 +171,11 @@ class RelativePose:
         return c / np.linalg.norm(c)
 
 
+def ransac_value(options: dict, key: str) -> float:
+    """A RANSAC option for the OpenCV backend: the config's, else verf's default."""
+    return options.get(key, RANSAC_DEFAULTS[key])
+
+
 def poselib_camera(intr: Intrinsics) -> dict:
     """The poselib camera dictionary of a pinhole camera."""
     return {"model": "PINHOLE", "width": int(intr.width), "height": int(intr.height),
@@ -155,11 +193,11 @@ def estimate_relative_pose(
     if config.backend == "poselib":
         import poselib
 
-        ransac = {"max_epipolar_error": config.threshold_px, "success_prob": config.confidence,
-                  "max_iterations": config.max_iterations, "min_iterations": config.min_iterations}
+        ransac = poselib_options("ransac", config.ransac, max_epipolar_error=config.threshold_px)
+        bundle = poselib_options("bundle", config.bundle)
         try:
             pose, info = poselib.estimate_relative_pose(
-                p1.astype(np.float64), p2.astype(np.float64), poselib_camera(intr1), poselib_camera(intr2), ransac, {}
+                p1.astype(np.float64), p2.astype(np.float64), poselib_camera(intr1), poselib_camera(intr2), ransac, bundle
             )
         except (RuntimeError, ValueError):
             return None
@@ -177,8 +215,8 @@ def estimate_relative_pose(
     f = 0.5 * (K1[0, 0] + K1[1, 1])
     try:
         E, mask = cv2.findEssentialMat(
-            x1[:, :2], x2[:, :2], np.eye(3), method=cv2.USAC_ACCURATE, prob=config.confidence,
-            threshold=config.threshold_px / f, maxIters=config.max_iterations,
+            x1[:, :2], x2[:, :2], np.eye(3), method=cv2.USAC_ACCURATE, prob=float(ransac_value(config.ransac, "success_prob")),
+            threshold=config.threshold_px / f, maxIters=int(ransac_value(config.ransac, "max_iterations")),
         )
     except cv2.error:
         return None

@@ -2,14 +2,16 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Literal
 
 import cv2
 import numpy as np
 
 from verf.camera import Intrinsics
-from verf.geometry.epipolar import normalise, poselib_camera, triangulate_depths
+from verf.geometry.epipolar import (
+    RANSAC_DEFAULTS, normalise, poselib_camera, poselib_options, ransac_value, triangulate_depths,
+)
 
 
 def triangulate_rendered_pair(
@@ -38,15 +40,21 @@ def triangulate_rendered_pair(
 
 @dataclass(frozen=True)
 class PnPConfig:
-    """Absolute pose from 2-D/3-D matches: P3P in LO-RANSAC, then non-linear refinement."""
+    """Absolute pose from 2-D/3-D matches: P3P in LO-RANSAC, then non-linear refinement (poselib's options passed through)."""
 
     backend: Literal["poselib", "opencv"] = "poselib"
     """poselib (LO-RANSAC + bundle adjustment) or OpenCV solvePnPRansac (SQPnP + LM refine)."""
     threshold_px: float = 2.0
     """Reprojection inlier threshold, pixels."""
-    confidence: float = 0.9999
-    max_iterations: int = 1000
-    min_iterations: int = 50
+    ransac: dict[str, float] = field(default_factory=lambda: dict(RANSAC_DEFAULTS))
+    """poselib RansacOptions, passed through (max_reproj_error comes from threshold_px); OpenCV reads
+    success_prob and max_iterations."""
+    bundle: dict[str, float | str] = field(default_factory=dict)
+    """poselib BundleOptions for the final refinement, passed through ({} keeps poselib's)."""
+
+    def __post_init__(self) -> None:
+        poselib_options("ransac", self.ransac)
+        poselib_options("bundle", self.bundle)
 
 
 @dataclass
@@ -66,10 +74,11 @@ def solve_pnp(points3d: np.ndarray, points2d: np.ndarray, intr: Intrinsics, conf
         import poselib
 
         cam = poselib_camera(intr)
-        ransac = {"max_reproj_error": config.threshold_px, "success_prob": config.confidence,
-                  "max_iterations": config.max_iterations, "min_iterations": config.min_iterations}
+        ransac = poselib_options("ransac", config.ransac, max_reproj_error=config.threshold_px)
+        bundle = poselib_options("bundle", config.bundle)
         try:
-            pose, info = poselib.estimate_absolute_pose(points2d.astype(np.float64), points3d.astype(np.float64), cam, ransac, {})
+            pose, info = poselib.estimate_absolute_pose(points2d.astype(np.float64), points3d.astype(np.float64), cam,
+                                                        ransac, bundle)
         except (RuntimeError, ValueError):
             return None
         inl = np.asarray(info.get("inliers", []), dtype=bool)
@@ -79,8 +88,8 @@ def solve_pnp(points3d: np.ndarray, points2d: np.ndarray, intr: Intrinsics, conf
         return AbsolutePose(R, t, inl)
     try:
         ok, rvec, tvec, inl = cv2.solvePnPRansac(
-            points3d.astype(np.float64), points2d.astype(np.float64), intr.K, None, iterationsCount=config.max_iterations,
-            reprojectionError=config.threshold_px, confidence=config.confidence, flags=cv2.SOLVEPNP_SQPNP,
+            points3d.astype(np.float64), points2d.astype(np.float64), intr.K, None, iterationsCount=int(ransac_value(config.ransac, "max_iterations")),
+            reprojectionError=config.threshold_px, confidence=float(ransac_value(config.ransac, "success_prob")), flags=cv2.SOLVEPNP_SQPNP,
         )
     except cv2.error:
         return None
