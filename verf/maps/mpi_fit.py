@@ -128,8 +128,6 @@ class FitReport:
     """Ray-batch MSE of every step of this run."""
     resumed_from_step: int = 0
     """Step count of the file that was resumed (0 for a fresh fit)."""
-    interrupted: bool = False
-    """True when stopped by KeyboardInterrupt (the file holds the state at that moment)."""
 
 
 def psnr(a: np.ndarray, b: np.ndarray) -> float:
@@ -309,77 +307,94 @@ def fit_mpi(
     if idx.size == 0:
         raise InvalidInputError("fit_mpi needs at least one training view")
     device = torch.device(config.device) if config.device else default_device()
-    steps0, seconds0 = 0, 0.0
-    if resume and out_path.exists():
-        mpi = load_mpi(out_path, device=device)
-        steps0, seconds0 = int(mpi.meta.get("steps", 0)), float(mpi.meta.get("seconds", 0.0))
-    else:
-        geometry = build_geometry(dataset, idx, config)
-        mean_rgb = np.mean([dataset.images[i].reshape(-1, 3).mean(0) for i in idx], axis=0)
-        mpi = init_map(geometry, config, mean_rgb, device)
-    _set_resolution(mpi, config, _level_for(config, _Budget(config, steps0, seconds0).fraction(steps0)))
-    opt = _adam(mpi, config.lr)
-
-    images = torch.as_tensor(np.stack([dataset.images[i] for i in idx]), device=device)  # (N, H, W, 3)
-    Hinv = torch.as_tensor(
-        np.stack([mpi.geometry.homographies_to_ref(dataset.intrinsics[i], dataset.world_from_cam[i]) for i in idx]),
-        dtype=torch.float32, device=device,
-    )  # (N, D, 3, 3)
-    n, h, w = images.shape[:3]
-    gen = torch.Generator(device="cpu").manual_seed(config.seed + steps0)
-    rng = np.random.default_rng(config.seed + steps0)
+    mpi, steps0, seconds0 = _start(dataset, idx, config, out_path, device, resume)
+    rays = _TrainingRays(dataset, idx, mpi, config, device, seed=config.seed + steps0)
     budget = _Budget(config, steps0, seconds0)
-    ref = mpi.geometry.ref_intrinsics
-    history: list[float] = []
-    step, last_save = steps0, time.perf_counter()
     bar = tqdm(total=config.steps, initial=steps0, disable=not progress, desc=f"MPI {dataset.name}", unit="step")
-    interrupted = False
+    history: list[float] = []  # one MSE per step of this run: the step count is steps0 + len(history)
     try:
-        while budget.fraction(step) < 1.0:
-            fraction = budget.fraction(step)
-            if _set_resolution(mpi, config, _level_for(config, fraction)):
-                opt = _adam(mpi, config.lr)
-            lr = config.lr * config.lr_final_factor ** min(fraction, 1.0)
-            for g in opt.param_groups:
-                g["lr"] = lr
-            k = torch.randint(0, n, (config.batch_rays,), generator=gen).to(device)
-            u = torch.randint(0, w, (config.batch_rays,), generator=gen).to(device)
-            v = torch.randint(0, h, (config.batch_rays,), generator=gen).to(device)
-            target = images[k, v, u]  # (B, 3)
-            uv = torch.stack([u, v], dim=-1).to(torch.float32).unsqueeze(1)  # (B, 1, 2)
-            grid, valid = pull_back(Hinv[k], uv, ref)  # (B, D, 1, 2), (B, D, 1)
-            alpha, rgb = mpi.sample(grid[:, :, 0].transpose(0, 1), valid[:, :, 0].transpose(0, 1))
-            pred = composite(alpha, rgb).transpose(0, 1)  # (B, 3)
-            mse = torch.mean((pred - target) ** 2)
-            opt.zero_grad(set_to_none=True)
-            mse.backward()
-            _add_tv_grad(mpi, config, rng)
-            opt.step()
-            step += 1
-            history.append(float(mse.detach()))
-            if progress and step % 10 == 0:
-                recent = float(np.mean(history[-100:]))
-                bar.set_postfix(loss=f"{recent:.5f}", psnr=f"{-10 * math.log10(max(recent, 1e-12)):.2f}", lr=f"{lr:.3g}")
-            bar.update(1)
-            if time.perf_counter() - last_save > config.checkpoint_every_s:
-                _save(mpi, out_path, config, dataset, step, budget.seconds(), idx)
-                last_save = time.perf_counter()
+        _optimise(mpi, config, rays, budget, bar, history, steps0,
+                  save=lambda s: _save(mpi, out_path, config, dataset, s, budget.seconds(), idx))
     except KeyboardInterrupt:
-        interrupted = True
+        raise KeyboardInterrupt(f"fit_mpi interrupted at step {steps0 + len(history)}; state saved to {out_path}") from None
     finally:
         bar.close()
         mpi.alpha.requires_grad_(False)
         mpi.color.requires_grad_(False)
-        _save(mpi, out_path, config, dataset, step, budget.seconds(), idx)
-    if interrupted:
-        raise KeyboardInterrupt(f"fit_mpi interrupted at step {step}; state saved to {out_path}")
+        _save(mpi, out_path, config, dataset, steps0 + len(history), budget.seconds(), idx)
+    step = steps0 + len(history)
     recent = float(np.mean(history[-100:])) if history else float("nan")
-    return FitReport(
-        path=out_path,
-        steps=step,
-        seconds=budget.seconds(),
-        train_psnr=-10 * math.log10(max(recent, 1e-12)) if history else float("nan"),
-        history=history,
-        resumed_from_step=steps0,
-        interrupted=False,
-    )
+    return FitReport(path=out_path, steps=step, seconds=budget.seconds(),
+                     train_psnr=-10 * math.log10(max(recent, 1e-12)) if history else float("nan"),
+                     history=history, resumed_from_step=steps0)
+
+
+def _start(dataset: PosedImages, idx: np.ndarray, config: MPIFitConfig, out_path: Path, device: torch.device,
+           resume: bool) -> tuple[MPIMap, int, float]:
+    """A fresh MPI (geometry from the training cameras, colour from their mean) or the file to resume; its steps and seconds."""
+    if resume and out_path.exists():
+        mpi = load_mpi(out_path, device=device)
+        return mpi, int(mpi.meta.get("steps", 0)), float(mpi.meta.get("seconds", 0.0))
+    geometry = build_geometry(dataset, idx, config)
+    mean_rgb = np.mean([dataset.images[i].reshape(-1, 3).mean(0) for i in idx], axis=0)
+    return init_map(geometry, config, mean_rgb, device), 0, 0.0
+
+
+class _TrainingRays:
+    """The training photos and their plane homographies; draws random ray batches."""
+
+    def __init__(self, dataset: PosedImages, idx: np.ndarray, mpi: MPIMap, config: MPIFitConfig, device: torch.device,
+                 seed: int):
+        self.images = torch.as_tensor(np.stack([dataset.images[i] for i in idx]), device=device)  # (N, H, W, 3)
+        self.Hinv = torch.as_tensor(
+            np.stack([mpi.geometry.homographies_to_ref(dataset.intrinsics[i], dataset.world_from_cam[i]) for i in idx]),
+            dtype=torch.float32, device=device,
+        )  # (N, D, 3, 3)
+        self.gen = torch.Generator(device="cpu").manual_seed(seed)
+        self.rng = np.random.default_rng(seed)
+        self.batch, self.device = config.batch_rays, device
+
+    def draw(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """(view indices, pixel (u, v) as (B, 1, 2), target colours (B, 3)) of one random batch."""
+        n, h, w = self.images.shape[:3]
+        k, u, v = (torch.randint(0, m, (self.batch,), generator=self.gen).to(self.device) for m in (n, w, h))
+        uv = torch.stack([u, v], dim=-1).to(torch.float32).unsqueeze(1)
+        return k, uv, self.images[k, v, u]
+
+
+def _optimise(mpi: MPIMap, config: MPIFitConfig, rays: _TrainingRays, budget: "_Budget", bar, history: list[float],
+              step: int, save) -> int:
+    """Adam on the ray-batch MSE (+ TV) until the budget is spent, coarse to fine; checkpoints; returns the last step."""
+    opt = None
+    last_save = time.perf_counter()
+    while budget.fraction(step) < 1.0:
+        fraction = budget.fraction(step)
+        if _set_resolution(mpi, config, _level_for(config, fraction)) or opt is None:
+            opt = _adam(mpi, config.lr)
+        lr = config.lr * config.lr_final_factor ** min(fraction, 1.0)
+        for g in opt.param_groups:
+            g["lr"] = lr
+        history.append(_step(mpi, config, rays, opt))
+        step += 1
+        if step % 10 == 0:
+            recent = float(np.mean(history[-100:]))
+            bar.set_postfix(loss=f"{recent:.5f}", psnr=f"{-10 * math.log10(max(recent, 1e-12)):.2f}", lr=f"{lr:.3g}")
+        bar.update(1)
+        if time.perf_counter() - last_save > config.checkpoint_every_s:
+            save(step)
+            last_save = time.perf_counter()
+    return step
+
+
+def _step(mpi: MPIMap, config: MPIFitConfig, rays: _TrainingRays, opt) -> float:
+    """One optimisation step on a random ray batch; its MSE."""
+    k, uv, target = rays.draw()
+    grid, valid = pull_back(rays.Hinv[k], uv, mpi.geometry.ref_intrinsics)  # (B, D, 1, 2), (B, D, 1)
+    alpha, rgb = mpi.sample(grid[:, :, 0].transpose(0, 1), valid[:, :, 0].transpose(0, 1))
+    pred = composite(alpha, rgb).transpose(0, 1)  # (B, 3)
+    mse = torch.mean((pred - target) ** 2)
+    opt.zero_grad(set_to_none=True)
+    mse.backward()
+    _add_tv_grad(mpi, config, rays.rng)
+    opt.step()
+    return float(mse.detach())
