@@ -159,41 +159,46 @@ def observe(scene_map, sensor_image: np.ndarray, world_from_est: np.ndarray, int
     obs = Observation(sensor_image, world_from_est, intrinsics, epsilon, render=np.zeros(0), points=empty,
                       points_sensor=empty, n_features=0, times=sw.times)
     with sw.stage("geometry"):
-        obs.failure = sensor_gate(sensor_image, gate)
-    if obs.failure is not None:
-        obs.failure = "cannot verify: " + obs.failure
-        sw.finish()
-        return obs
-    with sw.stage("render"):
-        obs.render = render_checked(scene_map, intrinsics, world_from_est, "estimate")
-    with sw.stage("geometry"):
-        pts = good_features(obs.render, settings.features)
-    obs.n_features = n = len(pts)
-    if n < min_features:
-        obs.failure = (f"cannot verify: too few features on the render at the estimate ({n} < {min_features}); "
-                       "the map shows no texture here")
-        sw.finish()
-        return obs
-    with sw.stage("flow"):
-        p_sensor, keep = track(flow, obs.render, sensor_image, pts, intrinsics)
-        if settings.forward_backward_px is not None and keep.any():
-            # Forward-backward consistency; the round trip's residual over all tracked points also measures
-            # the flow's noise on this frame (robust per-axis sigma of one flow: the round trip adds two).
-            w = p_sensor - pts
-            w_back = sample_flow(flow.flow(sensor_image, obs.render), p_sensor)
-            round_trip = w + w_back
-            obs.extras["flow_noise_px"] = float(1.4826 * np.median(np.abs(round_trip[keep])) / np.sqrt(2.0))
-            keep &= (np.sum(round_trip**2, axis=1)
-                     <= settings.forward_backward_px**2 + 0.01 * (np.sum(w**2, axis=1) + np.sum(w_back**2, axis=1)))
-    obs.points, obs.points_sensor = pts[keep], p_sensor[keep]
-    k = int(keep.sum())
-    obs.extras["n_flow_consistent"] = k
-    if k < max(min_features, settings.min_consistent_fraction * n):
-        obs.failure = (f"cannot verify: the sensor image does not match the map at the estimate (only {k} of {n} "
-                       "points have consistent flow); a wrong place, an occluded or faulty camera, or an estimate "
-                       "far off")
+        why = sensor_gate(sensor_image, gate)
+    if why is not None:
+        obs.failure = "cannot verify: " + why
+    else:
+        with sw.stage("render"):
+            obs.render = render_checked(scene_map, intrinsics, world_from_est, "estimate")
+        with sw.stage("geometry"):
+            pts = good_features(obs.render, settings.features)
+        obs.n_features = n = len(pts)
+        if n < min_features:
+            obs.failure = (f"cannot verify: too few features on the render at the estimate ({n} < {min_features}); "
+                           "the map shows no texture here")
+        else:
+            with sw.stage("flow"):
+                _track_consistent(obs, pts, flow, settings)
+            k = len(obs.points)
+            if k < max(min_features, settings.min_consistent_fraction * n):
+                obs.failure = (f"cannot verify: the sensor image does not match the map at the estimate (only {k} of "
+                               f"{n} points have consistent flow); a wrong place, an occluded or faulty camera, or an "
+                               "estimate far off")
     sw.finish()
     return obs
+
+
+def _track_consistent(obs: Observation, pts: np.ndarray, flow: FlowBackend, settings: FlowSettings) -> None:
+    """Track the render's points into the sensor image; keep those whose forward and backward flow agree.
+
+    The round trip's residual over all tracked points also measures the flow's noise on this frame
+    (a robust per-axis sigma of one flow: the round trip adds two).
+    """
+    p_sensor, keep = track(flow, obs.render, obs.sensor_image, pts, obs.intrinsics)
+    if settings.forward_backward_px is not None and keep.any():
+        w = p_sensor - pts
+        w_back = sample_flow(flow.flow(obs.sensor_image, obs.render), p_sensor)
+        round_trip = w + w_back
+        obs.extras["flow_noise_px"] = float(1.4826 * np.median(np.abs(round_trip[keep])) / np.sqrt(2.0))
+        keep &= (np.sum(round_trip**2, axis=1)
+                 <= settings.forward_backward_px**2 + 0.01 * (np.sum(w**2, axis=1) + np.sum(w_back**2, axis=1)))
+    obs.points, obs.points_sensor = pts[keep], p_sensor[keep]
+    obs.extras["n_flow_consistent"] = int(keep.sum())
 
 
 class ObservingMonitor:
