@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 from pathlib import Path
 
@@ -28,53 +29,90 @@ def main() -> None:
     cv2.setNumThreads(args.threads)
 
     from verf import DisparityCheck, VerfLight, VerfPnP
+    from verf.monitors import check_frame
     from verf.evaluation.machine import machine_info
     from verf.evaluation.metrics import latency_stats
     from verf.evaluation.protocol import generate_tests
+    from verf.flow.classical import to_gray_u8
     from verf.scenes import build_scene
 
     scene = build_scene("room")
     tests = generate_tests(scene.views, scene.epsilon, args.repeats, seed=11)
     rng = np.random.default_rng(0)
     monitors = [VerfLight(), VerfPnP(), DisparityCheck()]
-    times = {m.name: {k: [] for k in ("render", "flow", "geometry", "monitor", "total")} for m in monitors}
+    timed_map = _RenderCPU(scene.map)
+    times = {m.name: {k: [] for k in ("render", "flow", "geometry", "monitor", "total", "monitor_cpu")} for m in monitors}
+    times["all three (check_frame)"] = {"monitor_cpu": []}
     for m in monitors:  # warm-up: ray-casting structure, first-call costs
         m.check(scene.sensor_image(tests[0].world_from_gt, rng), tests[0].world_from_est, scene.intrinsics, scene.epsilon, scene.map)
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
-    from verf.flow.classical import to_gray_u8
-
-    bare_flow = []
+    bare_flow, bare_flow_cpu = [], []
+    load_before = os.getloadavg()
     for t in tests:
         img = scene.sensor_image(t.world_from_gt, rng)
         render = scene.map.render(scene.intrinsics, t.world_from_est)
         g0, g1 = to_gray_u8(render), to_gray_u8(img)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         dis.calc(g0, g1, None)
         bare_flow.append(time.perf_counter() - t0)
+        bare_flow_cpu.append(time.thread_time() - c0)
         for m in monitors:
-            v = m.check(img, t.world_from_est, scene.intrinsics, scene.epsilon, scene.map)
+            timed_map.cpu = 0.0
+            c0 = time.thread_time()
+            v = m.check(img, t.world_from_est, scene.intrinsics, scene.epsilon, timed_map)
+            times[m.name]["monitor_cpu"].append(time.thread_time() - c0 - timed_map.cpu)
             for k in ("render", "flow", "geometry", "total"):
                 times[m.name][k].append(getattr(v.times, k))
             times[m.name]["monitor"].append(v.times.monitor)
+        timed_map.cpu = 0.0
+        c0 = time.thread_time()
+        check_frame(monitors, img, t.world_from_est, scene.intrinsics, scene.epsilon, timed_map)
+        times["all three (check_frame)"]["monitor_cpu"].append(time.thread_time() - c0 - timed_map.cpu)
     result = {
-        "what": "one check at 504x378, room scene, default flow (DIS medium), poselib geometry",
+        "what": "one check at 504x378, room scene, default flow settings, poselib geometry. 'monitor' is the wall time of "
+                "everything but rendering; 'monitor_cpu' the same work in CPU time of the checking thread, which a busy "
+                "machine inflates far less than wall time",
         "command": f"python benchmarks/latency.py --repeats {args.repeats} --threads {args.threads}",
         "machine": machine_info(), "opencv_threads": args.threads, "repeats": args.repeats,
+        "load_average_before_after": [load_before, os.getloadavg()],
+        "flow_settings": repr(monitors[0].config.flow),
         "per_method": {m: {k: latency_stats(v) for k, v in st.items()} for m, st in times.items()},
         "bare_dis_medium_flow": latency_stats(bare_flow),
+        "bare_dis_medium_flow_cpu": latency_stats(bare_flow_cpu),
     }
     one_flow = result["bare_dis_medium_flow"]["median_ms"]
-    result["own_work_in_dis_flows"] = {m: st["monitor"]["median_ms"] / one_flow for m, st in result["per_method"].items()}
+    one_flow_cpu = result["bare_dis_medium_flow_cpu"]["median_ms"]
+    result["own_work_in_dis_flows"] = {m: st["monitor"]["median_ms"] / one_flow for m, st in result["per_method"].items()
+                                       if "monitor" in st}
+    result["own_work_cpu_in_dis_flows"] = {m: st["monitor_cpu"]["median_ms"] / one_flow_cpu
+                                           for m, st in result["per_method"].items()}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
-    print(f"{'method':<12}{'stage':<10}{'median ms':>11}{'p95 ms':>9}")
+    print(f"{'method':<26}{'stage':<13}{'median ms':>11}{'p95 ms':>9}")
     for m, st in result["per_method"].items():
         for k, s in st.items():
-            print(f"{m:<12}{k:<10}{s['median_ms']:>11.1f}{s['p95_ms']:>9.1f}")
-    print(f"one bare DIS-medium flow (same run): {one_flow:.1f} ms median")
-    for m, r in result["own_work_in_dis_flows"].items():
-        print(f"{m:<12} own work = {r:.2f} DIS flows")
+            print(f"{m:<26}{k:<13}{s['median_ms']:>11.1f}{s['p95_ms']:>9.1f}")
+    print(f"one bare DIS-medium flow (same run): {one_flow:.1f} ms wall, {one_flow_cpu:.1f} ms CPU (median)")
+    for m in result["own_work_cpu_in_dis_flows"]:
+        wall = result["own_work_in_dis_flows"].get(m)
+        print(f"{m:<26} own work = {result['own_work_cpu_in_dis_flows'][m]:.2f} DIS flows in CPU time"
+              + (f", {wall:.2f} in wall time" if wall is not None else ""))
+    print(f"load average before, after: {load_before}, {os.getloadavg()}")
     print(f"written {args.out}")
+
+
+class _RenderCPU:
+    """The scene map, adding up the CPU time its renders take in the checking thread."""
+
+    def __init__(self, scene_map):
+        self.map, self.cpu = scene_map, 0.0
+
+    def render(self, intrinsics, world_from_cam):
+        c0 = time.thread_time()
+        try:
+            return self.map.render(intrinsics, world_from_cam)
+        finally:
+            self.cpu += time.thread_time() - c0
 
 
 if __name__ == "__main__":

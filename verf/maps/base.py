@@ -112,10 +112,10 @@ def render_checked(scene_map: SceneMap, intrinsics: Intrinsics, world_from_cam: 
         raise fail(f"returned an array of shape {img.shape}; a map must return ({h}, {w}, 3) RGB")
     if img.dtype.kind != "f":
         raise fail(f"returned dtype {img.dtype}; a map must return floating-point RGB in [0, 1]")
-    if not np.all(np.isfinite(img)):
-        raise fail("rendered NaN or infinite values")
     img = img.astype(np.float32, copy=False)
-    lo, hi = float(img.min()), float(img.max())
+    lo, hi = float(img.min()), float(img.max())  # NaN propagates into both; +-inf shows in one
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        raise fail("rendered NaN or infinite values")
     if lo < -RENDER_RANGE_TOLERANCE or hi > 1.0 + RENDER_RANGE_TOLERANCE:
         raise fail(f"returned values in [{lo:.4g}, {hi:.4g}]; a map must return RGB in [0, 1] (not 0-255)")
     if lo < 0.0 or hi > 1.0:

@@ -82,19 +82,20 @@ def _noise_levels(gray: np.ndarray) -> float:
 def sensor_gate(image: np.ndarray, config: SensorGateConfig) -> str | None:
     """Why the sensor image cannot be used, or None when it can."""
     gray = to_gray_u8(image)
-    contrast = float(gray.std())
+    contrast = float(cv2.meanStdDev(gray)[1][0, 0])
     if contrast < config.min_contrast:
         return (f"the sensor image is nearly uniform (contrast {contrast:.1f} grey levels < {config.min_contrast:g}): "
                 "a dead, covered or badly exposed camera")
-    dark = float(np.mean(gray <= 5))
+    dark = np.count_nonzero(gray <= 5) / gray.size
     if dark > config.max_dark_fraction:
         return f"the sensor image is under-exposed ({100 * dark:.0f} % of pixels black)"
-    bright = float(np.mean(gray >= 250))
+    bright = np.count_nonzero(gray >= 250) / gray.size
     if bright > config.max_saturated_fraction:
         return f"the sensor image is over-exposed ({100 * bright:.0f} % of pixels saturated)"
-    gx = cv2.Sobel(gray, cv2.CV_16S, 1, 0)
-    gy = cv2.Sobel(gray, cv2.CV_16S, 0, 1)
-    textured = float(np.mean(np.abs(gx).astype(np.int32) + np.abs(gy) > 48))
+    # |gx| + |gy| > 48, with both terms saturated at 255 (which changes no comparison with 48)
+    gx = cv2.convertScaleAbs(cv2.Sobel(gray, cv2.CV_16S, 1, 0))
+    gy = cv2.convertScaleAbs(cv2.Sobel(gray, cv2.CV_16S, 0, 1))
+    textured = cv2.countNonZero(cv2.compare(cv2.add(gx, gy), 48, cv2.CMP_GT)) / gray.size
     if textured < config.min_textured_fraction:
         return (f"the sensor image shows almost no texture ({100 * textured:.2f} % of pixels with an edge): "
                 "blurred, defocused or fogged")
