@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Callable
 
 from verf.errors import MapLoadError
-from verf.maps.base import DepthMap, SceneMap
+from verf.maps.base import SceneMap
 
 
 @dataclass(frozen=True)
@@ -118,4 +118,4 @@ def _formats_text() -> str:
     return ", ".join(f"{'/'.join(f.suffixes)} ({f.name})" for f in MAP_FORMATS)
 
 
-__all__ = ["SceneMap", "DepthMap", "MapFormat", "MAP_FORMATS", "detect_map_format", "load_map_file"]
+__all__ = ["SceneMap", "MapFormat", "MAP_FORMATS", "detect_map_format", "load_map_file"]

@@ -20,19 +20,13 @@ from verf.errors import InvalidInputError, MapRenderError, VerfError
 
 @runtime_checkable
 class SceneMap(Protocol):
-    """Renders the scene. Implementations: ``MeshMap`` (textured mesh), ``MPIMap`` (learned)."""
+    """Renders the scene. Implementations: ``MeshMap`` (textured mesh), ``MPIMap`` (learned), ``GaussianMap`` (3DGS).
+
+    Maps that also give depth along the camera z axis have ``render_depth(intrinsics, world_from_cam)`` (the mesh and
+    Gaussian maps; used by diagnostics and benchmarks)."""
 
     def render(self, intrinsics: Intrinsics, world_from_cam: np.ndarray) -> np.ndarray:
         """RGB float32 image of shape (intrinsics.height, intrinsics.width, 3), values in [0, 1]."""
-        ...
-
-
-@runtime_checkable
-class DepthMap(Protocol):
-    """A map that can also render metric depth along the camera z axis (for tests and ground truth)."""
-
-    def render_depth(self, intrinsics: Intrinsics, world_from_cam: np.ndarray) -> np.ndarray:
-        """Depth float32 (H, W); +inf where a ray hits nothing."""
         ...
 
 

@@ -32,6 +32,10 @@ class StageTimes:
         """Everything but map rendering: the monitor's own work."""
         return self.total - self.render
 
+    def __add__(self, other: "StageTimes") -> "StageTimes":
+        """The times of two pieces of work done one after the other."""
+        return StageTimes(**{k: getattr(self, k) + getattr(other, k) for k in vars(self)})
+
 
 class Stopwatch:
     """Adds wall time to named stages; ``start`` carries the times of work done before (a shared observation)."""

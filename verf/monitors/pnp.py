@@ -147,5 +147,4 @@ class VerfPnP(ObservingMonitor):
         verdict.extras["correction_light_confidence"] = check.confidence
         if not check.accepted:
             verdict.corrected_world_from_cam = None
-        for stage in ("render", "flow", "geometry", "total"):
-            setattr(verdict.times, stage, getattr(verdict.times, stage) + getattr(check.times, stage))
+        verdict.times = verdict.times + check.times
