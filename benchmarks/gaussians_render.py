@@ -116,7 +116,12 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--out", default=str(OUT / "gaussians_render.json"))
     ap.add_argument("--skip-light", action="store_true")
+    ap.add_argument("--skip-real", action="store_true", help="do not re-render the real files")
+    ap.add_argument("--merge", action="store_true",
+                    help="merge these rows into the existing --out (rows of the same count and threads are replaced; "
+                         "each row keeps the command and load it was measured with)")
     args = ap.parse_args()
+    load_before = os.getloadavg()
     OUT.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as d:
         first_cold = first_call_seconds(d)  # empty cache: numba compiles (and fills the cache)
@@ -136,15 +141,30 @@ def main() -> None:
             med = {k: float(np.median([st[k] for st in stages])) for k in stages[0]}
             rows.append({"gaussians": n, "threads": th, "median_s": float(np.median(times)), "min_s": float(min(times)),
                          "stages_median_s": med, "visible": r.n_visible, "intersections": r.n_intersections,
-                         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024})
+                         "peak_rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+                         "load_average": os.getloadavg(), "command": " ".join([Path(sys.executable).name] + sys.argv)})
             print(json.dumps(rows[-1]), flush=True)
         del s
     light = None if args.skip_light else light_check_seconds(300_000, args.repeats)
-    real = real_file_renders()
+    real = None if args.skip_real else real_file_renders()
     res = {"command": " ".join([Path(sys.executable).name] + sys.argv), "machine": machine_info(),
-           "load_average_at_end": os.getloadavg(), "image": [K.width, K.height],
+           "load_average_at_start": load_before, "load_average_at_end": os.getloadavg(), "image": [K.width, K.height],
            "first_call_s": {"cold_cache_compile": first_cold, "warm_cache_load": first_warm},
            "renders": rows, "verf_light_check_300k": light, "real_files": real}
+    if args.merge and Path(args.out).is_file():
+        old = json.loads(Path(args.out).read_text())
+        new_keys = {(r["gaussians"], r["threads"]) for r in rows}
+        merged = [r for r in old.get("renders", []) if (r["gaussians"], r["threads"]) not in new_keys] + rows
+        merged.sort(key=lambda r: (r["gaussians"], r["threads"]))
+        old.setdefault("merged_runs", []).append({k: res[k] for k in ("command", "load_average_at_start",
+                                                                       "load_average_at_end", "first_call_s")})
+        old["renders"] = merged
+        if light is not None:
+            old["verf_light_check_300k"] = light
+        if real is not None:
+            old["real_files"] = real
+        res = old
+        rows = merged
     Path(args.out).write_text(json.dumps(res, indent=1))
     try:
         import matplotlib
@@ -153,7 +173,7 @@ def main() -> None:
         import matplotlib.pyplot as plt
 
         fig, ax = plt.subplots(figsize=(6, 4))
-        for th in args.threads:
+        for th in sorted({r["threads"] for r in rows}):
             pts = [(r["gaussians"], r["median_s"]) for r in rows if r["threads"] == th]
             ax.loglog(*zip(*pts), "o-", label=f"{th} thread{'s' if th > 1 else ''}")
         ax.axhline(0.5, color="grey", ls="--", lw=0.8, label="0.5 s bar (300k)")

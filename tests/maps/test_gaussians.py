@@ -322,3 +322,20 @@ def test_colour_fit_recovers_colours_from_renders():
         after = np.abs(fm.render(CAM, poses[k]) - true.render(CAM, poses[k])).mean()
         assert after < 0.2 * before
     assert all(a < 0.3 * b for a, b in zip(info["residual_rms_after"], info["residual_rms_before"]))
+
+
+def test_view_dependent_fit_lowers_the_error_of_view_dependent_targets():
+    """Targets rendered from SH-1 colours, started from their DC only: each pass lowers the error, and the
+    fitted SH-1 renders them closely."""
+    from verf.maps.gaussians_from_mesh import fit_view_dependent
+
+    s = random_scene(5, degree=1)
+    s.opacities[:] = np.clip(s.opacities, 0.3, 1.0)
+    bg = (0.3, 0.3, 0.3)
+    true = GaussianMap(s, GaussianRenderConfig(background=bg))
+    dc = GaussianMap(GaussianSplats(s.means, s.quats, s.scales, s.opacities, s.sh[:, :1]), GaussianRenderConfig(background=bg))
+    poses = np.stack([view(k) for k in range(8)])
+    fitted, info = fit_view_dependent(dc, poses, lambda T: true.render(CAM, T), CAM, passes=6, damp=1e-3)
+    rms = info["residual_rms"]
+    assert all(b <= a + 1e-9 for a, b in zip(rms, rms[1:])) and rms[-1] < 0.5 * rms[0]
+    assert fitted.sh.shape[1] == 4

@@ -53,6 +53,11 @@ class MeshToSplatsConfig:
     """Conjugate-gradient iterations of the colour fit."""
     fit_damp: float = 0.1
     """Damping of the colour fit towards the sampled colours (Gaussians that no pose sees keep theirs)."""
+    fit_view_dependent: int = 2
+    """Passes of the degree-1 SH fit after the colour fit (0: view-independent colours only). Front-to-back
+    compositing of coplanar disks shifts the image towards the side away from the camera, and that side
+    depends on where the camera is: a colour linear in the view direction (SH degree 1) undoes it to first
+    order, which one colour cannot do for surfaces seen from all around (the room)."""
     fit_shift_epsilons: float = 2.0
     """Fit poses are trajectory views moved by up to this many epsilons in a random direction ..."""
     fit_rotation_deg: float = 1.0
@@ -283,19 +288,32 @@ def fit_colours(gmap: GaussianMap, poses: np.ndarray, targets, intrinsics: Intri
     rhs = np.zeros((N, 3))
     rr = np.zeros(3)  # |r0|^2 per channel
     n_pix = 0
-    for T in poses:
+    batch: list = []
+
+    def flush():
+        nonlocal H
+        if batch:
+            A = sp.vstack(batch, format="csr")
+            H = H + (A.T @ A)
+            batch.clear()
+
+    for j, T in enumerate(poses):
         pix, gid, w = gmap.compositing_weights(K, T)
         sw = np.bincount(pix, w, minlength=P)
         hit = np.flatnonzero(sw > 0)
-        row = np.searchsorted(hit, pix)
-        A = sp.csr_matrix((w, (row, gid)), shape=(len(hit), N))
+        row = np.searchsorted(hit, pix).astype(np.int32)
+        A = sp.csr_matrix((w.astype(np.float32), (row, gid.astype(np.int32))), shape=(len(hit), N))
+        del pix, gid, w, row
         tgt = np.asarray(targets(T), np.float64).reshape(P, 3)[hit]
         r0 = tgt - (1.0 - sw[hit])[:, None] * bg - A @ c0
-        H = H + (A.T @ A)
         rhs += A.T @ r0
         rr += (r0 ** 2).sum(0)
         n_pix += len(hit)
-    H = (H + sp.identity(N, format="csr") * damp ** 2).tocsr()
+        batch.append(A)
+        if len(batch) == 8:  # one product per 8 poses: fewer passes over the growing normal matrix
+            flush()
+    flush()
+    H = (H.astype(np.float64) + sp.identity(N, format="csr") * damp ** 2).tocsr()
     diag = H.diagonal()
     M = LinearOperator((N, N), matvec=lambda v: v / diag, dtype=np.float64)
     c = c0.copy()
@@ -315,6 +333,77 @@ def fit_colours(gmap: GaussianMap, poses: np.ndarray, targets, intrinsics: Intri
     return GaussianSplats(s.means, s.quats, s.scales, s.opacities, sh, name=s.name), info
 
 
+def fit_view_dependent(gmap: GaussianMap, poses: np.ndarray, targets, intrinsics: Intrinsics, passes: int = 2,
+                       damp: float = 0.1, log=None) -> tuple[GaussianSplats, dict]:
+    """Fit SH degree 0-1 colour (per Gaussian: DC and the three linear terms, per channel) to ``targets``.
+
+    Each pass renders every pose, and moves each Gaussian's coefficients by the majorised
+    least-squares step ``(sum_p w alpha_p Y Y^T + damp^2 I)^-1 sum_p w Y r_p`` (w: its compositing
+    weight at pixel p, alpha_p the pixel's total, Y its SH basis for the pose's view direction,
+    r_p the residual): a Gaussian-by-Gaussian step that can not overshoot however many Gaussians
+    share a pixel (``sum_j w_j alpha_p`` bounds the coupling), so passes only lower the error.
+    """
+    from verf.maps._splat_kernel import SH_C1
+
+    s = gmap.splats
+    K = intrinsics
+    P = K.width * K.height
+    N = len(s)
+    sh = np.zeros((N, 4, 3), np.float32)
+    sh[:, : min(4, s.sh.shape[1])] = s.sh[:, :4]
+    info = {"passes": passes, "residual_rms": []}
+    for it in range(passes + 1):
+        cur = GaussianMap(GaussianSplats(s.means, s.quats, s.scales, s.opacities, sh, name=s.name), gmap.config)
+        if it == passes:
+            tot, cnt = 0.0, 0
+            for T in poses:
+                rf = cur.render_full(K, T)
+                r = np.asarray(targets(T), np.float64) - rf.rgb
+                hit = rf.alpha > 0
+                tot += float((r[hit] ** 2).sum())
+                cnt += int(hit.sum()) * 3
+            info["residual_rms"].append(float(np.sqrt(tot / max(cnt, 1))))
+            break
+        M = np.zeros((N, 10))  # the upper triangle of the 4x4 sum w alpha Y Y^T
+        B = np.zeros((N, 4, 3))
+        tot, cnt = 0.0, 0
+        for T in poses:
+            pix, gid, w = cur.compositing_weights(K, T)
+            alpha = np.bincount(pix, w, minlength=P)
+            r = (np.asarray(targets(T), np.float64) - cur.render(K, T)).reshape(P, 3)
+            hit = alpha > 0
+            tot += float((r[hit] ** 2).sum())
+            cnt += int(hit.sum()) * 3
+            d = s.means.astype(np.float64) - T[:3, 3]
+            d /= np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-30)
+            Yg = np.stack([np.full(N, SH_C0), -SH_C1 * d[:, 1], SH_C1 * d[:, 2], -SH_C1 * d[:, 0]], axis=1)
+            Y = Yg[gid]
+            wa = w * alpha[pix]
+            k = 0
+            for i in range(4):
+                for j in range(i, 4):
+                    M[:, k] += np.bincount(gid, wa * Y[:, i] * Y[:, j], minlength=N)
+                    k += 1
+            rp = r[pix]
+            for i in range(4):
+                for c in range(3):
+                    B[:, i, c] += np.bincount(gid, w * Y[:, i] * rp[:, c], minlength=N)
+        info["residual_rms"].append(float(np.sqrt(tot / max(cnt, 1))))
+        if log:
+            log(f"view-dependent fit pass {it}: rms {info['residual_rms'][-1]:.4f}")
+        A = np.zeros((N, 4, 4))
+        k = 0
+        for i in range(4):
+            for j in range(i, 4):
+                A[:, i, j] = A[:, j, i] = M[:, k]
+                k += 1
+        A += np.eye(4) * damp ** 2
+        sh += np.linalg.solve(A, B).astype(np.float32).reshape(N, 4, 3)
+    if log:
+        log(f"view-dependent fit: rms {info['residual_rms'][-1]:.4f}")
+    return GaussianSplats(s.means, s.quats, s.scales, s.opacities, sh, name=s.name), info
+
+
 def scene_splat_map(scene, config: MeshToSplatsConfig | None = None,
                     render: GaussianRenderConfig | None = None, log=None) -> GaussianMap:
     """The splat map of a built-in scene: its mesh map converted, over the mesh map's background colour,
@@ -329,6 +418,10 @@ def scene_splat_map(scene, config: MeshToSplatsConfig | None = None,
         fitted, _ = fit_colours(gm, poses, lambda T: scene.map.render(scene.intrinsics, T), scene.intrinsics,
                                 cfg.fit_iterations, cfg.fit_damp, log=log)
         gm = GaussianMap(fitted, rc)
+        if cfg.fit_view_dependent > 0:
+            fitted, _ = fit_view_dependent(gm, poses, lambda T: scene.map.render(scene.intrinsics, T), scene.intrinsics,
+                                           cfg.fit_view_dependent, log=log)
+            gm = GaussianMap(fitted, rc)
     return gm
 
 
