@@ -67,3 +67,38 @@ def test_conformal_threshold_bounds_exchangeable_false_accepts():
         misses.append(np.mean(new > t))
     assert np.mean(misses) <= 0.05 + 0.01
     assert conformal_threshold(rng.uniform(size=10), 0.01) == 1.0  # too few to promise 1 %: accept nothing
+
+
+def test_fused_times_count_the_shared_observation_once():
+    """verf-fused does both monitors' work on one observation: the observation's time is counted once."""
+    from types import SimpleNamespace
+
+    from verf.monitors.base import StageTimes
+
+    light, pnp = _verdict("verf-light", 0.9), _verdict("verf-pnp", 0.8, offset=0.2 * EPS)
+    light.times = StageTimes(render=0.3, flow=0.05, geometry=0.01, total=0.37)
+    pnp.times = StageTimes(render=0.25, flow=0.04, geometry=0.02, total=0.32)
+    shared = SimpleNamespace(times=StageTimes(render=0.2, flow=0.03, geometry=0.005, total=0.24))
+    t = VerfFused().combine(light, pnp, shared=shared).times
+    assert (t.render, t.flow, t.geometry, t.total) == pytest.approx((0.35, 0.06, 0.025, 0.45))
+    alone = VerfFused().combine(light, pnp).times  # nothing shared: both monitors' times
+    assert alone.total == pytest.approx(0.69)
+
+
+def test_fused_check_shares_one_observation(tiny_scene):
+    """VerfFused.check renders the estimate once for both monitors: three renders, not four."""
+    scene = tiny_scene
+
+    class Counting:
+        renders = 0
+
+        def render(self, intrinsics, world_from_cam):
+            Counting.renders += 1
+            return scene.map.render(intrinsics, world_from_cam)
+
+    T = scene.views[0].copy()
+    T_est = T.copy()
+    T_est[:3, 3] += [0.3 * scene.epsilon, 0.0, 0.0]
+    v = VerfFused().check(scene.sensor_image(T, np.random.default_rng(0)), T_est, scene.intrinsics, scene.epsilon,
+                          Counting())
+    assert v.verified and Counting.renders == 3, Counting.renders

@@ -139,9 +139,13 @@ class Monitors:
                     raise InvalidInputError(f"{name} needs the test's true pose: it runs only in an evaluation")
                 m = m.for_test(test)
             monitors.append(m)
-        out = dict(zip(self.frame, check_frame(monitors, image, world_from_est, intrinsics, epsilon, scene_map)))
+        observations: dict = {}
+        out = dict(zip(self.frame, check_frame(monitors, image, world_from_est, intrinsics, epsilon, scene_map,
+                                               observations)))
         if self.fused is not None:
-            out["verf-fused"] = self.fused.combine(out["verf-light"], out["verf-pnp"])
+            light, pnp = self.frame["verf-light"], self.frame["verf-pnp"]
+            shared = observations.get(light.observation_key) if light.observation_key == pnp.observation_key else None
+            out["verf-fused"] = self.fused.combine(out["verf-light"], out["verf-pnp"], shared=shared)
         return {m: out[m] for m in self.methods}
 
 

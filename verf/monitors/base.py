@@ -36,6 +36,10 @@ class StageTimes:
         """The times of two pieces of work done one after the other."""
         return StageTimes(**{k: getattr(self, k) + getattr(other, k) for k in vars(self)})
 
+    def __sub__(self, other: "StageTimes") -> "StageTimes":
+        """These times without ``other``'s, which they include (a shared observation counted twice)."""
+        return StageTimes(**{k: max(getattr(self, k) - getattr(other, k), 0.0) for k in vars(self)})
+
 
 class Stopwatch:
     """Adds wall time to named stages; ``start`` carries the times of work done before (a shared observation)."""

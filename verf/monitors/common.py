@@ -253,15 +253,16 @@ class ObservingMonitor:
 
 
 def check_frame(monitors, sensor_image: np.ndarray, world_from_est: np.ndarray, intrinsics: Intrinsics, epsilon: float,
-                scene_map) -> list[Verdict]:
+                scene_map, observations: dict | None = None) -> list[Verdict]:
     """Every monitor's verdict on one frame, rendering, gating and tracking once per shared setting.
 
-    Each verdict's times include the shared observation's, as if that monitor had run alone.
+    Each verdict's times include the shared observation's, as if that monitor had run alone. ``observations``, when
+    given, is filled with the observations made (by ``observation_key``), e.g. to count their time once.
     """
     from verf.monitors.base import check_inputs
 
     image, T_est, eps = check_inputs(sensor_image, world_from_est, intrinsics, epsilon, scene_map)
-    observations: dict = {}
+    observations = {} if observations is None else observations
     out = []
     for m in monitors:
         key = m.observation_key

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from verf.errors import InvalidInputError
-from verf.monitors.base import Verdict, unverified
+from verf.monitors.base import StageTimes, Verdict, unverified
 from verf.monitors.common import check_frame
 from verf.monitors.light import LightConfig, VerfLight
 from verf.monitors.pnp import PnPMonitorConfig, VerfPnP
@@ -116,12 +116,19 @@ class VerfFused:
         return self.calibration.conformal_threshold if self.config.operating_point == "conformal" else 0.5
 
     def check(self, sensor_image, world_from_est, intrinsics, epsilon, scene_map) -> Verdict:
-        light, pnp = check_frame([self.light, self.pnp], sensor_image, world_from_est, intrinsics, epsilon, scene_map)
-        return self.combine(light, pnp)
+        observations: dict = {}
+        light, pnp = check_frame([self.light, self.pnp], sensor_image, world_from_est, intrinsics, epsilon, scene_map,
+                                 observations)
+        return self.combine(light, pnp, shared=observations.get(self.light.observation_key)
+                            if self.light.observation_key == self.pnp.observation_key else None)
 
-    def combine(self, light: Verdict, pnp: Verdict) -> Verdict:
-        """The fused verdict from the two monitors' verdicts on one frame."""
-        times = pnp.times
+    def combine(self, light: Verdict, pnp: Verdict, shared=None) -> Verdict:
+        """The fused verdict from the two monitors' verdicts on one frame.
+
+        Its times are both monitors' work; ``shared``, the observation both verdicts were decided on (if they shared
+        one), is counted once.
+        """
+        times = light.times + pnp.times - (shared.times if shared is not None else StageTimes())
         if not light.verified and not pnp.verified:
             return unverified(self.name, light.epsilon, f"neither monitor could verify (verf-light: {light.reason}; "
                               f"verf-pnp: {pnp.reason})", self.cutoff, n_features=light.n_features, times=times)
