@@ -100,15 +100,38 @@ def round_two() -> list[str]:
     if g is not None:
         out += ["## Gaussian-splat maps", "", f"Render time, command: `{g['command']}`  ",
                 f"Machine: {machine_line(g['machine'])} (shared with other jobs while it ran)", "",
-                "| Gaussians | threads | median (s) | peak memory (MB) |", "|---|---|---|---|"]
+                "| Gaussians | threads | median (s) | peak memory (MB) | load average (1, 5, 15 min) |", "|---|---|---|---|---|"]
         for x in g["renders"]:
-            out.append(f"| {x['gaussians']} | {x['threads']} | {x['median_s']:.2f} | {x['peak_rss_mb']:.0f} |")
+            la = ", ".join(f"{v:.1f}" for v in x["load_average"]) if "load_average" in x else "-"
+            out.append(f"| {x['gaussians']} | {x['threads']} | {x['median_s']:.2f} | {x['peak_rss_mb']:.0f} | {la} |")
         v = g.get("verf_light_check_300k")
         if v:
             out += ["", f"A full VERF-Light check with {v['gaussians']} Gaussians: median {v['median_s']:.2f} s."]
         out += ["", "![render time](results/gaussians_render.png)", "",
                 "The real files (INRIA `.ply`, web `.splat`) rendered from views around their centroid:", "",
                 "![ply](results/gaussians_real_point_cloud_iter7000.png)", "", "![splat](results/gaussians_real_model.png)", ""]
+        diag = {tag: load(f"gaussians/diagnose_{tag}.json") for tag in ("before", "after")}
+        if all(diag.values()):
+            out += ["### Why the converted splat maps checked worse, measured (benchmarks/gaussians_diagnose.py)", "",
+                    "At the scenes' true poses: dense DIS flow from the mesh-map render to the splat render at good "
+                    "features (the mesh map's own flow to the sensor image beside it), photometric error, mean gradient, "
+                    "and VERF-Light at the truth and at 0.7 epsilon from it (sensor images as in the protocol).", "",
+                    f"Commands: `{diag['before']['command']}`; `{diag['after']['command']}`", "",
+                    "| scene | map | Gaussians | median flow mesh->splat (px) | median vector (px) | splat->sensor (px) "
+                    "| mesh->sensor (px) | MAE | grad splat / mesh | VERF-Light correct at 0 / 0.7 eps "
+                    "| rotation found at truth (deg) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+            for tag, d in diag.items():
+                for scene, r in d["scenes"].items():
+                    sm = r["summary"]
+                    mon = (r.get("monitors") or {}).get("summary", {}).get("splat", {})
+                    lc = " / ".join(f"{mon[k]['light_correct'] * 100:.0f} %" for k in ("0eps", "0.7eps") if k in mon)
+                    rot = mon.get("0eps", {}).get("light_est_rotation_deg", float("nan"))
+                    vec = ", ".join(f"{x:+.2f}" for x in sm["mesh_to_splat_median_vec_px"])
+                    out.append(f"| {scene} | {tag} | {r['gaussians']} | {sm['mesh_to_splat_median_mag_px']:.2f} | ({vec}) "
+                               f"| {sm['splat_to_sensor_median_mag_px']:.2f} | {sm['mesh_to_sensor_median_mag_px']:.2f} "
+                               f"| {sm['photometric_mae']:.3f} | {sm['grad_mean']['splat']:.2f} / {sm['grad_mean']['mesh']:.2f} "
+                               f"| {lc} | {rot:.2f} |")
+            out.append("")
         for scene in ("room", "terrain"):
             t = load(f"gaussians/{scene}_splat_results.json")
             if t is None:
