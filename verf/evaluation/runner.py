@@ -374,7 +374,8 @@ def _run_ray(worker: Worker, tests: Sequence[TestCase], workers: int, address: s
         from ray.util import ActorPool
     except ImportError:
         raise BackendUnavailableError("--executor ray needs Ray; install it with: pip install 'verf[ray]'") from None
-    if not ray.is_initialized():
+    started = not ray.is_initialized()
+    if started:
         # None: a local Ray on this machine; "auto": the cluster this machine is part of; "ray://HOST:10001": a
         # remote cluster's client server. verf must be installed on every node (same version).
         ray.init(address=address, include_dashboard=False, log_to_driver=False)
@@ -382,8 +383,14 @@ def _run_ray(worker: Worker, tests: Sequence[TestCase], workers: int, address: s
     n = min(n, len(tests))
     actor = ray.remote(num_cpus=1)(_RayWorker)
     ref = ray.put(worker)  # the source travels once to the object store, not once per actor
-    pool = ActorPool([actor.remote(ref) for _ in range(n)])
-    yield from pool.map_unordered(lambda a, t: a.run.remote(t), list(tests))
+    actors = [actor.remote(ref) for _ in range(n)]
+    try:
+        yield from ActorPool(actors).map_unordered(lambda a, t: a.run.remote(t), list(tests))
+    finally:  # the actors hold the source and a CPU each: free them, and the Ray verf started
+        for a in actors:
+            ray.kill(a)
+        if started:
+            ray.shutdown()
 
 
 def run_tests(source: EvalSource, tests: Sequence[TestCase], monitors: MonitorSet, seed: int, workers: int = 0,
