@@ -1,0 +1,123 @@
+"""Paired A/B of flow settings: the same protocol tests, with the default and a cheaper flow.
+
+``run`` evaluates one flow setting on one source (a built-in scene, or llff:NAME with its learned
+map runs/maps/NAME.pt, held-out views); ``collect`` reads the run folders and writes the accuracy
+per setting, source, variant and method, and the tests whose answer changed between settings, with
+their error (a flip at 0.99 epsilon is a coin toss, one at 0.5 epsilon is not).
+
+    .venv/bin/python benchmarks/flow_settings_ab.py run base room --n-tests 200 --out runs/flow_ab/base-room
+    (run folders are named SETTING-SOURCE; llff:fern -> base-fern)
+    .venv/bin/python benchmarks/flow_settings_ab.py collect runs/flow_ab
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import time
+from pathlib import Path
+
+SETTINGS = {
+    "base": "DIS medium for every flow (the earlier default)",
+    "s6g8-fast": "render <-> sensor: DIS medium with patch stride 6 and 8 descent iterations; render <-> render: DIS fast",
+    "fast-fast": "DIS fast for every flow",
+}
+
+
+def flow_settings(name: str):
+    from verf.flow import DISConfig
+    from verf.monitors import FlowSettings
+
+    return {
+        "base": FlowSettings(backend=DISConfig(), render_backend=DISConfig()),
+        "s6g8-fast": FlowSettings(backend=DISConfig(patch_stride=6, gradient_descent_iterations=8),
+                                  render_backend=DISConfig("fast")),
+        "fast-fast": FlowSettings(backend=DISConfig("fast"), render_backend=DISConfig("fast")),
+    }[name]
+
+
+def run(setting: str, source_name: str, n_tests: int, out: Path) -> None:
+    from verf.evaluation import EvaluateConfig, MonitorSet, SceneSource, evaluate
+    from verf.monitors import DisparityConfig, LightConfig, PnPMonitorConfig
+
+    fs = flow_settings(setting)
+    monitors = MonitorSet(light=LightConfig(flow=fs), pnp=PnPMonitorConfig(flow=fs), disparity=DisparityConfig(flow=fs),
+                          methods=("disparity", "verf-pnp", "verf-light"))
+    if source_name.startswith("llff:"):
+        from verf.datasets.evaluation import photo_source
+
+        name = source_name[5:]
+        source, views = photo_source(Path("../shared/data/llff") / name, Path("runs/maps") / f"{name}.pt", "held-out", 0.05)
+    else:
+        from verf.scenes import build_scene
+
+        source, views = SceneSource(build_scene(source_name)), None
+    t0 = time.time()
+    evaluate(source, EvaluateConfig(n_tests=n_tests, seed=0, monitors=monitors), out, overwrite=True, progress=False,
+             view_indices=views, command=f"python benchmarks/flow_settings_ab.py run {setting} {source_name} --n-tests {n_tests}")
+    print(f"{setting} {source_name}: {time.time() - t0:.0f} s")
+
+
+def collect(folder: Path, out: Path) -> None:
+    from verf.evaluation.machine import machine_info
+
+    runs = {}
+    for d in sorted(p for p in folder.iterdir() if (p / "results.json").exists()):
+        setting = max((s for s in SETTINGS if d.name.startswith(s + "-")), key=len, default=None)
+        if setting is not None:  # folders are named SETTING-SOURCE
+            runs[(setting, d.name[len(setting) + 1:])] = d
+    table: dict = {}
+    flips: list = []
+    for (setting, source), d in runs.items():
+        for variant in ("translation", "rotation"):
+            path = d / f"results_{variant}.csv"
+            if not path.exists():
+                continue
+            rows = list(csv.DictReader(path.open()))
+            for m in ("disparity", "verf-pnp", "verf-light"):
+                right = [(r[m + ".accepted"] == "True") == (r["label"] == "True") for r in rows]
+                table.setdefault(source, {}).setdefault(variant, {}).setdefault(m, {})[setting] = {
+                    "accuracy": sum(right) / len(rows), "n": len(rows)}
+            if setting != "base" and ("base", source) in runs:
+                base = {r["test"]: r for r in csv.DictReader((runs[("base", source)] / f"results_{variant}.csv").open())}
+                for r in rows:
+                    b = base[r["test"]]
+                    for m in ("verf-pnp", "verf-light"):
+                        ok_b = (b[m + ".accepted"] == "True") == (b["label"] == "True")
+                        ok_n = (r[m + ".accepted"] == "True") == (r["label"] == "True")
+                        if ok_b != ok_n:
+                            flips.append({"setting": setting, "source": source, "variant": variant, "method": m,
+                                          "test": int(r["test"]), "error_over_epsilon": float(r["error_over_epsilon"]),
+                                          "now_right": ok_n})
+    result = {"command": f"python benchmarks/flow_settings_ab.py collect {folder}", "machine": machine_info(),
+              "settings": SETTINGS, "table": table, "flips": flips}
+    out.write_text(json.dumps(result, indent=1))
+    for source, vs in table.items():
+        for variant, ms in vs.items():
+            for m, s in ms.items():
+                print(source, variant, m, {k: f"{100 * v['accuracy']:.1f}" for k, v in s.items()})
+    for f in flips:
+        print(f)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("setting", choices=list(SETTINGS))
+    r.add_argument("source", help="room, terrain, or llff:NAME")
+    r.add_argument("--n-tests", type=int, default=200)
+    r.add_argument("--out", type=Path, required=True)
+    c = sub.add_parser("collect")
+    c.add_argument("folder", type=Path)
+    c.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "flow_settings_ab.json")
+    args = ap.parse_args()
+    if args.cmd == "run":
+        run(args.setting, args.source, args.n_tests, args.out)
+    else:
+        collect(args.folder, args.out)
+
+
+if __name__ == "__main__":
+    main()
