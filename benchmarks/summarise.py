@@ -196,6 +196,81 @@ def mpi_check_time() -> list[str]:
     return out
 
 
+
+def round_three() -> list[str]:
+    """Speed levers and the essential-matrix study (this round)."""
+    out: list[str] = []
+    lat = load("latency.json")
+    if lat is not None and "own_work_cpu_in_dis_flows" in lat:
+        load_ba = lat.get("load_average_before_after")
+        out += ["## Monitor latency in CPU time, as a ratio to one DIS-medium flow", "", f"Command: `{lat['command']}`  ",
+                f"Machine: {machine_line(lat['machine'])}; load average {load_ba[0][0]:.1f} before, {load_ba[1][0]:.1f} after" if load_ba else "",
+                "", f"Flow settings: `{lat.get('flow_settings', '')}`", "",
+                f"One bare DIS-medium flow in the same run: {lat['bare_dis_medium_flow_cpu']['median_ms']:.1f} ms CPU, "
+                f"{lat['bare_dis_medium_flow']['median_ms']:.1f} ms wall (median). Own work is everything but rendering; CPU time "
+                "of the checking thread is what a quiet machine's wall time would be, and a shared machine inflates it far less.", "",
+                "| method | own work, CPU (median ms) | in DIS flows (CPU) | own work, wall (median ms) | in DIS flows (wall) |",
+                "|---|---|---|---|---|"]
+        for m, ratio in lat["own_work_cpu_in_dis_flows"].items():
+            st = lat["per_method"][m]
+            wall = lat["own_work_in_dis_flows"].get(m)
+            out.append(f"| {m} | {st['monitor_cpu']['median_ms']:.1f} | {ratio:.2f} | "
+                       + (f"{st['monitor']['median_ms']:.1f} | {wall:.2f} |" if wall is not None else "- | - |"))
+        out.append("")
+    levers = [(n, load(f"flow_levers_{n}.json")) for n in ("room", "terrain")]
+    if any(r for _, r in levers):
+        out += ["## DIS settings against exact flow", "", "Endpoint error at the good features the monitors track, against the "
+                "flow the mesh map's depth gives (nearest-pixel depth, so the reference itself is off by a few tenths at "
+                "depth edges); time is CPU time of one thread, best of three.", ""]
+        for name, r in levers:
+            if not r:
+                continue
+            out += [f"**{name}**: `{r['command']}`, load {r['load'][0]:.1f}", "",
+                    "| setting | render->sensor ms | median / p90 error px | render->render ms | median / p90 error px |",
+                    "|---|---|---|---|---|"]
+            for k, v in r["table"].items():
+                out.append(f"| {k} | {v['sensor_ms']:.1f} | {v['sensor_err_median_px']:.3f} / {v['sensor_err_p90_px']:.2f} | "
+                           f"{v['render_ms']:.1f} | {v['render_err_median_px']:.3f} / {v['render_err_p90_px']:.2f} |")
+            out.append("")
+    ab = load("flow_settings_ab.json")
+    if ab:
+        out += ["## Flow settings A/B (paired tests)", "", f"Command: `{ab['command']}` (runs: `benchmarks/flow_settings_ab.py run ...`)", ""]
+        out += [f"- **{k}**: {v}" for k, v in ab["settings"].items()] + [""]
+        settings = [k for k in ab["settings"] if any(k in ms for vs in ab["table"].values() for m in vs.values() for ms in m.values())]
+        out += ["| source | variant | method | " + " | ".join(settings) + " |", "|---|---|---|" + "---|" * len(settings)]
+        for source, vs in ab["table"].items():
+            for variant, ms in vs.items():
+                for m, st in ms.items():
+                    out.append(f"| {source} | {variant} | {m} | " + " | ".join(
+                        f"{100 * st[k]['accuracy']:.1f} %" if k in st else "-" for k in settings) + " |")
+        out.append("")
+        for k in settings[1:]:
+            f = [x for x in ab["flips"] if x["setting"] == k]
+            if f:
+                near = sum(abs(x["error_over_epsilon"] - 1.0) <= 0.05 for x in f)
+                out.append(f"- {k} against base: {len(f)} answers changed ({sum(x['now_right'] for x in f)} now right), "
+                           f"{near} of them on tests within 5 % of epsilon; the others at "
+                           + ", ".join(f"{x['error_over_epsilon']:.2f}" for x in f if abs(x["error_over_epsilon"] - 1.0) > 0.05)
+                           + " epsilon.")
+        out.append("")
+    es = [(n, load(f"essential_study_{n}.json")) for n in ("room", "fern")]
+    if any(r for _, r in es):
+        out += ["## VERF-Light's essential matrix, estimated several ways", "",
+                "Each test's observation is made once; VERF-Light then decides with each setting of the essential-matrix "
+                "estimate, and with the true E (the paper's study). Direction error: of the test render, on tests with an "
+                "error above half epsilon.", ""]
+        for name, r in es:
+            if not r:
+                continue
+            out += [f"**{name}**, {len(r['rows'])} tests: `{r['command']}`" + (f" ({r['note']})" if r.get("note") else ""), "",
+                    "| setting | accuracy | coverage | false accepts | false rejects | median direction error |", "|---|---|---|---|---|---|"]
+            for k, v in r["summary"].items():
+                d = v["dir_err_median_deg"]
+                out.append(f"| {k} | {100 * v['accuracy']:.1f} % | {100 * v['coverage']:.1f} % | {v['fp']} | {v['fn']} | "
+                           + (f"{d:.2f} deg |" if d is not None else "- |"))
+            out.append("")
+    return out
+
 def main() -> None:
     out = ["# Benchmark results", "",
            "Generated by `benchmarks/summarise.py` from the JSON files beside it; each section names the command "
@@ -266,6 +341,7 @@ def main() -> None:
         for var, v in r["variants"].items():
             out += [f"### {var}", "", v["table_markdown"], ""]
     out += round_two()
+    out += round_three()
     out += mpi_check_time()
     (HERE / "RESULTS.md").write_text("\n".join(out))
     print(f"wrote {HERE / 'RESULTS.md'}")
