@@ -9,7 +9,20 @@ trained 3DGS densifies where the cameras look closely. Every disk carries the me
 shaded colour at its centre, with the texture layers faded at the disk spacing (the mesh
 map's own mip rule), as a degree-0 SH colour; its in-plane standard deviation is
 ``sigma_factor`` times the spacing, its thickness ``thickness`` times the spacing, so
-neighbours overlap and an opaque surface stays opaque.
+neighbours overlap and an opaque surface stays opaque. The quadtree refines a cell while
+any part of it (not only its centre) is seen closely.
+
+Point-sampled colours are not enough (measured in benchmarks/gaussians_diagnose.py): under
+the reference front-to-back compositing, of two overlapping coplanar disks the one nearer
+the camera takes most of a pixel, so the image of a surface shifts away from the camera by
+a large fraction of the disk spacing (about 1.5 px at 4 px spacing: the flow from the mesh
+render to the splat render was 1.6 px at good features, against 0.17 px from the mesh render
+to the sensor image). So, as training a 3DGS does, the colours are then fitted to the mesh
+map's renders at poses near the trajectory (trajectory views moved by up to two epsilons and
+turned by up to 1 degree; never a trajectory pose itself, never a sensor image): first one
+colour per Gaussian by linear least squares (:func:`fit_colours`), then SH degree 1
+(:func:`fit_view_dependent`), because the side the shift goes to depends on where the
+camera is.
 """
 
 from __future__ import annotations
@@ -428,7 +441,10 @@ def scene_splat_map(scene, config: MeshToSplatsConfig | None = None,
 def default_config(scene) -> MeshToSplatsConfig:
     """Spacing bounds in the scene's units: the room in millimetres to half a metre, the terrain in metres to km."""
     if scene.name.startswith("terrain"):
-        return MeshToSplatsConfig(min_spacing=0.5, max_spacing=512.0)
+        # The ascent looks one way (one heading, 25 deg off nadir): one colour per Gaussian already takes the
+        # flow from the mesh render to the splat render to 0.15 px (benchmarks/results/gaussians/
+        # diagnose_dc_fit.json), so the slower view-dependent pass is left out.
+        return MeshToSplatsConfig(min_spacing=0.5, max_spacing=512.0, fit_view_dependent=0)
     scale = float(np.abs(scene.map.mesh.vertices).max()) / 4.0
     return MeshToSplatsConfig(min_spacing=0.004 * max(scale, 1e-6), max_spacing=0.5 * max(scale, 1e-6))
 
