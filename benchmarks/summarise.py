@@ -99,6 +99,8 @@ def round_two() -> list[str]:
     g = load("gaussians_render.json")
     if g is not None:
         out += ["## Gaussian-splat maps", "", f"Render time, command: `{g['command']}`  ",
+                *[f"Rows merged in by: `{mr['command']}` (load average {', '.join(f'{x:.1f}' for x in mr['load_average_at_start'])} "
+                  f"at its start)  " for mr in g.get("merged_runs", [])],
                 f"Machine: {machine_line(g['machine'])} (shared with other jobs while it ran)", "",
                 "| Gaussians | threads | median (s) | peak memory (MB) | load average (1, 5, 15 min) |", "|---|---|---|---|---|"]
         for x in g["renders"]:
