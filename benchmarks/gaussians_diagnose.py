@@ -131,7 +131,8 @@ def convention_check(K) -> dict:
     return {"centroid_minus_projection_px_mean": e.mean(0).tolist(), "max_abs_px": float(np.abs(e).max())}
 
 
-def diagnose_scene(name: str, n_views: int, seed: int = 0, splat_map=None, jitter_sizes: float = 4.0) -> dict:
+def diagnose_scene(name: str, n_views: int, seed: int = 0, splat_map=None, jitter_sizes: float = 4.0,
+                   monitors: bool = True) -> dict:
     from verf.maps.gaussians_from_mesh import cached_scene_splat_map
     from verf.scenes import build_scene
 
@@ -222,8 +223,59 @@ def diagnose_scene(name: str, n_views: int, seed: int = 0, splat_map=None, jitte
     if "flow_mesh_to_splat_random_order" in per_view[0]:
         summary["random_order_mesh_to_splat_median_vec_px"] = med("flow_mesh_to_splat_random_order", "median_vec_px")
         summary["random_order_mesh_to_splat_median_mag_px"] = med("flow_mesh_to_splat_random_order", "median_mag_px")
-    return {"scene": name, "gaussians": len(gm), "convention_check": convention_check(K), "load_or_convert_s": t_load, "views": idx.tolist(),
+    mon = monitors_at_poses(scene, gm, idx, seed) if monitors else None
+    if mon:
+        print(json.dumps(mon["summary"], indent=1), flush=True)
+    return {"scene": name, "gaussians": len(gm), "convention_check": convention_check(K), "monitors": mon, "load_or_convert_s": t_load, "views": idx.tolist(),
             "summary": summary, "per_view": per_view}
+
+
+def monitors_at_poses(scene, gm, idx, seed: int = 0, fractions=(0.0, 0.7, 1.4)) -> dict:
+    """VERF-Light and VERF-PnP on the sensor image of each view, with the estimate at the truth moved by
+    ``fraction * epsilon`` in a random direction, against the mesh map and the splat map: what the monitors
+    see (median |v_gt| at the estimate, the rotation the essential matrix finds where there is none,
+    confidence) when only the map differs."""
+    from verf.monitors.light import VerfLight
+    from verf.monitors.pnp import VerfPnP
+
+    light, pnp = VerfLight(), VerfPnP()
+    K, eps = scene.intrinsics, scene.epsilon
+    rng = np.random.default_rng(seed + 11)
+    out = {"mesh": [], "splat": []}
+    for v in idx:
+        T = scene.views[v]
+        img = scene.sensor_image(T, np.random.default_rng(seed * 1000 + int(v)))
+        for frac in fractions:
+            d = rng.normal(size=3)
+            E = T.copy()
+            E[:3, 3] += d / np.linalg.norm(d) * frac * eps
+            for name, m in (("mesh", scene.map), ("splat", gm)):
+                lv = light.check(img, E, K, eps, m)
+                pv = pnp.check(img, E, K, eps, m)
+                out[name].append({"view": int(v), "error_over_epsilon": frac, "light_confidence": lv.confidence,
+                                  "light_accepted": lv.accepted, "light_verified": lv.verified,
+                                  "light_median_flow_gt_px": lv.extras.get("median_flow_gt_px"),
+                                  "light_median_flow_test_px": lv.extras.get("median_flow_test_px"),
+                                  "light_est_rotation_deg": lv.rotation_error_deg,
+                                  "pnp_confidence": pv.confidence, "pnp_accepted": pv.accepted,
+                                  "pnp_offset_over_epsilon": (pv.offset_norm / eps) if pv.offset_norm is not None else None})
+    summary = {}
+    for name, rows in out.items():
+        s = {}
+        for frac in fractions:
+            rr = [r for r in rows if r["error_over_epsilon"] == frac]
+            want = frac < 1.0
+            s[f"{frac:g}eps"] = {
+                "light_correct": float(np.mean([r["light_accepted"] == want for r in rr if r["light_verified"]] or [np.nan])),
+                "pnp_correct": float(np.mean([r["pnp_accepted"] == want for r in rr])),
+                "light_median_flow_gt_px": float(np.nanmedian([r["light_median_flow_gt_px"] or np.nan for r in rr])),
+                "light_median_flow_test_px": float(np.nanmedian([r["light_median_flow_test_px"] or np.nan for r in rr])),
+                "light_est_rotation_deg": float(np.nanmedian([r["light_est_rotation_deg"] if r["light_est_rotation_deg"] is not None else np.nan for r in rr])),
+                "light_confidence_median": float(np.median([r["light_confidence"] for r in rr])),
+                "pnp_offset_over_epsilon_median": float(np.nanmedian([r["pnp_offset_over_epsilon"] if r["pnp_offset_over_epsilon"] is not None else np.nan for r in rr])),
+            }
+        summary[name] = s
+    return {"summary": summary, "rows": out}
 
 
 def monitor_view(run_dir: Path) -> dict | None:
@@ -262,6 +314,7 @@ def main() -> int:
     ap.add_argument("--views", type=int, default=12)
     ap.add_argument("--tag", default="", help="suffix of the results file (e.g. 'after')")
     ap.add_argument("--ply", nargs="*", default=[], help="scene=path: diagnose this .ply instead of the cached conversion")
+    ap.add_argument("--no-monitors", action="store_true", help="skip running the monitors at near-true poses")
     ap.add_argument("--jitter-sizes", type=float, default=4.0, help="random-order experiment (0: skip)")
     ap.add_argument("--runs", nargs="*", default=[], help="evaluation run folders to summarise per test")
     a = ap.parse_args()
@@ -279,7 +332,8 @@ def main() -> int:
             sc = build_scene(s)
             gm = GaussianMap(load_ply(plys[s]), GaussianRenderConfig(
                 background=tuple(float(x) for x in sc.map.mesh.background), near=1e-3 * default_config(sc).max_spacing))
-        res["scenes"][s] = diagnose_scene(s, a.views, splat_map=gm, jitter_sizes=a.jitter_sizes)
+        res["scenes"][s] = diagnose_scene(s, a.views, splat_map=gm, jitter_sizes=a.jitter_sizes,
+                                        monitors=not a.no_monitors)
         res["scenes"][s]["ply"] = plys.get(s, "cached conversion (verf.maps.gaussians_from_mesh.cached_scene_splat_map)")
         print(json.dumps(res["scenes"][s]["summary"], indent=1), flush=True)
     for r in a.runs:
