@@ -24,6 +24,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=60)
     ap.add_argument("--threads", type=int, default=1, help="OpenCV threads (cv2.setNumThreads)")
+    ap.add_argument("--fast-flow", action="store_true", help="the cheaper flow setting of benchmarks/flow_settings_ab.py "
+                    "(s6g8-fast) instead of the default")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "latency.json")
     args = ap.parse_args()
     cv2.setNumThreads(args.threads)
@@ -39,7 +41,14 @@ def main() -> None:
     scene = build_scene("room")
     tests = generate_tests(scene.views, scene.epsilon, args.repeats, seed=11)
     rng = np.random.default_rng(0)
-    monitors = [VerfLight(), VerfPnP(), DisparityCheck()]
+    from verf.monitors import DisparityConfig, FlowSettings, LightConfig, PnPMonitorConfig
+
+    fs = FlowSettings()
+    if args.fast_flow:
+        from verf.flow import DISConfig
+
+        fs = FlowSettings(backend=DISConfig(patch_stride=6, gradient_descent_iterations=8), render_backend=DISConfig("fast"))
+    monitors = [VerfLight(LightConfig(flow=fs)), VerfPnP(PnPMonitorConfig(flow=fs)), DisparityCheck(DisparityConfig(flow=fs))]
     timed_map = _RenderCPU(scene.map)
     times = {m.name: {k: [] for k in ("render", "flow", "geometry", "monitor", "total", "monitor_cpu")} for m in monitors}
     times["all three (check_frame)"] = {"monitor_cpu": []}
@@ -72,7 +81,8 @@ def main() -> None:
         "what": "one check at 504x378, room scene, default flow settings, poselib geometry. 'monitor' is the wall time of "
                 "everything but rendering; 'monitor_cpu' the same work in CPU time of the checking thread, which a busy "
                 "machine inflates far less than wall time",
-        "command": f"python benchmarks/latency.py --repeats {args.repeats} --threads {args.threads}",
+        "command": f"python benchmarks/latency.py --repeats {args.repeats} --threads {args.threads}"
+                   + (" --fast-flow --out " + os.path.relpath(args.out) if args.fast_flow else ""),
         "machine": machine_info(), "opencv_threads": args.threads, "repeats": args.repeats,
         "load_average_before_after": [load_before, os.getloadavg()],
         "flow_settings": repr(monitors[0].config.flow),

@@ -199,26 +199,34 @@ def mpi_check_time() -> list[str]:
 
 
 
+def _latency_cpu(lat: dict) -> list[str]:
+    out: list[str] = []
+
+    load_ba = lat.get("load_average_before_after")
+    title = "with the cheaper flow setting (an option)" if "--fast-flow" in lat["command"] else "with the default flow"
+    out += [f"## Monitor latency in CPU time, as a ratio to one DIS-medium flow, {title}", "", f"Command: `{lat['command']}`  ",
+            f"Machine: {machine_line(lat['machine'])}; load average {load_ba[0][0]:.1f} before, {load_ba[1][0]:.1f} after" if load_ba else "",
+            "", f"Flow settings: `{lat.get('flow_settings', '')}`", "",
+            f"One bare DIS-medium flow in the same run: {lat['bare_dis_medium_flow_cpu']['median_ms']:.1f} ms CPU, "
+            f"{lat['bare_dis_medium_flow']['median_ms']:.1f} ms wall (median). Own work is everything but rendering; CPU time "
+            "of the checking thread is what a quiet machine's wall time would be, and a shared machine inflates it far less.", "",
+            "| method | own work, CPU (median ms) | in DIS flows (CPU) | own work, wall (median ms) | in DIS flows (wall) |",
+            "|---|---|---|---|---|"]
+    for m, ratio in lat["own_work_cpu_in_dis_flows"].items():
+        st = lat["per_method"][m]
+        wall = lat["own_work_in_dis_flows"].get(m)
+        out.append(f"| {m} | {st['monitor_cpu']['median_ms']:.1f} | {ratio:.2f} | "
+                   + (f"{st['monitor']['median_ms']:.1f} | {wall:.2f} |" if wall is not None else "- | - |"))
+    out.append("")
+    return out
+
+
 def round_three() -> list[str]:
     """Speed levers and the essential-matrix study (this round)."""
     out: list[str] = []
-    lat = load("latency.json")
-    if lat is not None and "own_work_cpu_in_dis_flows" in lat:
-        load_ba = lat.get("load_average_before_after")
-        out += ["## Monitor latency in CPU time, as a ratio to one DIS-medium flow", "", f"Command: `{lat['command']}`  ",
-                f"Machine: {machine_line(lat['machine'])}; load average {load_ba[0][0]:.1f} before, {load_ba[1][0]:.1f} after" if load_ba else "",
-                "", f"Flow settings: `{lat.get('flow_settings', '')}`", "",
-                f"One bare DIS-medium flow in the same run: {lat['bare_dis_medium_flow_cpu']['median_ms']:.1f} ms CPU, "
-                f"{lat['bare_dis_medium_flow']['median_ms']:.1f} ms wall (median). Own work is everything but rendering; CPU time "
-                "of the checking thread is what a quiet machine's wall time would be, and a shared machine inflates it far less.", "",
-                "| method | own work, CPU (median ms) | in DIS flows (CPU) | own work, wall (median ms) | in DIS flows (wall) |",
-                "|---|---|---|---|---|"]
-        for m, ratio in lat["own_work_cpu_in_dis_flows"].items():
-            st = lat["per_method"][m]
-            wall = lat["own_work_in_dis_flows"].get(m)
-            out.append(f"| {m} | {st['monitor_cpu']['median_ms']:.1f} | {ratio:.2f} | "
-                       + (f"{st['monitor']['median_ms']:.1f} | {wall:.2f} |" if wall is not None else "- | - |"))
-        out.append("")
+    for lat in (load("latency.json"), load("latency_fast_flow.json")):
+        if lat is not None and "own_work_cpu_in_dis_flows" in lat:
+            out += _latency_cpu(lat)
     levers = [(n, load(f"flow_levers_{n}.json")) for n in ("room", "terrain")]
     if any(r for _, r in levers):
         out += ["## DIS settings against exact flow", "", "Endpoint error at the good features the monitors track, against the "
