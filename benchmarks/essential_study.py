@@ -64,10 +64,14 @@ def main() -> None:
         "bundle-trivial": replace(base, bundle={"loss_type": "TRIVIAL"}),
         "seed-1": replace(base, ransac={**base.ransac, "seed": 1}),
     }
+    # Beyond the essential matrix's own settings: VERF-Light's rotation-model test (LightConfig.rotation_significance)
+    selection = {"no-rotation-unless-significant-0.01": 0.01, "no-rotation-unless-significant-0.001": 0.001}
     cfg = LightConfig()
     light = VerfLight(cfg)
     estimators = {name: (lambda p1, p2, intr, c=c: estimate_relative_pose(p1, p2, intr, intr, c))
                   for name, c in settings.items()}
+    for name, level in selection.items():
+        estimators[name] = VerfLight(replace(cfg, rotation_significance=level), flow=light.flow).relative_pose
     rows = []
     t0 = time.time()
     for variant in ("translation", "rotation"):

@@ -104,3 +104,39 @@ def test_too_few_points_is_none_not_an_exception():
     for backend in ("poselib", "opencv"):
         rel = estimate_relative_pose(same, same, CAM, CAM, EssentialConfig(backend=backend))
         assert rel is None or np.all(np.isfinite(rel.R))
+
+
+def _synthetic_pair(rotation_deg: float, noise_px: float, seed: int = 0):
+    from scipy.spatial.transform import Rotation
+
+    rng = np.random.default_rng(seed)
+    X = np.c_[rng.uniform(-2, 2, 400), rng.uniform(-1.5, 1.5, 400), rng.uniform(3, 8, 400)]
+    R = Rotation.from_rotvec([0.0, np.radians(rotation_deg), 0.0]).as_matrix()
+    t = np.array([0.05, 0.01, 0.02])
+
+    def project(R_, t_):
+        Y = X @ R_.T + t_
+        return Y[:, :2] / Y[:, 2:3] * [CAM.fx, CAM.fy] + [CAM.cx, CAM.cy]
+
+    return project(np.eye(3), np.zeros(3)), project(R, t) + rng.normal(0, noise_px, (len(X), 2)), t / np.linalg.norm(t)
+
+
+def test_pure_translation_recovers_the_direction_and_its_sign():
+    from verf.geometry import pure_translation
+
+    p1, p2, t = _synthetic_pair(0.0, 0.05)
+    est = pure_translation(p1, p2, CAM, CAM)
+    assert np.degrees(np.arccos(np.clip(est @ t, -1, 1))) < 0.5  # the sign too: a flipped t is 180 deg off
+
+
+def test_prefer_no_rotation_drops_an_insignificant_rotation_and_keeps_a_real_one():
+    from verf.geometry import EssentialConfig, estimate_relative_pose, prefer_no_rotation
+
+    p1, p2, _ = _synthetic_pair(0.0, 0.3)
+    rel = estimate_relative_pose(p1, p2, CAM, CAM, EssentialConfig())
+    assert not np.allclose(rel.R, np.eye(3))  # noise alone gives the 5-point solution some rotation
+    assert np.allclose(prefer_no_rotation(rel, p1, p2, CAM, 1.0).R, np.eye(3))
+    p1, p2, _ = _synthetic_pair(0.5, 0.3)
+    rel = estimate_relative_pose(p1, p2, CAM, CAM, EssentialConfig())
+    kept = prefer_no_rotation(rel, p1, p2, CAM, 1.0)
+    assert np.allclose(kept.R, rel.R) and not np.allclose(kept.R, np.eye(3))

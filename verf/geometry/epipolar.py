@@ -236,3 +236,73 @@ def points_at_infinity(R: np.ndarray, K1: np.ndarray, K2: np.ndarray, p1: np.nda
     """Where points of image 1 at infinite depth land in image 2: pi(K2 R K1^-1 p1)."""
     x = normalise(p1, K1) @ R.T @ K2.T
     return x[:, :2] / x[:, 2:3]
+
+
+def pure_translation(p1: np.ndarray, p2: np.ndarray, intr1: Intrinsics, intr2: Intrinsics,
+                     iterations: int = 3) -> np.ndarray | None:
+    """The unit translation t of cam2_from_cam1 = (I, t) that best fits p1 <-> p2 (N, 2), or None.
+
+    With no rotation, x2^T [t]x x1 = 0 is linear in t: t . (x1 x x2) = 0. The algebraic least-squares
+    t (the smallest right singular vector), reweighted by the Sampson denominators, starts a
+    Levenberg-Marquardt minimisation of the Sampson error. The sign is fixed by cheirality.
+    """
+    if len(p1) < 3:
+        return None
+    x1, x2 = normalise(p1, intr1.K), normalise(p2, intr2.K)
+    A = np.cross(x1, x2)
+    w = np.ones(len(p1))
+    t = None
+    for _ in range(iterations):
+        _, _, vt = np.linalg.svd(A * w[:, None], full_matrices=False)
+        t = vt[-1]
+        E = skew(t)
+        Ex1, Etx2 = x1 @ E.T, x2 @ E
+        w = 1.0 / np.sqrt(np.maximum(Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2, 1e-300))
+    if t is None or not np.all(np.isfinite(t)):
+        return None
+    # Then the Sampson error itself, minimised over t (scipy's Levenberg-Marquardt; the scale of t is free).
+    from scipy.optimize import least_squares
+
+    def residuals(v: np.ndarray) -> np.ndarray:
+        E = skew(v / np.linalg.norm(v))
+        Ex1, Etx2 = x1 @ E.T, x2 @ E
+        den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
+        return np.einsum("ij,ij->i", x2, Ex1) / np.sqrt(np.maximum(den, 1e-300))
+
+    fit = least_squares(residuals, t, method="lm")
+    if fit.success and np.all(np.isfinite(fit.x)) and np.linalg.norm(fit.x) > 0:
+        t = fit.x / np.linalg.norm(fit.x)
+    I = np.eye(3)
+    return t if cheirality_mask(I, t, x1, x2).sum() >= cheirality_mask(I, -t, x1, x2).sum() else -t
+
+
+def prefer_no_rotation(rel: RelativePose, p1: np.ndarray, p2: np.ndarray, intr: Intrinsics, threshold_px: float,
+                       significance: float = 0.01) -> RelativePose:
+    """``rel``, or the pure translation (R = I) when the rotation ``rel`` implies is not significant.
+
+    Over a small baseline and a narrow field of view, a small rotation and a sideways translation move
+    the image almost alike, so an essential matrix can trade one for the other. Here the rotation is
+    kept only when it explains the inliers significantly better than no rotation: the drop in summed
+    squared Sampson error, in units of the full model's residual variance, against the chi-square
+    quantile with 3 degrees of freedom (the rotation's) at ``significance``.
+    """
+    from scipy.stats import chi2
+
+    inl = rel.inliers
+    n = int(inl.sum())
+    if n < 8:
+        return rel
+    a, b = p1[inl], p2[inl]
+    t0 = pure_translation(a, b, intr, intr)
+    if t0 is None:
+        return rel
+    K, I = intr.K, np.eye(3)
+    r_full = sampson_distance(fundamental_from_essential(rel.E, K, K), a, b)
+    F0 = fundamental_from_essential(essential_from_pose(I, t0), K, K)
+    r_pure = sampson_distance(F0, a, b)
+    s2 = max(float(np.sum(r_full**2)) / (n - 5), 1e-12)
+    if (float(np.sum(r_pure**2)) - float(np.sum(r_full**2))) / s2 > chi2.ppf(1.0 - significance, 3):
+        return rel
+    keep = sampson_distance(F0, p1, p2) < threshold_px
+    keep &= cheirality_mask(I, t0, normalise(p1, K), normalise(p2, K))
+    return RelativePose(I, t0 / np.linalg.norm(t0), keep)

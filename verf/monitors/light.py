@@ -27,7 +27,8 @@ from verf.camera import Intrinsics
 from verf.flow import FlowBackend
 from verf.geometry import (
     EssentialConfig, RelativePose, cheirality_mask, essential_from_pose, estimate_relative_pose,
-    fundamental_from_essential, normalise, points_at_infinity, project_onto_epipolar_lines, sampson_distance,
+    fundamental_from_essential, normalise, points_at_infinity, prefer_no_rotation, project_onto_epipolar_lines,
+    sampson_distance,
 )
 from verf.monitors.base import Stopwatch, Verdict, decided, render_checked, unverified
 from verf.monitors.common import FlowSettings, ObservingMonitor, Observation, SensorGateConfig, track
@@ -61,6 +62,11 @@ class LightConfig:
     exact render on the estimated epipolar geometry, so a right E keeps most points (at least 72 % in every clean
     test of room, terrain and LLFF); losing most of them means E fits the image but not the map (a mirrored frame,
     another view of a repetitive scene)."""
+    rotation_significance: float | None = None
+    """When set, keep the rotation of the estimated essential matrix only when it explains the points significantly
+    better than no rotation, at this level (a chi-square test, ``geometry.prefer_no_rotation``); otherwise use R = I
+    and the best pure translation. Over a small baseline a rotation and a sideways translation look alike, and the
+    estimated rotation is then VERF-Light's main error (benchmarks/essential_study.py). None: always keep it."""
     min_epsilon_shift_sigma: float = 1.0
     """An epsilon move must shift the image by at least this many sigma_px (median over the points), or the
     answer is "cannot verify at this epsilon": below one sigma of flow noise, the noise decides, not the geometry
@@ -96,8 +102,14 @@ class VerfLight(ObservingMonitor):
                  relative_pose: RelativePoseEstimator | None = None):
         super().__init__(config, flow)
         self.config: LightConfig = config
-        self.relative_pose = relative_pose or (
-            lambda p1, p2, intr: estimate_relative_pose(p1, p2, intr, intr, config.essential))
+        self.relative_pose = relative_pose or self._estimate_relative_pose
+
+    def _estimate_relative_pose(self, p1: np.ndarray, p2: np.ndarray, intr: Intrinsics) -> RelativePose | None:
+        cfg = self.config
+        rel = estimate_relative_pose(p1, p2, intr, intr, cfg.essential)
+        if rel is None or cfg.rotation_significance is None:
+            return rel
+        return prefer_no_rotation(rel, p1, p2, intr, cfg.essential.threshold_px, cfg.rotation_significance)
 
     def decide(self, obs: Observation, scene_map, sw: Stopwatch) -> Verdict:
         cfg, eps = self.config, obs.epsilon
