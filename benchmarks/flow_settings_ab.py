@@ -91,7 +91,9 @@ def collect(folder: Path, out: Path) -> None:
                                           "test": int(r["test"]), "error_over_epsilon": float(r["error_over_epsilon"]),
                                           "now_right": ok_n})
     result = {"command": f"python benchmarks/flow_settings_ab.py collect {folder}", "machine": machine_info(),
-              "settings": SETTINGS, "table": table, "flips": flips}
+              "settings": SETTINGS, "table": table, "flips": flips, "pnp_offset_bias": pnp_offset_bias(runs),
+              "pnp_offset_bias_definition": "(|estimated offset| - true error) / true error of VERF-PnP: median over "
+                                            "the tests, and over those between 0.8 and 1.2 epsilon"}
     out.write_text(json.dumps(result, indent=1))
     for source, vs in table.items():
         for variant, ms in vs.items():
@@ -99,6 +101,26 @@ def collect(folder: Path, out: Path) -> None:
                 print(source, variant, m, {k: f"{100 * v['accuracy']:.1f}" for k, v in s.items()})
     for f in flips:
         print(f)
+
+
+def pnp_offset_bias(runs: dict) -> dict:
+    """Median relative error of VERF-PnP's offset per run and variant (its sign is the bias)."""
+    import statistics
+
+    out: dict = {}
+    for (setting, source), d in runs.items():
+        for variant in ("translation", "rotation"):
+            path = d / f"results_{variant}.csv"
+            if not path.exists():
+                continue
+            rows = [r for r in csv.DictReader(path.open()) if r["verf-pnp.offset_norm"] not in ("", "nan")
+                    and float(r["position_error"]) > 0]
+            rel = [float(r["verf-pnp.offset_norm"]) / float(r["position_error"]) - 1.0 for r in rows]
+            near = [x for r, x in zip(rows, rel) if 0.8 < float(r["error_over_epsilon"]) < 1.2]
+            out.setdefault(f"{setting}-{source}", {})[variant] = {
+                "median_relative_error": statistics.median(rel), "median_relative_error_near_epsilon": statistics.median(near),
+                "median_abs_relative_error": statistics.median(abs(x) for x in rel), "n": len(rel), "n_near": len(near)}
+    return out
 
 
 def main() -> None:

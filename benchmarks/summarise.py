@@ -263,6 +263,15 @@ def round_three() -> list[str]:
                            + ", ".join(f"{x['error_over_epsilon']:.2f}" for x in f if abs(x["error_over_epsilon"] - 1.0) > 0.05)
                            + " epsilon.")
         out.append("")
+        if ab.get("pnp_offset_bias"):
+            out += ["VERF-PnP's offset, " + ab["pnp_offset_bias_definition"] + ":", "",
+                    "| run | variant | median relative error | near epsilon | median absolute relative error |", "|---|---|---|---|---|"]
+            for run, vs in sorted(ab["pnp_offset_bias"].items()):
+                for variant, b in vs.items():
+                    out.append(f"| {run} | {variant} | {100 * b['median_relative_error']:+.2f} % | "
+                               f"{100 * b['median_relative_error_near_epsilon']:+.2f} % ({b['n_near']}) | "
+                               f"{100 * b['median_abs_relative_error']:.2f} % |")
+            out.append("")
     es = [(n, load(f"essential_study_{n}.json")) for n in ("room", "fern")]
     if any(r for _, r in es):
         out += ["## VERF-Light's essential matrix, estimated several ways", "",
