@@ -30,14 +30,14 @@ def main() -> None:
         for variant, v in r["variants"].items():
             methods = v.get("methods") or list(v["summary"])
             v["summary"] = summarise_rows([TestResult.from_row(row, methods) for row in v["rows"]])  # this version's metrics, from the run's own rows
-            runs.append({"scene": r["source"]["name"], "variant": variant, "command": r["command"],
+            notes = r["source"].get("notes", "")
+            views = " held-out views" if "held-out sensor views" in notes else " training views" if "train sensor views" in notes else ""
+            runs.append({"scene": r["source"]["name"] + views, "variant": variant, "command": r["command"],
                          "monitor_config": r["config"].get("monitors"), "seed": r["config"].get("seed"),
                          "map": r["source"].get("map"), "summary": {m: {k: s[k] for k in (
                              "n", "accuracy", "auroc", "ece", "brier", "false_accept_rate", "false_reject_rate",
                              "coverage", "precision_coverage_auc", "tp", "tn", "fp", "fn", "unverified")}
-                             for m, s in v["summary"].items() if m != "verf-fused"}})
-    # verf-fused is scored by benchmarks/fused_eval.py with the calibration that ships (a run folder may hold an
-    # older one).
+                             for m, s in v["summary"].items()}})
     out = {"command": "verf evaluate RUN --scene S --n-tests N --variants V (each run's own command is in 'runs')",
            "note": args.note, "machine": machine, "runs": runs}
     (RESULTS / "round2_tables.json").write_text(json.dumps(out, indent=2))
