@@ -34,6 +34,7 @@ def main() -> None:
     ap.add_argument("map", nargs="?", help="the learned map, for an LLFF scene")
     ap.add_argument("--n-tests", type=int, default=60, help="tests per variant (translation, rotation)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--only", nargs="*", default=None, help="run only these settings (and the true E)")
     ap.add_argument("--out", type=Path, default=None, help="default: benchmarks/results/essential_study_NAME.json")
     args = ap.parse_args()
     cv2.setNumThreads(1)
@@ -72,6 +73,8 @@ def main() -> None:
                   for name, c in settings.items()}
     for name, level in selection.items():
         estimators[name] = VerfLight(replace(cfg, rotation_significance=level), flow=light.flow).relative_pose
+    if args.only:
+        estimators = {k: v for k, v in estimators.items() if k in args.only}
     rows = []
     t0 = time.time()
     for variant in ("translation", "rotation"):
@@ -106,7 +109,7 @@ def main() -> None:
             print(variant, t.index, f"{row['err_over_eps']:.2f}", row["label"],
                   " ".join(f"{n}:{int(row[n]['accepted'])}{'' if row[n]['verified'] else '?'}" for n in ests), flush=True)
     summary = {}
-    for name in list(estimators) + ["true-E"]:
+    for name in list(estimators) + ["true-E"]:  # noqa: B007
         acc = np.mean([r[name]["accepted"] == r["label"] for r in rows])
         cov = np.mean([r[name]["verified"] for r in rows])
         de = [r[name]["dir_err_deg"] for r in rows if r[name]["dir_err_deg"] is not None and r["err_over_eps"] > 0.5]
@@ -117,7 +120,8 @@ def main() -> None:
         print(name, summary[name])
     out = args.out if args.out else Path(__file__).parent / "results" / f"essential_study_{Path(args.dataset).name.replace('scene:', '')}.json"
     out.write_text(json.dumps({"command": "python benchmarks/essential_study.py " + " ".join(
-        [args.dataset] + ([args.map] if args.map else []) + ["--n-tests", str(args.n_tests)]), "machine": machine_info(), "load": os.getloadavg(),
+        [args.dataset] + ([args.map] if args.map else []) + ["--n-tests", str(args.n_tests)]
+        + (["--only"] + args.only if args.only else [])), "machine": machine_info(), "load": os.getloadavg(),
         "wall_s": time.time() - t0, "summary": summary, "rows": rows}, indent=1))
 
 

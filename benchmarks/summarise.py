@@ -272,7 +272,7 @@ def round_three() -> list[str]:
                                f"{100 * b['median_relative_error_near_epsilon']:+.2f} % ({b['n_near']}) | "
                                f"{100 * b['median_abs_relative_error']:.2f} % |")
             out.append("")
-    es = [(n, load(f"essential_study_{n}.json")) for n in ("room", "fern")]
+    es = [(n, load(f"essential_study_{n}.json")) for n in ("room", "fern", "room_rotation_test", "fern_rotation_test")]
     if any(r for _, r in es):
         out += ["## VERF-Light's essential matrix, estimated several ways", "",
                 "Each test's observation is made once; VERF-Light then decides with each setting of the essential-matrix "
