@@ -144,3 +144,18 @@ def test_pnp_correction_validated_by_light(room):
     assert not v.accepted  # the estimate is 1.5 eps off
     assert v.correction_accepted  # but its correction is within eps, and VERF-Light confirms it
     assert np.linalg.norm(np.asarray(v.corrected_world_from_cam)[:3, 3] - T[:3, 3]) < 0.2 * EPS
+
+
+def test_light_rotation_model_test_is_wired_in(room):
+    """rotation_significance: a level no rotation can pass makes VERF-Light use R = I (and still answer right on a
+    rotation-free estimate); a lenient level keeps a real 0.8 deg rotation."""
+    never = VerfLight(LightConfig(rotation_significance=1e-300))
+    for factor, accept in ((0.4, True), (2.5, False)):
+        for T, E, _ in cases(room, factor, 3, 5):
+            v = never.check(exact_image(room, T), E, room.intrinsics, EPS, room.map)
+            assert v.verified and v.accepted == accept, (factor, v.confidence, v.reason)
+            assert v.rotation_error_deg == 0.0
+    T = room.views[4]
+    E = offset_pose(T, 0.4 * EPS * np.array([1.0, 0.0, 0.0]), axis_angle(np.array([0.0, 1.0, 0.0]), np.radians(0.8)))
+    v = VerfLight(LightConfig(rotation_significance=0.01)).check(exact_image(room, T), E, room.intrinsics, EPS, room.map)
+    assert v.rotation_error_deg == pytest.approx(0.8, abs=0.15)

@@ -66,7 +66,9 @@ class LightConfig:
     """When set, keep the rotation of the estimated essential matrix only when it explains the points significantly
     better than no rotation, at this level (a chi-square test, ``geometry.prefer_no_rotation``); otherwise use R = I
     and the best pure translation. Over a small baseline a rotation and a sideways translation look alike, and the
-    estimated rotation is then VERF-Light's main error (benchmarks/essential_study.py). None: always keep it."""
+    estimated rotation is then VERF-Light's main error (benchmarks/essential_study.py). The test treats flow errors as
+    independent; they are spatially correlated, so it still finds small spurious rotations significant (measured: 95.5
+    against 95.0 % on LLFF fern held-out, no change on room), hence off by default. None: always keep it."""
     min_epsilon_shift_sigma: float = 1.0
     """An epsilon move must shift the image by at least this many sigma_px (median over the points), or the
     answer is "cannot verify at this epsilon": below one sigma of flow noise, the noise decides, not the geometry
