@@ -134,22 +134,28 @@ def poselib_options(kind: Literal["ransac", "bundle"], given: dict, **fixed) -> 
 
 
 @dataclass(frozen=True)
-class EssentialConfig:
-    """5-point essential matrix with locally optimised RANSAC (poselib), its options passed through as poselib's own."""
+class PoselibOptions:
+    """poselib's own RANSAC and refinement options, passed through (as hloc passes pycolmap's), checked at construction."""
+
+    ransac: dict[str, float] = field(default_factory=lambda: dict(RANSAC_DEFAULTS))
+    """poselib RansacOptions (the inlier threshold comes from threshold_px); OpenCV reads success_prob and
+    max_iterations."""
+    bundle: dict[str, float | str] = field(default_factory=dict)
+    """poselib BundleOptions for the final refinement on the inliers ({} keeps poselib's)."""
+
+    def __post_init__(self) -> None:
+        poselib_options("ransac", self.ransac)
+        poselib_options("bundle", self.bundle)
+
+
+@dataclass(frozen=True)
+class EssentialConfig(PoselibOptions):
+    """5-point essential matrix with locally optimised RANSAC (poselib)."""
 
     backend: Literal["poselib", "opencv"] = "poselib"
     """poselib (LO-RANSAC + bundle refinement) or OpenCV USAC_ACCURATE; see benchmarks/geometry_solvers.py."""
     threshold_px: float = 1.0
     """Inlier threshold on the epipolar (Sampson) error, pixels; also the paper's delta."""
-    ransac: dict[str, float] = field(default_factory=lambda: dict(RANSAC_DEFAULTS))
-    """poselib RansacOptions, passed through (max_epipolar_error comes from threshold_px); OpenCV reads
-    success_prob and max_iterations."""
-    bundle: dict[str, float | str] = field(default_factory=dict)
-    """poselib BundleOptions for the final refinement on the inliers, passed through ({} keeps poselib's)."""
-
-    def __post_init__(self) -> None:
-        poselib_options("ransac", self.ransac)
-        poselib_options("bundle", self.bundle)
 
 
 @dataclass

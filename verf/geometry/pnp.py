@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Literal
 
 import cv2
@@ -10,7 +10,7 @@ import numpy as np
 
 from verf.camera import Intrinsics
 from verf.geometry.epipolar import (
-    RANSAC_DEFAULTS, normalise, poselib_camera, poselib_options, ransac_value, triangulate_depths,
+    PoselibOptions, normalise, poselib_camera, poselib_options, ransac_value, triangulate_depths,
 )
 
 
@@ -39,22 +39,13 @@ def triangulate_rendered_pair(
 
 
 @dataclass(frozen=True)
-class PnPConfig:
-    """Absolute pose from 2-D/3-D matches: P3P in LO-RANSAC, then non-linear refinement (poselib's options passed through)."""
+class PnPConfig(PoselibOptions):
+    """Absolute pose from 2-D/3-D matches: P3P in LO-RANSAC, then non-linear refinement."""
 
     backend: Literal["poselib", "opencv"] = "poselib"
     """poselib (LO-RANSAC + bundle adjustment) or OpenCV solvePnPRansac (SQPnP + LM refine)."""
     threshold_px: float = 2.0
     """Reprojection inlier threshold, pixels."""
-    ransac: dict[str, float] = field(default_factory=lambda: dict(RANSAC_DEFAULTS))
-    """poselib RansacOptions, passed through (max_reproj_error comes from threshold_px); OpenCV reads
-    success_prob and max_iterations."""
-    bundle: dict[str, float | str] = field(default_factory=dict)
-    """poselib BundleOptions for the final refinement, passed through ({} keeps poselib's)."""
-
-    def __post_init__(self) -> None:
-        poselib_options("ransac", self.ransac)
-        poselib_options("bundle", self.bundle)
 
 
 @dataclass
