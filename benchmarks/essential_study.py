@@ -24,10 +24,6 @@ import numpy as np
 from verf.geometry import EssentialConfig
 
 
-def bundle_config(bundle: dict) -> EssentialConfig:
-    return replace(EssentialConfig(), bundle=bundle)
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("dataset", help="an LLFF scene folder, or scene:NAME for a built-in scene (room, terrain)")

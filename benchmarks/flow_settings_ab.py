@@ -31,8 +31,7 @@ def flow_settings(name: str):
 
     return {
         "base": FlowSettings(backend=DISConfig(), render_backend=DISConfig()),
-        "s6g8-fast": FlowSettings(backend=DISConfig(patch_stride=6, gradient_descent_iterations=8),
-                                  render_backend=DISConfig("fast")),
+        "s6g8-fast": FlowSettings.cheaper(),
         "fast-fast": FlowSettings(backend=DISConfig("fast"), render_backend=DISConfig("fast")),
     }[name]
 

@@ -24,8 +24,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeats", type=int, default=60)
     ap.add_argument("--threads", type=int, default=1, help="OpenCV threads (cv2.setNumThreads)")
-    ap.add_argument("--fast-flow", action="store_true", help="the cheaper flow setting of benchmarks/flow_settings_ab.py "
-                    "(s6g8-fast) instead of the default")
+    ap.add_argument("--fast-flow", action="store_true", help="FlowSettings.cheaper() (s6g8-fast in "
+                    "benchmarks/flow_settings_ab.py) instead of the default")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "latency.json")
     args = ap.parse_args()
     cv2.setNumThreads(args.threads)
@@ -43,11 +43,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     from verf.monitors import DisparityConfig, FlowSettings, LightConfig, PnPMonitorConfig
 
-    fs = FlowSettings()
-    if args.fast_flow:
-        from verf.flow import DISConfig
-
-        fs = FlowSettings(backend=DISConfig(patch_stride=6, gradient_descent_iterations=8), render_backend=DISConfig("fast"))
+    fs = FlowSettings.cheaper() if args.fast_flow else FlowSettings()
     monitors = [VerfLight(LightConfig(flow=fs)), VerfPnP(PnPMonitorConfig(flow=fs)), DisparityCheck(DisparityConfig(flow=fs))]
     timed_map = _RenderCPU(scene.map)
     times = {m.name: {k: [] for k in ("render", "flow", "geometry", "monitor", "total", "monitor_cpu")} for m in monitors}

@@ -159,3 +159,16 @@ def test_light_rotation_model_test_is_wired_in(room):
     E = offset_pose(T, 0.4 * EPS * np.array([1.0, 0.0, 0.0]), axis_angle(np.array([0.0, 1.0, 0.0]), np.radians(0.8)))
     v = VerfLight(LightConfig(rotation_significance=0.01)).check(exact_image(room, T), E, room.intrinsics, EPS, room.map)
     assert v.rotation_error_deg == pytest.approx(0.8, abs=0.15)
+
+
+def test_cheaper_flow_option_keeps_the_verdicts_on_exact_renders(room):
+    """FlowSettings.cheaper(), the documented faster option, still separates 0.4 from 2.5 epsilon."""
+    from verf.monitors import FlowSettings, PnPMonitorConfig
+
+    fs = FlowSettings.cheaper()
+    assert fs != FlowSettings()
+    for m in (VerfLight(LightConfig(flow=fs)), VerfPnP(PnPMonitorConfig(flow=fs))):
+        for factor, accept in ((0.4, True), (2.5, False)):
+            for T, E, _ in cases(room, factor, 2, 7):
+                v = m.check(exact_image(room, T), E, room.intrinsics, EPS, room.map)
+                assert v.verified and v.accepted == accept, (m.name, factor, v.confidence, v.reason)

@@ -44,6 +44,14 @@ class FlowSettings:
         """The dense flow backend between the render and the sensor image."""
         return self.backend.setup()
 
+    @classmethod
+    def cheaper(cls) -> "FlowSettings":
+        """Half the monitors' own work: DIS medium with patch stride 6 and 8 descent iterations between the render
+        and the photo, DIS fast between two renders. The same summed accuracy as the default over room, terrain and
+        LLFF fern, but single tables moved by up to 2 points on tests within 10 % of epsilon
+        (benchmarks/flow_settings_ab.py), so it is an option, not the default."""
+        return cls(backend=DISConfig(patch_stride=6, gradient_descent_iterations=8), render_backend=DISConfig("fast"))
+
 
 @dataclass(frozen=True)
 class SensorGateConfig:
