@@ -87,10 +87,14 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     p = Path(path)
     if not is_file(p):
         raise ImageFileError(f"image file not found: {p}")
+    level = cv2.utils.logging.getLogLevel()
+    cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # a broken file gets our message, not libpng's
     try:
         raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
     except cv2.error as e:
         raise ImageFileError(f"cannot decode image {p}: {str(e).strip().splitlines()[-1]}") from None
+    finally:
+        cv2.utils.logging.setLogLevel(level)
     if raw is None or raw.size == 0:
         raise ImageFileError(f"cannot decode image {p}: not an image file, or it is empty or truncated")
     return image_to_rgb(raw, f"image {p}")
