@@ -140,3 +140,15 @@ def test_prefer_no_rotation_drops_an_insignificant_rotation_and_keeps_a_real_one
     rel = estimate_relative_pose(p1, p2, CAM, CAM, EssentialConfig())
     kept = prefer_no_rotation(rel, p1, p2, CAM, 1.0)
     assert np.allclose(kept.R, rel.R) and not np.allclose(kept.R, np.eye(3))
+
+
+def test_poselib_options_are_checked_at_construction():
+    from verf.errors import InvalidInputError
+    from verf.geometry import EssentialConfig, PnPConfig
+
+    for bad in ({"max_iter": 3}, {"max_iterations": "many"}):
+        with pytest.raises(InvalidInputError):
+            EssentialConfig(ransac=bad)
+    with pytest.raises(InvalidInputError, match="loss_type"):
+        PnPConfig(bundle={"loss_type": "BOGUS"})  # poselib itself would silently fall back to its default
+    assert EssentialConfig(bundle={"loss_type": "HUBER", "loss_scale": 0.5}).bundle["loss_type"] == "HUBER"

@@ -112,6 +112,10 @@ RANSAC_DEFAULTS: dict[str, float] = {"success_prob": 0.9999, "max_iterations": 1
 """verf's RANSAC options (poselib's own defaults run 1000-100000 iterations: ten times the time for no measured gain)."""
 
 
+POSELIB_LOSSES = ("TRIVIAL", "TRUNCATED", "HUBER", "CAUCHY", "TRUNCATED_LE_ZACH")
+"""The robust losses poselib's bundle adjustment knows (its BundleOptions.loss_type)."""
+
+
 def poselib_options(kind: Literal["ransac", "bundle"], given: dict, **fixed) -> dict:
     """poselib's option dict from a config's pass-through dict, checked against the options poselib knows."""
     import poselib
@@ -130,6 +134,10 @@ def poselib_options(kind: Literal["ransac", "bundle"], given: dict, **fixed) -> 
         if not ok:
             raise InvalidInputError(f"poselib {kind} option {key}={value!r} must be of type {type(default).__name__} "
                                     f"(poselib's default is {default!r})")
+    loss = given.get("loss_type") if kind == "bundle" else None
+    if loss is not None and loss not in POSELIB_LOSSES:
+        raise InvalidInputError(f"poselib bundle option loss_type={loss!r} is not one of {POSELIB_LOSSES} "
+                                "(poselib would silently use its default)")
     return {**given, **fixed}
 
 
