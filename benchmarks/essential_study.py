@@ -21,7 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from verf.geometry import EssentialConfig
+from verf.geometry import EssentialConfig, relative_pose_given_rotation
 
 
 def main() -> None:
@@ -31,6 +31,8 @@ def main() -> None:
     ap.add_argument("--n-tests", type=int, default=60, help="tests per variant (translation, rotation)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--only", nargs="*", default=None, help="run only these settings (and the true E)")
+    ap.add_argument("--depth-rotation", action="store_true",
+                    help="also decide with the true rotation and with VERF-PnP's, the direction fitted for each")
     ap.add_argument("--out", type=Path, default=None, help="default: benchmarks/results/essential_study_NAME.json")
     args = ap.parse_args()
     cv2.setNumThreads(1)
@@ -39,6 +41,7 @@ def main() -> None:
     from verf.evaluation.protocol import generate_tests
     from verf.monitors import LightConfig, VerfLight
     from verf.geometry import estimate_relative_pose
+    from verf.monitors import PnPMonitorConfig, VerfPnP
     from verf.monitors.light import known_relative_pose
 
     if args.dataset.startswith("scene:"):
@@ -48,7 +51,6 @@ def main() -> None:
         source, views = SceneSource(build_scene(args.dataset[6:])), None
     else:
         source, views = photo_source(args.dataset, args.map, "held-out", 0.05)
-    base = EssentialConfig()
     base = EssentialConfig()
     # name: the essential-matrix settings VERF-Light runs with (everything else at its defaults)
     settings = {
@@ -63,12 +65,12 @@ def main() -> None:
     }
     # Beyond the essential matrix's own settings: VERF-Light's rotation-model test (LightConfig.rotation_significance)
     selection = {"no-rotation-unless-significant-0.01": 0.01, "no-rotation-unless-significant-0.001": 0.001}
-    cfg = LightConfig()
+    cfg = LightConfig(rotation_from="essential")  # each estimator below is injected; the essential matrix is the baseline
     light = VerfLight(cfg)
     estimators = {name: (lambda p1, p2, intr, c=c: estimate_relative_pose(p1, p2, intr, intr, c))
                   for name, c in settings.items()}
     for name, level in selection.items():
-        estimators[name] = VerfLight(replace(cfg, rotation_significance=level), flow=light.flow).relative_pose
+        estimators[name] = VerfLight(replace(cfg, rotation_significance=level), flow=light.flow)._estimate_relative_pose
     if args.only:
         estimators = {k: v for k, v in estimators.items() if k in args.only}
     rows = []
@@ -86,9 +88,20 @@ def main() -> None:
             true_dir = true_dir / np.linalg.norm(true_dir)
             row = {"variant": variant, "test": t.index, "err_over_eps": t.position_error / t.epsilon, "label": bool(t.label)}
             ests = dict(estimators, **{"true-E": known_relative_pose(gt_from_est, cfg.essential.threshold_px)})
+            if args.depth_rotation:
+                # Beyond E: the rotation from a pose that uses the map's depth (VERF-PnP's, from a rendered stereo
+                # pair), or the true rotation (the ceiling), with the direction fitted for that rotation.
+                pnp = VerfPnP(PnPMonitorConfig(), flow=light.flow).assess(obs, source.map) if obs.failure is None else None
+                rotations = {"true-R": gt_from_est[:3, :3]}
+                if pnp is not None and pnp.corrected_world_from_cam is not None:
+                    rotations["pnp-R"] = (np.linalg.inv(np.asarray(pnp.corrected_world_from_cam)) @ t.world_from_est)[:3, :3]
+                for name, R in rotations.items():
+                    ests[name] = (lambda p1, p2, intr, R=R: relative_pose_given_rotation(R, p1, p2, intr, cfg.essential.threshold_px))
+                if "pnp-R" not in rotations:
+                    ests["pnp-R"] = None  # PnP found no pose: VERF-Light's own E
             seen: dict = {}  # estimators that agree give one verdict: render the test image once
             for name, est in ests.items():
-                rel = (est or light.relative_pose)(obs.points, obs.points_sensor, intr) if obs.failure is None else None
+                rel = (est or light._estimate_relative_pose)(obs.points, obs.points_sensor, intr) if obs.failure is None else None
                 key = None if rel is None else (rel.R.round(12).tobytes(), rel.t.round(12).tobytes(), rel.inliers.tobytes())
                 if key is None or key not in seen:
                     m = VerfLight(cfg, flow=light.flow, relative_pose=lambda *a, rel=rel: rel)
@@ -105,7 +118,7 @@ def main() -> None:
             print(variant, t.index, f"{row['err_over_eps']:.2f}", row["label"],
                   " ".join(f"{n}:{int(row[n]['accepted'])}{'' if row[n]['verified'] else '?'}" for n in ests), flush=True)
     summary = {}
-    for name in list(estimators) + ["true-E"]:  # noqa: B007
+    for name in list(estimators) + ["true-E"] + (["true-R", "pnp-R"] if args.depth_rotation else []):  # noqa: B007
         acc = np.mean([r[name]["accepted"] == r["label"] for r in rows])
         cov = np.mean([r[name]["verified"] for r in rows])
         de = [r[name]["dir_err_deg"] for r in rows if r[name]["dir_err_deg"] is not None and r["err_over_eps"] > 0.5]

@@ -77,7 +77,7 @@ def test_help_explains_every_option(capsys, monkeypatch):
     out = _help(capsys, "evaluate")
     for opt in ("--scene", "--dataset", "--map", "--sensor-views", "--n-tests", "--seed", "--variants", "--methods",
                 "--workers", "--executor", "--ray-address", "--light.sigma-px", "--light.cutoff",
-                "--light.essential.threshold-px", "--pnp.pnp.threshold-px", "--pnp.validate-correction",
+                "--light.essential.threshold-px", "--light.rotation-from", "--pnp.stereo.pnp.threshold-px", "--pnp.validate-correction",
                 "--disparity.cutoff", "--light.flow.forward-backward-px", "light.flow.backend:raft",
                 "pnp.flow.backend:farneback", "disparity.flow.backend:dis"):
         assert opt in out, opt
@@ -113,14 +113,14 @@ def test_evaluate_options_reach_the_config(monkeypatch, tmp_path):
     monkeypatch.setattr(ev, "evaluate", fake_run)
     monkeypatch.setattr("verf.flow.raft.RaftConfig.setup", lambda self: FarnebackConfig().setup())  # no weights here
     rc = main(["evaluate", str(tmp_path / "run"), "--scene", "tiny", "--n-tests", "3", "--methods", "verf-light",
-               "verf-pnp", "--light.sigma-px", "0.7", "--pnp.pnp.threshold-px", "3", "--executor", "ray",
+               "verf-pnp", "--light.sigma-px", "0.7", "--pnp.stereo.pnp.threshold-px", "3", "--executor", "ray",
                "--ray-address", "auto", "light.flow.backend:raft", "--light.flow.backend.variant", "small",
                "--light.flow.backend.iterations", "4", "pnp.flow.backend:farneback", "--pnp.flow.backend.levels", "3"])
     assert rc == 0
     c = seen["config"]
     assert c.n_tests == 3 and c.executor == "ray" and c.ray_address == "auto"
     assert c.monitors.methods == ("verf-light", "verf-pnp") and c.monitors.light.sigma_px == 0.7
-    assert c.monitors.pnp.pnp.threshold_px == 3.0
+    assert c.monitors.pnp.stereo.pnp.threshold_px == 3.0
     assert c.monitors.light.flow.backend == RaftConfig(variant="small", iterations=4)
     assert c.monitors.pnp.flow.backend == FarnebackConfig(levels=3)
 

@@ -82,7 +82,7 @@ def evaluate(
 ) -> int:
     """Run the evaluation protocol (docs/protocol.md) and write a run folder with the paper's table, metrics, figures and report.md.
 
-    Every monitor parameter can be set (e.g. --light.sigma-px, --pnp.pnp.threshold-px); a monitor's flow
+    Every monitor parameter can be set (e.g. --light.sigma-px, --pnp.stereo.pnp.threshold-px); a monitor's flow
     backend is a subcommand, e.g. `light.flow.backend:raft --light.flow.backend.weights-path FILE` (then
     `pnp.flow.backend:...` and `disparity.flow.backend:...` for the others). `--executor ray` runs the tests on a
     Ray cluster (see --ray-address) with the same results as the local processes.

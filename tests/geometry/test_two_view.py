@@ -129,6 +129,21 @@ def test_pure_translation_recovers_the_direction_and_its_sign():
     assert np.degrees(np.arccos(np.clip(est @ t, -1, 1))) < 0.5  # the sign too: a flipped t is 180 deg off
 
 
+def test_translation_given_a_known_rotation():
+    from verf.geometry import pure_translation
+    from verf.poses import rotation_angle_deg
+
+    p1, p2, t = _synthetic_pair(0.5, 0.05)
+    from scipy.spatial.transform import Rotation
+
+    R = Rotation.from_rotvec([0.0, np.radians(0.5), 0.0]).as_matrix()  # _synthetic_pair's rotation
+    est = pure_translation(p1, p2, CAM, CAM, R=R)
+    assert np.degrees(np.arccos(np.clip(est @ t, -1, 1))) < 0.5
+    # ignoring the 0.5 deg rotation, the best pure translation is far off: the rotation is used
+    assert rotation_angle_deg(R) > 0.4
+    assert np.degrees(np.arccos(np.clip(pure_translation(p1, p2, CAM, CAM) @ t, -1, 1))) > 2.0
+
+
 def test_prefer_no_rotation_drops_an_insignificant_rotation_and_keeps_a_real_one():
     from verf.geometry import EssentialConfig, estimate_relative_pose, prefer_no_rotation
 

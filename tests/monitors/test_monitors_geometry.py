@@ -149,7 +149,7 @@ def test_pnp_correction_validated_by_light(room):
 def test_light_rotation_model_test_is_wired_in(room):
     """rotation_significance: a level no rotation can pass makes VERF-Light use R = I (and still answer right on a
     rotation-free estimate); a lenient level keeps a real 0.8 deg rotation."""
-    never = VerfLight(LightConfig(rotation_significance=1e-300))
+    never = VerfLight(LightConfig(rotation_from="essential", rotation_significance=1e-300))
     for factor, accept in ((0.4, True), (2.5, False)):
         for T, E, _ in cases(room, factor, 3, 5):
             v = never.check(exact_image(room, T), E, room.intrinsics, EPS, room.map)
@@ -157,8 +157,26 @@ def test_light_rotation_model_test_is_wired_in(room):
             assert v.rotation_error_deg == 0.0
     T = room.views[4]
     E = offset_pose(T, 0.4 * EPS * np.array([1.0, 0.0, 0.0]), axis_angle(np.array([0.0, 1.0, 0.0]), np.radians(0.8)))
-    v = VerfLight(LightConfig(rotation_significance=0.01)).check(exact_image(room, T), E, room.intrinsics, EPS, room.map)
+    v = VerfLight(LightConfig(rotation_from="essential", rotation_significance=0.01)).check(
+        exact_image(room, T), E, room.intrinsics, EPS, room.map)
     assert v.rotation_error_deg == pytest.approx(0.8, abs=0.15)
+
+
+def test_light_takes_its_rotation_from_the_map_depth_pose(room):
+    """rotation_from=map-depth (the default): the rotation is VERF-PnP's, a real 0.8 deg rotation is recovered
+    closely, and the verdicts stay right on both sides of epsilon."""
+    light = VerfLight()
+    assert light.config.rotation_from == "map-depth"
+    T = room.views[4]
+    R_err = axis_angle(np.array([0.0, 1.0, 0.0]), np.radians(0.8))
+    for factor, accept in ((0.4, True), (2.5, False)):
+        E = offset_pose(T, factor * EPS * np.array([1.0, 0.0, 0.0]), R_err)
+        v = light.check(exact_image(room, T), E, room.intrinsics, EPS, room.map)
+        assert v.verified and v.accepted == accept, (factor, v.confidence, v.reason)
+        assert v.extras["rotation_from"] == "map-depth"
+        assert v.rotation_error_deg == pytest.approx(0.8, abs=0.05)
+        pnp = VerfPnP().check(exact_image(room, T), E, room.intrinsics, EPS, room.map)
+        assert v.rotation_error_deg == pytest.approx(pnp.rotation_error_deg, abs=1e-9)  # the same pose
 
 
 def test_cheaper_flow_option_keeps_the_verdicts_on_exact_renders(room):

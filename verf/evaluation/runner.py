@@ -60,7 +60,7 @@ class TrueEssentialStudy:
 
         gt_from_est = np.linalg.inv(test.world_from_gt) @ test.world_from_est
         monitor = copy.copy(self._light)
-        monitor.relative_pose = known_relative_pose(gt_from_est, self.config.essential.threshold_px)
+        monitor.given_relative_pose = known_relative_pose(gt_from_est, self.config.essential.threshold_px)
         return monitor
 
 

@@ -253,24 +253,27 @@ def points_at_infinity(R: np.ndarray, K1: np.ndarray, K2: np.ndarray, p1: np.nda
 
 
 def pure_translation(p1: np.ndarray, p2: np.ndarray, intr1: Intrinsics, intr2: Intrinsics,
-                     iterations: int = 3) -> np.ndarray | None:
-    """The unit translation t of cam2_from_cam1 = (I, t) that best fits p1 <-> p2 (N, 2), or None.
+                     iterations: int = 3, R: np.ndarray | None = None) -> np.ndarray | None:
+    """The unit translation t of cam2_from_cam1 = (R, t) that best fits p1 <-> p2 (N, 2) for a known
+    rotation R (default: none), or None.
 
-    With no rotation, x2^T [t]x x1 = 0 is linear in t: t . (x1 x x2) = 0. The algebraic least-squares
+    With R known, x2^T [t]x R x1 = 0 is linear in t: t . (R x1 x x2) = 0. The algebraic least-squares
     t (the smallest right singular vector), reweighted by the Sampson denominators, starts a
     Levenberg-Marquardt minimisation of the Sampson error. The sign is fixed by cheirality.
     """
     if len(p1) < 3:
         return None
+    R = np.eye(3) if R is None else np.asarray(R, float)
     x1, x2 = normalise(p1, intr1.K), normalise(p2, intr2.K)
-    A = np.cross(x1, x2)
+    x1r = x1 @ R.T  # the rotation applied, so that (I, t) remains between x1r and x2
+    A = np.cross(x1r, x2)
     w = np.ones(len(p1))
     t = None
     for _ in range(iterations):
         _, _, vt = np.linalg.svd(A * w[:, None], full_matrices=False)
         t = vt[-1]
         E = skew(t)
-        Ex1, Etx2 = x1 @ E.T, x2 @ E
+        Ex1, Etx2 = x1r @ E.T, x2 @ E
         w = 1.0 / np.sqrt(np.maximum(Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2, 1e-300))
     if t is None or not np.all(np.isfinite(t)):
         return None
@@ -279,15 +282,27 @@ def pure_translation(p1: np.ndarray, p2: np.ndarray, intr1: Intrinsics, intr2: I
 
     def residuals(v: np.ndarray) -> np.ndarray:
         E = skew(v / np.linalg.norm(v))
-        Ex1, Etx2 = x1 @ E.T, x2 @ E
+        Ex1, Etx2 = x1r @ E.T, x2 @ E
         den = Ex1[:, 0] ** 2 + Ex1[:, 1] ** 2 + Etx2[:, 0] ** 2 + Etx2[:, 1] ** 2
         return np.einsum("ij,ij->i", x2, Ex1) / np.sqrt(np.maximum(den, 1e-300))
 
     fit = least_squares(residuals, t, method="lm")
     if fit.success and np.all(np.isfinite(fit.x)) and np.linalg.norm(fit.x) > 0:
         t = fit.x / np.linalg.norm(fit.x)
-    I = np.eye(3)
-    return t if cheirality_mask(I, t, x1, x2).sum() >= cheirality_mask(I, -t, x1, x2).sum() else -t
+    return t if cheirality_mask(R, t, x1, x2).sum() >= cheirality_mask(R, -t, x1, x2).sum() else -t
+
+
+def relative_pose_given_rotation(R: np.ndarray, p1: np.ndarray, p2: np.ndarray, intr: Intrinsics,
+                                 threshold_px: float) -> RelativePose | None:
+    """cam2_from_cam1 with a known rotation R and the translation fitted for it (``pure_translation``), with the
+    points it explains (Sampson distance below ``threshold_px``, in front of both cameras) as inliers."""
+    t = pure_translation(p1, p2, intr, intr, R=R)
+    if t is None:
+        return None
+    K = intr.K
+    keep = sampson_distance(fundamental_from_essential(essential_from_pose(R, t), K, K), p1, p2) < threshold_px
+    keep &= cheirality_mask(R, t, normalise(p1, K), normalise(p2, K))
+    return RelativePose(np.asarray(R, float), t, keep)
 
 
 def prefer_no_rotation(rel: RelativePose, p1: np.ndarray, p2: np.ndarray, intr: Intrinsics, threshold_px: float,

@@ -57,6 +57,14 @@ class Stopwatch:
         finally:
             setattr(self.times, name, getattr(self.times, name) + time.perf_counter() - t)
 
+    def add(self, times: StageTimes, elapsed: bool) -> None:
+        """Count work timed by another stopwatch in these stages; ``elapsed``: also in the total (work done
+        earlier, outside this stopwatch's time, e.g. reused from a shared observation)."""
+        for stage in ("render", "flow", "geometry"):
+            setattr(self.times, stage, getattr(self.times, stage) + getattr(times, stage))
+        if elapsed:
+            self._before += times.total
+
     def finish(self) -> StageTimes:
         self.times.total = self._before + time.perf_counter() - self._t0
         return self.times

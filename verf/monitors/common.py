@@ -137,6 +137,8 @@ class Observation:
     failure: str | None = None
     """Why no verdict can be given on this frame, or None."""
     extras: dict = field(default_factory=dict)
+    shared: dict = field(default_factory=dict)
+    """Later per-frame results that monitors sharing this observation reuse (``stereo.map_depth_pose``), by key."""
 
     def fail(self, method: str, cutoff: float) -> Verdict:
         assert self.failure is not None

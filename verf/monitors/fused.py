@@ -126,9 +126,14 @@ class VerfFused:
         """The fused verdict from the two monitors' verdicts on one frame.
 
         Its times are both monitors' work; ``shared``, the observation both verdicts were decided on (if they shared
-        one), is counted once.
+        one), is counted once, and so is the work they reused from it (the map-depth pose).
         """
-        times = light.times + pnp.times - (shared.times if shared is not None else StageTimes())
+        once = StageTimes()
+        if shared is not None:  # the observation and the work both monitors reused from it (the map-depth pose)
+            once = shared.times
+            for reused in getattr(shared, "shared", {}).values():
+                once = once + reused.times
+        times = light.times + pnp.times - once
         if not light.verified and not pnp.verified:
             return unverified(self.name, light.epsilon, f"neither monitor could verify (verf-light: {light.reason}; "
                               f"verf-pnp: {pnp.reason})", self.cutoff, n_features=light.n_features, times=times)

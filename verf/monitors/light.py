@@ -3,9 +3,13 @@
 1. Render I_est at the estimate; track good features to the sensor image I_gt by
    dense flow; 5-point RANSAC gives gt_from_est = (R, t) and the direction to the
    true camera centre, -R^T t, up to scale (cheirality picks the sign).
+   Beyond the paper, by default R comes from the map's depth instead (the PnP pose from a
+   rendered stereo pair, ``stereo.map_depth_pose``) and t is fitted for that R: over a
+   small baseline an essential matrix trades a rotation for a sideways translation, and
+   that rotation was nearly all of VERF-Light's error on LLFF (benchmarks/essential_study.py).
 2. Render I_test epsilon along that direction. Beyond the paper, I_test gets the
-   rotation the essential matrix implies (world_from_est * R^T), so that I_test
-   and I_gt share one orientation and their points lie on the same epipolar line.
+   rotation R (world_from_est * R^T), so that I_test and I_gt share one orientation and
+   their points lie on the same epipolar line.
 3. Filter the test pairs by Sampson distance and cheirality, project both
    correspondences onto the epipolar lines of E_est,gt, and compare how far each
    moved from the point at infinity pi(K R K^-1 r) (with R = I this is the
@@ -18,7 +22,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Literal
 
 import numpy as np
 from scipy.special import ndtr
@@ -28,10 +32,11 @@ from verf.flow import FlowBackend
 from verf.geometry import (
     EssentialConfig, RelativePose, cheirality_mask, essential_from_pose, estimate_relative_pose,
     fundamental_from_essential, normalise, points_at_infinity, prefer_no_rotation, project_onto_epipolar_lines,
-    sampson_distance,
+    relative_pose_given_rotation, sampson_distance,
 )
 from verf.monitors.base import Stopwatch, Verdict, decided, render_checked, unverified
 from verf.monitors.common import FlowSettings, ObservingMonitor, Observation, SensorGateConfig, track
+from verf.monitors.stereo import StereoPnPConfig, map_depth_pose
 from verf.poses import invert, make_pose, rotation_angle_deg
 
 RelativePoseEstimator = Callable[[np.ndarray, np.ndarray, Intrinsics], "RelativePose | None"]
@@ -62,8 +67,16 @@ class LightConfig:
     exact render on the estimated epipolar geometry, so a right E keeps most points (at least 72 % in every clean
     test of room, terrain and LLFF); losing most of them means E fits the image but not the map (a mirrored frame,
     another view of a repetitive scene)."""
+    rotation_from: Literal["map-depth", "essential"] = "map-depth"
+    """Where the rotation between the estimate and the sensor camera comes from (with compensate_rotation).
+    map-depth: the PnP pose from a rendered stereo pair (``stereo``; one more render and render-to-render flow,
+    solved once per frame when VERF-PnP runs too), then the direction fitted for that rotation; when PnP finds no
+    pose, the essential matrix. essential: the essential matrix alone (cheaper; LLFF fern held-out, 200 tests:
+    95.0 % against 98.5 %, benchmarks/essential_study.py --depth-rotation)."""
+    stereo: StereoPnPConfig = field(default_factory=StereoPnPConfig)
+    """The stereo pair and PnP solve behind rotation_from=map-depth (the same defaults as VERF-PnP's)."""
     rotation_significance: float | None = None
-    """When set, keep the rotation of the estimated essential matrix only when it explains the points significantly
+    """With rotation_from=essential: when set, keep the rotation of the estimated essential matrix only when it explains the points significantly
     better than no rotation, at this level (a chi-square test, ``geometry.prefer_no_rotation``); otherwise use R = I
     and the best pure translation. Over a small baseline a rotation and a sideways translation look alike, and the
     estimated rotation is then VERF-Light's main error (benchmarks/essential_study.py). The test treats flow errors as
@@ -104,7 +117,8 @@ class VerfLight(ObservingMonitor):
                  relative_pose: RelativePoseEstimator | None = None):
         super().__init__(config, flow)
         self.config: LightConfig = config
-        self.relative_pose = relative_pose or self._estimate_relative_pose
+        self.given_relative_pose = relative_pose
+        """An injected estimator (the true-E study) replaces the monitor's own, or None."""
 
     def _estimate_relative_pose(self, p1: np.ndarray, p2: np.ndarray, intr: Intrinsics) -> RelativePose | None:
         cfg = self.config
@@ -113,10 +127,26 @@ class VerfLight(ObservingMonitor):
             return rel
         return prefer_no_rotation(rel, p1, p2, intr, cfg.essential.threshold_px, cfg.rotation_significance)
 
+    def relative_pose(self, obs: Observation, scene_map, sw: Stopwatch) -> tuple[RelativePose | None, str]:
+        """gt_from_est (R, unit t, inliers) and where its rotation came from."""
+        cfg = self.config
+        if self.given_relative_pose is not None:
+            with sw.stage("geometry"):
+                return self.given_relative_pose(obs.points, obs.points_sensor, obs.intrinsics), "given"
+        if cfg.compensate_rotation and cfg.rotation_from == "map-depth":
+            sol = map_depth_pose(obs, scene_map, self.render_flow, cfg.stereo, sw).solution
+            if sol is not None and sol.inliers.sum() >= cfg.min_inliers:
+                with sw.stage("geometry"):
+                    rel = relative_pose_given_rotation(sol.R, obs.points, obs.points_sensor, obs.intrinsics,
+                                                       cfg.essential.threshold_px)
+                if rel is not None:
+                    return rel, "map-depth"
+        with sw.stage("geometry"):
+            return self._estimate_relative_pose(obs.points, obs.points_sensor, obs.intrinsics), "essential"
+
     def decide(self, obs: Observation, scene_map, sw: Stopwatch) -> Verdict:
         cfg, eps = self.config, obs.epsilon
-        with sw.stage("geometry"):
-            rel = self.relative_pose(obs.points, obs.points_sensor, obs.intrinsics)
+        rel, rotation_from = self.relative_pose(obs, scene_map, sw)
         if rel is None:
             return unverified(self.name, eps, "RANSAC found no essential matrix between the render and the sensor image "
                               "(no consistent matches: the estimate may be far off)", cfg.cutoff,
@@ -129,10 +159,10 @@ class VerfLight(ObservingMonitor):
         if n1 < need:
             return unverified(self.name, eps, f"no consistent epipolar geometry: {n1} of {len(obs.points)} tracked "
                               f"points are inliers (at least {need:.0f} needed)", cfg.cutoff, times=sw.finish(), **common)
-        return self._test_image_vote(obs, scene_map, rel, dir_world, sw, common)
+        return self._test_image_vote(obs, scene_map, rel, dir_world, sw, common, rotation_from)
 
     def _test_image_vote(self, obs: Observation, scene_map, rel: RelativePose, dir_world: np.ndarray, sw: Stopwatch,
-                         common: dict) -> Verdict:
+                         common: dict, rotation_from: str) -> Verdict:
         """Render epsilon along the direction, track the inliers into it, and vote point by point."""
         cfg, eps, K, T_est = self.config, obs.epsilon, obs.intrinsics.K, obs.world_from_est
         pts, p_gt = obs.points[rel.inliers], obs.points_sensor[rel.inliers]
@@ -167,7 +197,8 @@ class VerfLight(ObservingMonitor):
             shift = float(np.median(v_test))
             # The flow's noise on this frame, when it exceeds the configured sigma (noise, blur, compression).
             sigma = max(cfg.sigma_px, float(obs.extras.get("flow_noise_px", 0.0)))
-            extras = {"median_flow_gt_px": float(np.median(v_gt)), "median_flow_test_px": shift, "sigma_px": sigma}
+            extras = {"median_flow_gt_px": float(np.median(v_gt)), "median_flow_test_px": shift, "sigma_px": sigma,
+                      "rotation_from": rotation_from}
             need_px = cfg.min_epsilon_shift_sigma * sigma
             if shift < need_px:
                 return unverified(self.name, eps, f"cannot verify at this epsilon: an epsilon move shifts the image by "

@@ -19,9 +19,10 @@ import numpy as np
 from scipy.special import ndtr
 
 from verf.flow import FlowBackend
-from verf.geometry import PnPConfig, centre_covariance, solve_pnp, triangulate_rendered_pair
-from verf.monitors.base import Stopwatch, Verdict, decided, render_checked, unverified
-from verf.monitors.common import FlowSettings, ObservingMonitor, Observation, SensorGateConfig, track
+from verf.geometry import centre_covariance
+from verf.monitors.base import Stopwatch, Verdict, decided, unverified
+from verf.monitors.common import FlowSettings, ObservingMonitor, Observation, SensorGateConfig
+from verf.monitors.stereo import StereoPnPConfig, map_depth_pose
 from verf.poses import invert, make_pose, rotation_angle_deg
 
 
@@ -35,8 +36,6 @@ class PnPMonitorConfig:
     max_offset_std_rel: float = 0.5
     """When the offset's own standard deviation along its direction exceeds this fraction of epsilon, epsilon
     cannot be resolved: cannot verify at this epsilon."""
-    baseline_factor: float = 2.0
-    """Stereo baseline in units of epsilon (the paper's 2 epsilon, to the camera's right)."""
     cutoff: float = 0.5
     min_features: int = 20
     min_points: int = 12
@@ -44,16 +43,12 @@ class PnPMonitorConfig:
     min_inlier_fraction: float = 0.25
     """Fewer PnP inliers than this fraction of the triangulated points: cannot verify (the sensor image does
     not show the mapped scene from anywhere near the estimate)."""
-    max_triangulation_error_px: float = 1.0
-    """Reprojection bound for a triangulated point in the two renders."""
-    baseline_retries: int = 2
-    """If fewer than a quarter of the points triangulate (stereo flow failed on a near scene), retry with the
-    baseline divided by 4, at most this many times."""
     validate_correction: bool = False
     """Accept the corrected pose only when VERF-Light finds it within epsilon (two more renders)."""
     flow: FlowSettings = field(default_factory=FlowSettings)
     gate: SensorGateConfig = field(default_factory=SensorGateConfig)
-    pnp: PnPConfig = field(default_factory=PnPConfig)
+    stereo: StereoPnPConfig = field(default_factory=StereoPnPConfig)
+    """The rendered stereo pair, triangulation and PnP solve (shared with VERF-Light's rotation)."""
 
 
 class VerfPnP(ObservingMonitor):
@@ -67,15 +62,13 @@ class VerfPnP(ObservingMonitor):
 
     def decide(self, obs: Observation, scene_map, sw: Stopwatch) -> Verdict:
         cfg, eps = self.config, obs.epsilon
-        X, valid, baseline = self._triangulate(obs, scene_map, sw)
-        n1 = int(valid.sum())
+        depth = map_depth_pose(obs, scene_map, self.render_flow, cfg.stereo, sw)
+        n1 = depth.n_valid
         if n1 < cfg.min_points:
             return unverified(self.name, eps, f"too few points triangulated from the rendered stereo pair "
                               f"({n1} < {cfg.min_points})", cfg.cutoff, n_features=obs.n_features, n_inliers=n1,
                               times=sw.finish())
-        with sw.stage("geometry"):
-            X, x = X[valid], obs.points_sensor[valid]
-            sol = solve_pnp(X, x, obs.intrinsics, cfg.pnp)
+        sol = depth.solution
         n2 = 0 if sol is None else int(sol.inliers.sum())
         need = max(cfg.min_points, cfg.min_inlier_fraction * n1)
         if sol is None or n2 < need:
@@ -83,35 +76,11 @@ class VerfPnP(ObservingMonitor):
                               f"points are inliers, at least {need:.0f} needed)", cfg.cutoff,
                               n_features=obs.n_features, n_inliers=n1, n_final=n2, times=sw.finish())
         with sw.stage("geometry"):
-            verdict = self._verdict(obs, sol, X, x, n1, baseline, sw)
+            X, x = depth.points3d[depth.valid], obs.points_sensor[depth.valid]
+            verdict = self._verdict(obs, sol, X, x, n1, depth.baseline, sw)
         if cfg.validate_correction and verdict.corrected_world_from_cam is not None:
             self._validate_correction(obs, scene_map, verdict)
         return verdict
-
-    def _triangulate(self, obs: Observation, scene_map, sw: Stopwatch) -> tuple[np.ndarray, np.ndarray, float]:
-        """3-D points in the estimate's frame from a rendered stereo pair; (X (N, 3), valid (N,), baseline).
-
-        The paper's baseline is 2 epsilon. When the scene is so close that the stereo flow fails
-        (hundreds of pixels of disparity, e.g. 80 m of baseline at 200 m altitude), retry with a
-        shorter one: the baseline sets triangulation precision, not the answer's scale.
-        """
-        cfg, T_est, K = self.config, obs.world_from_est, obs.intrinsics.K
-        baseline = cfg.baseline_factor * obs.epsilon
-        for attempt in range(cfg.baseline_retries + 1):
-            world_from_right = T_est.copy()
-            world_from_right[:3, 3] += baseline * T_est[:3, 0]  # camera x axis = right
-            with sw.stage("render"):
-                I_right = render_checked(scene_map, obs.intrinsics, world_from_right, "stereo right")
-            with sw.stage("flow"):
-                p_right, in_r = track(self.render_flow, obs.render, I_right, obs.points, obs.intrinsics)
-            with sw.stage("geometry"):
-                X, valid = triangulate_rendered_pair(obs.points, p_right, K, np.eye(3),
-                                                     np.array([-baseline, 0.0, 0.0]), cfg.max_triangulation_error_px)
-                valid &= in_r
-            if valid.sum() >= max(cfg.min_points, 0.25 * len(obs.points)) or attempt == cfg.baseline_retries:
-                break
-            baseline /= 4.0
-        return X, valid, baseline
 
     def _verdict(self, obs: Observation, sol, X: np.ndarray, x: np.ndarray, n1: int, baseline: float,
                  sw: Stopwatch) -> Verdict:
