@@ -2,8 +2,10 @@
 
 For protocol tests on LLFF held-out views (learned map), each test's observation (render at the
 estimate, forward-backward-consistent points) is computed once, then VERF-Light decides with each
-relative-pose estimator in turn: poselib with other settings, several RANSAC hypotheses, and the
-true E (the paper's study). It reports accuracy, the direction error of the test render, and the
+relative-pose estimator in turn: poselib with other settings, a rotation-model test, the true E
+(the paper's study), and with --depth-rotation the rotation from the map's depth (VERF-Light's
+default since round 4), that pose's own direction, and the true rotation. "default" is the
+essential matrix with poselib's default settings (rotation_from="essential"). It reports accuracy, the direction error of the test render, and the
 rotation error of E, per estimator.
 
     .venv/bin/python benchmarks/essential_study.py ../shared/data/llff/fern runs/maps/fern.pt --n-tests 60
@@ -14,6 +16,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import sys
 import time
 from dataclasses import replace
 from pathlib import Path
@@ -32,7 +35,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--only", nargs="*", default=None, help="run only these settings (and the true E)")
     ap.add_argument("--depth-rotation", action="store_true",
-                    help="also decide with the true rotation and with VERF-PnP's, the direction fitted for each")
+                    help="also decide with the rotation from the map's depth (VERF-Light's default), that pose's own "
+                         "direction, and the true rotation")
     ap.add_argument("--out", type=Path, default=None, help="default: benchmarks/results/essential_study_NAME.json")
     args = ap.parse_args()
     cv2.setNumThreads(1)
@@ -41,7 +45,9 @@ def main() -> None:
     from verf.evaluation.protocol import generate_tests
     from verf.monitors import LightConfig, VerfLight
     from verf.geometry import estimate_relative_pose
-    from verf.monitors import PnPMonitorConfig, VerfPnP
+    from verf.monitors.base import Stopwatch
+    from verf.monitors.stereo import StereoPnPConfig, map_depth_pose
+    from verf.poses import make_pose
     from verf.monitors.light import known_relative_pose
 
     if args.dataset.startswith("scene:"):
@@ -89,16 +95,18 @@ def main() -> None:
             row = {"variant": variant, "test": t.index, "err_over_eps": t.position_error / t.epsilon, "label": bool(t.label)}
             ests = dict(estimators, **{"true-E": known_relative_pose(gt_from_est, cfg.essential.threshold_px)})
             if args.depth_rotation:
-                # Beyond E: the rotation from a pose that uses the map's depth (VERF-PnP's, from a rendered stereo
-                # pair), or the true rotation (the ceiling), with the direction fitted for that rotation.
-                pnp = VerfPnP(PnPMonitorConfig(), flow=light.flow).assess(obs, source.map) if obs.failure is None else None
-                rotations = {"true-R": gt_from_est[:3, :3]}
-                if pnp is not None and pnp.corrected_world_from_cam is not None:
-                    rotations["pnp-R"] = (np.linalg.inv(np.asarray(pnp.corrected_world_from_cam)) @ t.world_from_est)[:3, :3]
-                for name, R in rotations.items():
-                    ests[name] = (lambda p1, p2, intr, R=R: relative_pose_given_rotation(R, p1, p2, intr, cfg.essential.threshold_px))
-                if "pnp-R" not in rotations:
-                    ests["pnp-R"] = None  # PnP found no pose: VERF-Light's own E
+                # Beyond E: the rotation from the pose VERF-Light's default takes from the map's depth (the PnP pose
+                # of a rendered stereo pair) with the direction fitted for it (map-depth, the monitor's default), or
+                # that pose's own direction (map-depth-pose), or the true rotation (true-R, the ceiling).
+                sol = None if obs.failure is not None else map_depth_pose(obs, source.map, light.render_flow,
+                                                                         StereoPnPConfig(), Stopwatch()).solution
+                ests["true-R"] = (lambda p1, p2, intr, R=gt_from_est[:3, :3]: relative_pose_given_rotation(
+                    R, p1, p2, intr, cfg.essential.threshold_px))
+                ests["map-depth"] = ests["map-depth-pose"] = None  # no PnP pose: VERF-Light's own E
+                if sol is not None:
+                    ests["map-depth"] = (lambda p1, p2, intr, R=sol.R: relative_pose_given_rotation(
+                        R, p1, p2, intr, cfg.essential.threshold_px))
+                    ests["map-depth-pose"] = known_relative_pose(make_pose(sol.R, sol.t), cfg.essential.threshold_px)
             seen: dict = {}  # estimators that agree give one verdict: render the test image once
             for name, est in ests.items():
                 rel = (est or light._estimate_relative_pose)(obs.points, obs.points_sensor, intr) if obs.failure is None else None
@@ -118,7 +126,7 @@ def main() -> None:
             print(variant, t.index, f"{row['err_over_eps']:.2f}", row["label"],
                   " ".join(f"{n}:{int(row[n]['accepted'])}{'' if row[n]['verified'] else '?'}" for n in ests), flush=True)
     summary = {}
-    for name in list(estimators) + ["true-E"] + (["true-R", "pnp-R"] if args.depth_rotation else []):  # noqa: B007
+    for name in list(estimators) + ["true-E"] + (["true-R", "map-depth", "map-depth-pose"] if args.depth_rotation else []):  # noqa: B007
         acc = np.mean([r[name]["accepted"] == r["label"] for r in rows])
         cov = np.mean([r[name]["verified"] for r in rows])
         de = [r[name]["dir_err_deg"] for r in rows if r[name]["dir_err_deg"] is not None and r["err_over_eps"] > 0.5]
@@ -128,9 +136,7 @@ def main() -> None:
                          "fn": int(sum((not r[name]["accepted"]) and r["label"] for r in rows))}
         print(name, summary[name])
     out = args.out if args.out else Path(__file__).parent / "results" / f"essential_study_{Path(args.dataset).name.replace('scene:', '')}.json"
-    out.write_text(json.dumps({"command": "python benchmarks/essential_study.py " + " ".join(
-        [args.dataset] + ([args.map] if args.map else []) + ["--n-tests", str(args.n_tests)]
-        + (["--only"] + args.only if args.only else [])), "machine": machine_info(), "load": os.getloadavg(),
+    out.write_text(json.dumps({"command": "python benchmarks/essential_study.py " + " ".join(sys.argv[1:]), "machine": machine_info(), "load": os.getloadavg(),
         "wall_s": time.time() - t0, "summary": summary, "rows": rows}, indent=1))
 
 

@@ -151,7 +151,10 @@ def run_task(task: tuple) -> list[dict]:
 
 
 def summarise(rows: list[dict]) -> dict:
+    """Per fault and method: rates, and the false accepts paired with the clean frame of the same test (a fault's
+    own false accepts: accepted under the fault, not when clean; and the reverse)."""
     out: dict = {}
+    clean_fa = {(r["test"], r["method"]) for r in rows if r["fault"] == "clean" and r["accepted"] and not r["label"]}
     for fault in FAULTS:
         for method in sorted({r["method"] for r in rows}):
             rs = [r for r in rows if r["fault"] == fault and r["method"] == method]
@@ -165,6 +168,11 @@ def summarise(rows: list[dict]) -> dict:
                 "false_accept_rate": float(np.mean([r["accepted"] for r in neg])) if neg else None,
                 "cannot_verify_rate": float(np.mean([not r["verified"] for r in rs])),
                 "accuracy_verified": float(np.mean([r["accepted"] == r["label"] for r in ver])) if ver else None,
+                "n_over_epsilon": len(neg),
+                "false_accepts": int(sum(r["accepted"] for r in neg)),
+                "false_accepts_not_clean": int(sum(r["accepted"] and (r["test"], method) not in clean_fa for r in neg)),
+                "clean_false_accepts_not_here": int(sum((not r["accepted"]) and (r["test"], method) in clean_fa
+                                                        for r in neg)),
             }
     return out
 
@@ -173,6 +181,7 @@ def table_markdown(summary: dict) -> str:
     methods = list(next(iter(summary.values())))
     head = "| fault | " + " | ".join(f"{m} FAR | {m} cannot verify | {m} acc. verified" for m in methods) + " |"
     sep = "|---|" + "---|---|---|" * len(methods)
+    # FAR cells: the rate, then (false accepts under this fault only / clean-frame false accepts this fault avoids)
     lines = [head, sep]
     pct = lambda x: "-" if x is None else f"{100 * x:.1f} %"  # noqa: E731
     for fault, per in summary.items():
@@ -180,7 +189,9 @@ def table_markdown(summary: dict) -> str:
         for m in methods:
             s = per[m]
             far = s["accept_rate"] if fault in NO_SCENE_FAULTS else s["false_accept_rate"]
-            cells += [pct(far) + (" (any)" if fault in NO_SCENE_FAULTS else ""), pct(s["cannot_verify_rate"]),
+            paired = "" if fault in ("clean",) + NO_SCENE_FAULTS else \
+                f" (+{s['false_accepts_not_clean']}/-{s['clean_false_accepts_not_here']})"
+            cells += [pct(far) + (" (any)" if fault in NO_SCENE_FAULTS else paired), pct(s["cannot_verify_rate"]),
                       pct(s["accuracy_verified"])]
         lines.append(f"| {fault} | " + " | ".join(cells) + " |")
     return "\n".join(lines)

@@ -185,6 +185,9 @@ def test_held_out_and_train_indices():
     ds = PosedImages("x", [np.zeros((8, 8, 3), np.float32)] * 20, [_k8()] * 20, np.stack([np.eye(4)] * 20), "m")
     assert ds.held_out_indices().tolist() == [0, 8, 16]
     assert ds.train_indices().tolist() == [i for i in range(20) if i % 8]
+    # the validation split (a map's settings are chosen on it) is neither held-out nor outside the training views
+    assert ds.validation_indices().tolist() == [4, 12]
+    assert set(ds.validation_indices()) <= set(ds.train_indices())
 
 
 def _k8():

@@ -99,6 +99,12 @@ class PosedImages:
         """Indices of the held-out views (index % 8 == 0), int64 array."""
         return np.arange(0, len(self), HOLD_OUT_EVERY, dtype=np.int64)
 
+    def validation_indices(self) -> np.ndarray:
+        """Indices of the validation views (index % 8 == 4): a map's settings are chosen on these, with the map
+        fitted on the other training views (benchmarks/mpi_settings.py); neither train nor held-out."""
+        idx = np.arange(len(self), dtype=np.int64)
+        return idx[idx % HOLD_OUT_EVERY == HOLD_OUT_EVERY // 2]
+
     def train_indices(self) -> np.ndarray:
         """Indices of the views a map may be built from (all but the held-out ones)."""
         idx = np.arange(len(self), dtype=np.int64)

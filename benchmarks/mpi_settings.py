@@ -1,0 +1,84 @@
+"""Choosing the learned map's settings on a validation split that is neither train nor held-out.
+
+Held-out views (index % 8 == 0) are the monitors' sensor images and are never used to choose
+anything. The validation views are index % 8 == 4 (``PosedImages.validation_indices``). Each
+candidate setting is fitted on the remaining views for a fixed number of steps (a step budget,
+so a busy machine cannot favour one setting), and scored by its mean PSNR on the validation
+views. The candidates are the defaults of ``MPIFitConfig`` and one change each. The maps the
+benchmarks use are then fitted with the chosen settings on all non-held-out views.
+
+    .venv/bin/python benchmarks/mpi_settings.py --scenes fern --steps 250
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from dataclasses import asdict, replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from verf.evaluation.machine import machine_info
+from verf.maps.mpi import load_mpi
+from verf.maps.mpi_fit import MPIFitConfig, fit_mpi, psnr
+
+sys.path.insert(0, str(Path(__file__).parent))
+from map_quality import load_scene, shared_data  # noqa: E402
+
+CANDIDATES = {
+    "default": {},
+    "color_groups=2": {"color_groups": 2},
+    "color_groups=32": {"color_groups": 32},
+    "tv_weight=0.005": {"tv_weight": 0.005},
+    "tv_weight=0.15": {"tv_weight": 0.15},
+    "lr=0.1": {"lr": 0.1},
+}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", nargs="+", default=["fern"])
+    ap.add_argument("--steps", type=int, default=250, help="fitting steps per candidate")
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--data", type=Path, default=None)
+    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "mpi_settings.json")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    res = {"command": "python benchmarks/mpi_settings.py " + " ".join(sys.argv[1:]), "machine": machine_info(),
+           "protocol": "fit on views with index % 8 not in (0, 4); PSNR on index % 8 == 4; held-out views unused",
+           "steps": args.steps, "scenes": {}}
+    for name in args.scenes:
+        ds = load_scene(name, args.data or shared_data())
+        val = ds.validation_indices()
+        train = np.setdiff1d(ds.train_indices(), val)
+        rows = {}
+        for cand, change in CANDIDATES.items():
+            cfg = replace(MPIFitConfig(steps=args.steps, minutes=None), **change)
+            t0 = time.time()
+            with tempfile.TemporaryDirectory() as tmp:
+                path = Path(tmp) / "map.pt"
+                fit_mpi(ds, cfg, path, train_indices=train, progress=False)
+                mpi = load_mpi(path)
+                scores = [psnr(mpi.render(ds.intrinsics[i], ds.world_from_cam[i]), ds.images[i]) for i in val]
+            rows[cand] = {"change": change, "validation_psnr": float(np.mean(scores)),
+                          "per_view": [round(float(p), 3) for p in scores], "wall_s": round(time.time() - t0, 1)}
+            print(name, cand, f"{rows[cand]['validation_psnr']:.2f} dB", flush=True)
+        best = max(rows, key=lambda k: rows[k]["validation_psnr"])
+        res["scenes"][name] = {"train_views": train.tolist(), "validation_views": val.tolist(), "candidates": rows,
+                               "best": best}
+        print(name, "best:", best, flush=True)
+        args.out.write_text(json.dumps(res, indent=1))  # each scene as it finishes
+    votes = [res["scenes"][n]["best"] for n in args.scenes]
+    res["chosen"] = max(set(votes), key=votes.count)
+    res["defaults"] = asdict(MPIFitConfig())
+    args.out.write_text(json.dumps(res, indent=1))
+    print("written", args.out)
+
+
+if __name__ == "__main__":
+    main()
