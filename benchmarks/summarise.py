@@ -33,7 +33,7 @@ def pct(x) -> str:
 def round_two() -> list[str]:
     """This round's results: hardened monitors, fusion, faults, fuzzing, runs, splat maps, mutations."""
     out = ["# This round", ""]
-    r = load("round2_tables.json")
+    r = load("run_tables.json")
     if r is not None:
         out += ["## Scene tables with this round's monitors", "",
                 "Sensor gate, forward-backward flow, resolution checks, verf-fused. "
@@ -272,7 +272,8 @@ def round_three() -> list[str]:
                                f"{100 * b['median_relative_error_near_epsilon']:+.2f} % ({b['n_near']}) | "
                                f"{100 * b['median_abs_relative_error']:.2f} % |")
             out.append("")
-    es = [(n, load(f"essential_study_{n}.json")) for n in ("room", "fern", "room_rotation_test", "fern_rotation_test")]
+    es = [(n, load(f"essential_study_{n}.json")) for n in ("room", "fern", "room_rotation_test", "fern_rotation_test",
+                                                           "fern_depth_rotation")]
     if any(r for _, r in es):
         out += ["## VERF-Light's essential matrix, estimated several ways", "",
                 "Each test's observation is made once; VERF-Light then decides with each setting of the essential-matrix "

@@ -1,6 +1,6 @@
-"""Collect the summaries of `verf evaluate` run folders into results/round2_tables.json for RESULTS.md.
+"""Collect the summaries of `verf evaluate` run folders into results/run_tables.json for RESULTS.md.
 
-    .venv/bin/python benchmarks/round2_tables.py RUN_FOLDER... [--note TEXT]
+    .venv/bin/python benchmarks/run_tables.py RUN_FOLDER... [--note TEXT]
 
 Each folder is a finished `verf evaluate` run (its results.json names the command, the source and
 the machine). The rows themselves stay in the run folders; only the summaries are kept here.
@@ -40,8 +40,8 @@ def main() -> None:
                              for m, s in v["summary"].items()}})
     out = {"command": "verf evaluate RUN --scene S --n-tests N --variants V (each run's own command is in 'runs')",
            "note": args.note, "machine": machine, "runs": runs}
-    (RESULTS / "round2_tables.json").write_text(json.dumps(out, indent=2))
-    print(f"wrote {RESULTS / 'round2_tables.json'} ({len(runs)} tables)")
+    (RESULTS / "run_tables.json").write_text(json.dumps(out, indent=2))
+    print(f"wrote {RESULTS / 'run_tables.json'} ({len(runs)} tables)")
 
 
 if __name__ == "__main__":
