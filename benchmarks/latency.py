@@ -45,10 +45,13 @@ def main() -> None:
 
     fs = FlowSettings.cheaper() if args.fast_flow else FlowSettings()
     monitors = [VerfLight(LightConfig(flow=fs)), VerfPnP(PnPMonitorConfig(flow=fs)), DisparityCheck(DisparityConfig(flow=fs))]
+    # each row: a label and a monitor; VERF-Light also with its cheaper rotation from the essential matrix alone
+    rows = [(m.name, m) for m in monitors]
+    rows.insert(1, ("verf-light, rotation from E", VerfLight(LightConfig(flow=fs, rotation_from="essential"))))
     timed_map = _RenderCPU(scene.map)
-    times = {m.name: {k: [] for k in ("render", "flow", "geometry", "monitor", "total", "monitor_cpu")} for m in monitors}
+    times = {name: {k: [] for k in ("render", "flow", "geometry", "monitor", "total", "monitor_cpu")} for name, _ in rows}
     times["all three (check_frame)"] = {"monitor_cpu": []}
-    for m in monitors:  # warm-up: ray-casting structure, first-call costs
+    for _, m in rows:  # warm-up: ray-casting structure, first-call costs
         m.check(scene.sensor_image(tests[0].world_from_gt, rng), tests[0].world_from_est, scene.intrinsics, scene.epsilon, scene.map)
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     bare_flow, bare_flow_cpu = [], []
@@ -61,14 +64,14 @@ def main() -> None:
         dis.calc(g0, g1, None)
         bare_flow.append(time.perf_counter() - t0)
         bare_flow_cpu.append(time.thread_time() - c0)
-        for m in monitors:
+        for name, m in rows:
             timed_map.cpu = 0.0
             c0 = time.thread_time()
             v = m.check(img, t.world_from_est, scene.intrinsics, scene.epsilon, timed_map)
-            times[m.name]["monitor_cpu"].append(time.thread_time() - c0 - timed_map.cpu)
+            times[name]["monitor_cpu"].append(time.thread_time() - c0 - timed_map.cpu)
             for k in ("render", "flow", "geometry", "total"):
-                times[m.name][k].append(getattr(v.times, k))
-            times[m.name]["monitor"].append(v.times.monitor)
+                times[name][k].append(getattr(v.times, k))
+            times[name]["monitor"].append(v.times.monitor)
         timed_map.cpu = 0.0
         c0 = time.thread_time()
         check_frame(monitors, img, t.world_from_est, scene.intrinsics, scene.epsilon, timed_map)
@@ -94,14 +97,14 @@ def main() -> None:
                                            for m, st in result["per_method"].items()}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))
-    print(f"{'method':<26}{'stage':<13}{'median ms':>11}{'p95 ms':>9}")
+    print(f"{'method':<30}{'stage':<13}{'median ms':>11}{'p95 ms':>9}")
     for m, st in result["per_method"].items():
         for k, s in st.items():
-            print(f"{m:<26}{k:<13}{s['median_ms']:>11.1f}{s['p95_ms']:>9.1f}")
+            print(f"{m:<30}{k:<13}{s['median_ms']:>11.1f}{s['p95_ms']:>9.1f}")
     print(f"one bare DIS-medium flow (same run): {one_flow:.1f} ms wall, {one_flow_cpu:.1f} ms CPU (median)")
     for m in result["own_work_cpu_in_dis_flows"]:
         wall = result["own_work_in_dis_flows"].get(m)
-        print(f"{m:<26} own work = {result['own_work_cpu_in_dis_flows'][m]:.2f} DIS flows in CPU time"
+        print(f"{m:<30} own work = {result['own_work_cpu_in_dis_flows'][m]:.2f} DIS flows in CPU time"
               + (f", {wall:.2f} in wall time" if wall is not None else ""))
     print(f"load average before, after: {load_before}, {os.getloadavg()}")
     print(f"written {args.out}")

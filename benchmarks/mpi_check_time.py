@@ -80,7 +80,10 @@ def main() -> None:
     mpi = src.map
     tests = generate_tests(src.views, src.epsilon, args.repeats, seed=args.seed, view_indices=views)
     rng = np.random.default_rng(0)
-    monitors = {"verf-light": VerfLight(), "verf-pnp": VerfPnP()}
+    from verf.monitors import LightConfig
+
+    monitors = {"verf-light": VerfLight(), "verf-light, rotation from E": VerfLight(LightConfig(rotation_from="essential")),
+                "verf-pnp": VerfPnP()}
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     t0 = tests[0]
     first = time.perf_counter()

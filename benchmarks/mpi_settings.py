@@ -4,7 +4,9 @@ Held-out views (index % 8 == 0) are the monitors' sensor images and are never us
 anything. The validation views are index % 8 == 4 (``PosedImages.validation_indices``). Each
 candidate setting is fitted on the remaining views for a fixed number of steps (a step budget,
 so a busy machine cannot favour one setting), and scored by its mean PSNR on the validation
-views. The candidates are the defaults of ``MPIFitConfig`` and one change each. The maps the
+views. The candidates are the defaults of ``MPIFitConfig`` and one change each. A change is chosen
+only when it beats the defaults by at least ``--margin`` dB (0.1 dB: short fits rank settings
+within about that much of each other by chance); otherwise the defaults stay. The maps the
 benchmarks use are then fitted with the chosen settings on all non-held-out views.
 
     .venv/bin/python benchmarks/mpi_settings.py --scenes fern --steps 250
@@ -46,8 +48,16 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=250, help="fitting steps per candidate")
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--data", type=Path, default=None)
+    ap.add_argument("--margin", type=float, default=0.1, help="dB a change must gain over the defaults to be chosen")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "mpi_settings.json")
+    ap.add_argument("--rescore", action="store_true", help="only re-decide from the fits stored in --out")
     args = ap.parse_args()
+    if args.rescore:
+        res = json.loads(args.out.read_text())
+        choose(res, args.margin)
+        res["rescored"] = f"chosen again with --margin {args.margin}"
+        args.out.write_text(json.dumps(res, indent=1))
+        return
     torch.set_num_threads(args.threads)
     res = {"command": "python benchmarks/mpi_settings.py " + " ".join(sys.argv[1:]), "machine": machine_info(),
            "protocol": "fit on views with index % 8 not in (0, 4); PSNR on index % 8 == 4; held-out views unused",
@@ -68,16 +78,26 @@ def main() -> None:
             rows[cand] = {"change": change, "validation_psnr": float(np.mean(scores)),
                           "per_view": [round(float(p), 3) for p in scores], "wall_s": round(time.time() - t0, 1)}
             print(name, cand, f"{rows[cand]['validation_psnr']:.2f} dB", flush=True)
-        best = max(rows, key=lambda k: rows[k]["validation_psnr"])
-        res["scenes"][name] = {"train_views": train.tolist(), "validation_views": val.tolist(), "candidates": rows,
-                               "best": best}
-        print(name, "best:", best, flush=True)
+        res["scenes"][name] = {"train_views": train.tolist(), "validation_views": val.tolist(), "candidates": rows}
+        choose(res, args.margin)
         args.out.write_text(json.dumps(res, indent=1))  # each scene as it finishes
-    votes = [res["scenes"][n]["best"] for n in args.scenes]
-    res["chosen"] = max(set(votes), key=votes.count)
     res["defaults"] = asdict(MPIFitConfig())
     args.out.write_text(json.dumps(res, indent=1))
     print("written", args.out)
+
+
+def choose(res: dict, margin: float) -> None:
+    """Per scene the best candidate and the chosen one (a change only when it gains ``margin`` dB); overall, the
+    most frequent choice."""
+    res["margin_db"] = margin
+    for name, sc in res["scenes"].items():
+        rows = sc["candidates"]
+        best = max(rows, key=lambda k: rows[k]["validation_psnr"])
+        gain = rows[best]["validation_psnr"] - rows["default"]["validation_psnr"]
+        sc.update(best=best, gain_over_default_db=gain, chosen=best if gain >= margin else "default")
+        print(name, "best:", best, f"(+{gain:.2f} dB)", "chosen:", sc["chosen"], flush=True)
+    votes = [sc["chosen"] for sc in res["scenes"].values()]
+    res["chosen"] = max(set(votes), key=votes.count)
 
 
 if __name__ == "__main__":

@@ -108,6 +108,16 @@ def test_invalid_contents_are_refused_at_load(tmp_path, changes, match):
         load_mesh(tmp_path / "bad.npz")
 
 
+def test_a_map_without_texture_layers_loads_and_renders(tmp_path):
+    """Zero layers is a valid map (flat albedo); the renderer got a 1-D layer table from it (a numba TypingError)."""
+    save_mesh(plane_mesh(), tmp_path / "m.npz")
+    _rewrite(tmp_path / "m.npz", tmp_path / "flat.npz", layers=np.zeros((0, 5)))
+    m = load_mesh(tmp_path / "flat.npz")
+    assert len(m.layers) == 0
+    img = MeshMap(m).render(CAM, EYE)
+    assert img.shape == (CAM.height, CAM.width, 3) and np.all(np.isfinite(img))
+
+
 def test_missing_field_is_named(tmp_path):
     save_mesh(plane_mesh(), tmp_path / "m.npz")
     with np.load(tmp_path / "m.npz") as z:

@@ -249,7 +249,7 @@ class MeshMap:
         idx = np.nonzero(hit)[0]
         if idx.size:
             layers = np.array([[l.texels_per_unit, l.weight, l.offset[0], l.offset[1], np.radians(l.rotation_deg)]
-                               for l in m.layers], dtype=np.float64)
+                               for l in m.layers], dtype=np.float64).reshape(-1, 5)  # (0, 5) for a map without layers
             _shade(out, idx, prim, np.ascontiguousarray(T[:3, 3], dtype=np.float64), d, depth, self._axis,
                    self._normals, np.ascontiguousarray(m.face_texture_offset, dtype=np.float64), layers, self._tex,
                    self._face_colour, float(m.texture_contrast), float(intrinsics.fx))
