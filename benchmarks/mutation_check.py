@@ -58,12 +58,13 @@ class Mutation:
 
 
 L, P, D = "verf/monitors/light.py", "verf/monitors/pnp.py", "verf/monitors/disparity.py"
+S = "verf/monitors/stereo.py"
 G, GP, M = "verf/geometry/epipolar.py", "verf/geometry/pnp.py", "verf/evaluation/metrics.py"
 
 MUTATIONS = [
     # VERF-Light
-    Mutation("light-confidence-inverted", "monitors", L, "q = float(np.mean(ndtr((v_test - v_gt) / cfg.sigma_px)))",
-             "q = 1.0 - float(np.mean(ndtr((v_test - v_gt) / cfg.sigma_px)))", "q -> 1 - q"),
+    Mutation("light-confidence-inverted", "monitors", L, "q = float(np.mean(ndtr((v_test - v_gt) / sigma)))",
+             "q = 1.0 - float(np.mean(ndtr((v_test - v_gt) / sigma)))", "q -> 1 - q"),
     Mutation("light-direction-sign", "monitors", L, "dir_world = obs.world_from_est[:3, :3] @ rel.centre2_in_cam1",
              "dir_world = -(obs.world_from_est[:3, :3] @ rel.centre2_in_cam1)", "direction to the truth flipped"),
     Mutation("light-test-image-2eps", "monitors", L, "T_est[:3, 3] + eps * dir_world)", "T_est[:3, 3] + 2.0 * eps * dir_world)",
@@ -79,6 +80,8 @@ MUTATIONS = [
              "no cheirality filter on the test pairs"),
     Mutation("light-rotation-transposed", "monitors", L, "make_pose(T_est[:3, :3] @ R_rel.T,", "make_pose(T_est[:3, :3] @ R_rel,",
              "test image given the inverse of the implied rotation"),
+    Mutation("light-map-depth-rotation-transposed", "monitors", L, "relative_pose_given_rotation(sol.R, obs.points,",
+             "relative_pose_given_rotation(sol.R.T, obs.points,", "the map-depth pose's rotation inverted"),
     # VERF-PnP
     Mutation("pnp-confidence-inverted", "monitors", P, "float(ndtr((eps - d) / sigma))", "float(ndtr((d - eps) / sigma))",
              "P(|offset| < eps) -> P(|offset| > eps)"),
@@ -90,7 +93,7 @@ MUTATIONS = [
              "offset (and direction) flipped; its length unchanged"),
     Mutation("pnp-offset-frame", "monitors", P, "offset_world = T_est[:3, :3] @ offset_est", "offset_world = offset_est",
              "offset reported in the camera frame as if it were the world's"),
-    Mutation("pnp-stereo-baseline-left", "monitors", P, "world_from_right[:3, 3] += baseline * T_est[:3, 0]",
+    Mutation("pnp-stereo-baseline-left", "monitors", S, "world_from_right[:3, 3] += baseline * T_est[:3, 0]",
              "world_from_right[:3, 3] -= baseline * T_est[:3, 0]", "stereo render to the left, triangulated as right"),
     # Disparity Check
     Mutation("disparity-confidence-inverted", "monitors", D, "q = 2.0 * (1.0 - float(ndtr(disparity / cfg.sigma_px)))",
