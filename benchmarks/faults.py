@@ -250,9 +250,15 @@ def main() -> None:
         s = summarise([r for r in rows if r["source"] == spec])
         per_source[name] = {"summary": s, "table_markdown": table_markdown(s), "bar": bar_check(s)}
     failed = {src: [k for k, ok in v["bar"].items() if not ok] for src, v in per_source.items()}
+    # every false accept that the clean frame of the same test did not make: how far over epsilon it was
+    clean_fa = {(r["source"], r["test"], r["method"]) for r in rows
+                if r["fault"] == "clean" and r["accepted"] and not r["label"]}
+    fault_only = [{k: r[k] for k in ("source", "fault", "method", "test", "error_over_epsilon", "confidence")}
+                  for r in rows if r["fault"] not in ("clean",) + NO_SCENE_FAULTS and r["accepted"] and not r["label"]
+                  and (r["source"], r["test"], r["method"]) not in clean_fa]
     res = {"command": "python " + " ".join(sys.argv), "machine": machine_info(), "n_tests_per_source": args.n_tests,
            "faults": list(FAULTS), "wall_seconds": time.time() - t0, "per_source": per_source,
-           "bar_failures": failed}
+           "bar_failures": failed, "fault_only_false_accepts": fault_only}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=2))
     for src, v in per_source.items():
