@@ -44,7 +44,8 @@ class PnPMonitorConfig:
     """Fewer PnP inliers than this fraction of the triangulated points: cannot verify (the sensor image does
     not show the mapped scene from anywhere near the estimate)."""
     validate_correction: bool = False
-    """Accept the corrected pose only when VERF-Light finds it within epsilon (two more renders)."""
+    """Accept the corrected pose only when VERF-Light finds it within epsilon (its own check at the corrected pose:
+    three more renders)."""
     flow: FlowSettings = field(default_factory=FlowSettings)
     gate: SensorGateConfig = field(default_factory=SensorGateConfig)
     stereo: StereoPnPConfig = field(default_factory=StereoPnPConfig)
