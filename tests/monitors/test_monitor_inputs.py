@@ -113,3 +113,29 @@ def test_property_never_crashes_and_confidence_in_unit_interval(tiny_room, pose,
         assert 0.0 <= v.confidence <= 1.0
         assert v.accepted == (v.confidence >= 0.5)
         assert v.verified or isinstance(v.reason, str)
+
+
+def _config(name: str):
+    from verf import monitors
+    from verf.monitors import stereo
+
+    return getattr(monitors, name, None) or getattr(stereo, name)
+
+
+@pytest.mark.parametrize("config, kwargs, field", [
+    ("LightConfig", {"sigma_px": -1.0}, "sigma_px"),
+    ("LightConfig", {"cutoff": 1.5}, "cutoff"),
+    ("LightConfig", {"rotation_from": "pnp"}, "rotation_from"),
+    ("PnPMonitorConfig", {"sigma_rel": float("nan")}, "sigma_rel"),
+    ("PnPMonitorConfig", {"min_points": 2.5}, "min_points"),
+    ("StereoPnPConfig", {"baseline_factor": 0.0}, "baseline_factor"),
+    ("DisparityConfig", {"sigma_px": True}, "sigma_px"),
+])
+def test_monitor_settings_out_of_range_are_refused_by_name(config, kwargs, field):
+    """A careless setting (a negative sigma, a cut-off above 1, a zero stereo baseline) is an error naming the field,
+    not a monitor that runs and answers nonsense."""
+    from verf.errors import InvalidInputError
+
+    _config(config)()  # the defaults are valid
+    with pytest.raises(InvalidInputError, match=field):
+        _config(config)(**kwargs)

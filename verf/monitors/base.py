@@ -148,6 +148,27 @@ class Monitor(Protocol):
         ...
 
 
+def check_config(config, positive: tuple[str, ...] = (), fractions: tuple[str, ...] = (),
+                 counts: tuple[str, ...] = (), nonnegative: tuple[str, ...] = ()) -> None:
+    """A monitor setting out of range is an InvalidInputError naming the field (a careless --light.sigma-px -1
+    would otherwise run, and answer nonsense): ``positive`` finite > 0, ``fractions`` in [0, 1], ``counts``
+    whole numbers >= 0, ``nonnegative`` finite >= 0."""
+    name = type(config).__name__
+    for field_name in positive + fractions + counts + nonnegative:
+        v = getattr(config, field_name)
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Real) or not math.isfinite(float(v)):
+            raise InvalidInputError(f"{name}.{field_name} must be a finite number, got {v!r:.40}")
+        v = float(v)
+        if field_name in positive and not v > 0:
+            raise InvalidInputError(f"{name}.{field_name} must be positive, got {v:g}")
+        if field_name in fractions and not 0.0 <= v <= 1.0:
+            raise InvalidInputError(f"{name}.{field_name} must be in [0, 1], got {v:g}")
+        if field_name in counts and (v < 0 or v != int(v)):
+            raise InvalidInputError(f"{name}.{field_name} must be a whole number >= 0, got {v:g}")
+        if field_name in nonnegative and v < 0:
+            raise InvalidInputError(f"{name}.{field_name} must be >= 0, got {v:g}")
+
+
 MAX_EPSILON = 1e12
 """Largest epsilon, map units: the monitors render cameras a few epsilon away, which must stay a finite pose."""
 

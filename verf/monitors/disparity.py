@@ -10,7 +10,7 @@ from scipy.special import ndtr
 
 from verf.flow import FlowBackend
 from verf.geometry import EssentialConfig, estimate_relative_pose
-from verf.monitors.base import Stopwatch, Verdict, decided
+from verf.monitors.base import Stopwatch, Verdict, check_config, decided
 from verf.monitors.common import FlowSettings, ObservingMonitor, Observation, SensorGateConfig
 from verf.poses import rotation_angle_deg
 
@@ -26,6 +26,10 @@ class DisparityConfig:
     flow: FlowSettings = field(default_factory=FlowSettings)
     gate: SensorGateConfig = field(default_factory=SensorGateConfig)
     essential: EssentialConfig = field(default_factory=EssentialConfig)
+
+    def __post_init__(self) -> None:
+        check_config(self, positive=("sigma_px",), fractions=("cutoff",), counts=("min_features",))
+
 
 
 class DisparityCheck(ObservingMonitor):

@@ -34,7 +34,8 @@ from verf.geometry import (
     fundamental_from_essential, normalise, points_at_infinity, prefer_no_rotation, project_onto_epipolar_lines,
     relative_pose_given_rotation, sampson_distance,
 )
-from verf.monitors.base import Stopwatch, Verdict, decided, render_checked, unverified
+from verf.errors import InvalidInputError
+from verf.monitors.base import Stopwatch, Verdict, check_config, decided, render_checked, unverified
 from verf.monitors.common import FlowSettings, ObservingMonitor, Observation, SensorGateConfig, track
 from verf.monitors.stereo import StereoPnPConfig, map_depth_pose
 from verf.poses import invert, make_pose, rotation_angle_deg
@@ -89,6 +90,13 @@ class LightConfig:
     flow: FlowSettings = field(default_factory=FlowSettings)
     gate: SensorGateConfig = field(default_factory=SensorGateConfig)
     essential: EssentialConfig = field(default_factory=EssentialConfig)
+
+    def __post_init__(self) -> None:
+        check_config(self, positive=("sigma_px",), fractions=("cutoff", "min_inlier_fraction", "min_final_fraction"),
+                     counts=("min_features", "min_inliers"), nonnegative=("min_epsilon_shift_sigma",))
+        if self.rotation_from not in ("map-depth", "essential"):
+            raise InvalidInputError(f"LightConfig.rotation_from must be map-depth or essential, got {self.rotation_from!r}")
+
 
 
 def known_relative_pose(gt_from_est: np.ndarray, threshold_px: float) -> RelativePoseEstimator:

@@ -20,7 +20,7 @@ from scipy.special import ndtr
 
 from verf.flow import FlowBackend
 from verf.geometry import centre_covariance
-from verf.monitors.base import Stopwatch, Verdict, decided, unverified
+from verf.monitors.base import Stopwatch, Verdict, check_config, decided, unverified
 from verf.monitors.common import FlowSettings, ObservingMonitor, Observation, SensorGateConfig
 from verf.monitors.stereo import StereoPnPConfig, map_depth_pose
 from verf.poses import invert, make_pose, rotation_angle_deg
@@ -50,6 +50,11 @@ class PnPMonitorConfig:
     gate: SensorGateConfig = field(default_factory=SensorGateConfig)
     stereo: StereoPnPConfig = field(default_factory=StereoPnPConfig)
     """The rendered stereo pair, triangulation and PnP solve (shared with VERF-Light's rotation)."""
+
+    def __post_init__(self) -> None:
+        check_config(self, positive=("sigma_rel", "max_offset_std_rel"), fractions=("cutoff", "min_inlier_fraction"),
+                     counts=("min_features", "min_points"))
+
 
 
 class VerfPnP(ObservingMonitor):

@@ -15,7 +15,7 @@ import numpy as np
 
 from verf.flow import FlowBackend
 from verf.geometry import AbsolutePose, PnPConfig, solve_pnp, triangulate_rendered_pair
-from verf.monitors.base import StageTimes, Stopwatch, render_checked
+from verf.monitors.base import StageTimes, Stopwatch, check_config, render_checked
 from verf.monitors.common import Observation, track
 
 
@@ -33,6 +33,11 @@ class StereoPnPConfig:
     min_points: int = 12
     """Fewer triangulated points than this: no pose."""
     pnp: PnPConfig = field(default_factory=PnPConfig)
+
+    def __post_init__(self) -> None:
+        check_config(self, positive=("baseline_factor", "max_triangulation_error_px"),
+                     counts=("baseline_retries", "min_points"))
+
 
 
 @dataclass
