@@ -71,6 +71,15 @@ def round_two() -> list[str]:
         for src, v in f["per_source"].items():
             out += [f"### {src}", "", v["table_markdown"], "",
                     f"Bar failures: {', '.join(f['bar_failures'][src]) or 'none'}", ""]
+        fo = f.get("fault_only_false_accepts")
+        if fo is not None:
+            out += ["False accepts under a fault that the clean frame of the same test did not make (FAR cells show "
+                    "them as +k, and the clean false accepts a fault avoided as -k):", "",
+                    "| source | fault | method | test | error / epsilon | confidence |", "|---|---|---|---|---|---|"]
+            out += [f"| {r['source'].split(':')[1] if r['source'].startswith('llff:') else r['source']} | {r['fault']} | "
+                    f"{r['method']} | {r['test']} | {r['error_over_epsilon']:.3f} | {r['confidence']:.2f} |"
+                    for r in sorted(fo, key=lambda r: (r["source"], r["fault"], r["method"]))]
+            out.append("")
     z = load("fuzz.json")
     if z is not None:
         c = z["counts"]

@@ -1,7 +1,8 @@
 """The first step every monitor shares: look at the sensor image and the render at the estimate.
 
 ``observe`` renders the map at the estimate, checks that the sensor image itself can be
-used (the sensor gate: a dead, covered, dazzled or blurred camera cannot verify anything),
+used (the sensor gate: a dead, covered, dazzled or blurred camera cannot verify anything; then
+the detail gate: a camera much blurrier than the map's render at the estimate),
 picks good features on the render and tracks them into the sensor image by dense flow,
 keeping only the points whose forward and backward flow agree. The result, an
 :class:`Observation`, is what the three monitors decide on; ``verf.monitors.check_frame``
@@ -76,6 +77,12 @@ class SensorGateConfig:
     max_noise_levels: float = 16.0
     """Most pixel noise, grey levels (Immerkaer's estimator: the mean absolute response of a Laplacian
     difference that cancels linear image structure). Sharp, textured photos give at most 7."""
+    min_detail_ratio: float | None = 0.6
+    """Fewest fine detail in the sensor image, as a fraction of the render's at the estimate (``detail``: the mean
+    absolute difference to a 2 px Gaussian blur). Below: the camera is much blurrier than the map (motion blur,
+    defocus), and flow on it is unreliable. Clean frames of room, terrain and LLFF fern gave at least 0.78 (75
+    frames, benchmarks/faults.py sources); 15 px of motion blur 0.32-0.86, 40 px 0.19-0.56. None: no check (for a
+    map much sharper than its camera)."""
 
 
 _NOISE_KERNEL = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
@@ -85,6 +92,26 @@ def _noise_levels(gray: np.ndarray) -> float:
     """Standard deviation of white pixel noise, grey levels (J. Immerkaer, Fast noise variance estimation, 1996)."""
     r = cv2.filter2D(gray.astype(np.float32), -1, _NOISE_KERNEL)[1:-1, 1:-1]
     return float(np.sqrt(np.pi / 2.0) * np.mean(np.abs(r)) / 6.0)
+
+
+def detail(gray: np.ndarray) -> float:
+    """Fine detail of a uint8 grey image: mean absolute difference to its 2 px Gaussian blur, grey levels."""
+    g = gray.astype(np.float32)
+    return float(cv2.mean(cv2.absdiff(g, cv2.GaussianBlur(g, (0, 0), 2.0)))[0])
+
+
+def detail_gate(image: np.ndarray, render: np.ndarray, config: SensorGateConfig) -> str | None:
+    """Why the sensor image is too blurred against the render at the estimate, or None."""
+    if config.min_detail_ratio is None:
+        return None
+    ref = detail(to_gray_u8(render))
+    if ref <= 0.0:
+        return None  # a render without detail: the feature count decides
+    ratio = detail(to_gray_u8(image)) / ref
+    if ratio < config.min_detail_ratio:
+        return (f"the sensor image is much blurrier than the map's render at the estimate ({100 * ratio:.0f} % of its "
+                f"fine detail, at least {100 * config.min_detail_ratio:.0f} % needed): motion blur or defocus")
+    return None
 
 
 def sensor_gate(image: np.ndarray, config: SensorGateConfig) -> str | None:
@@ -171,11 +198,14 @@ def observe(scene_map, sensor_image: np.ndarray, world_from_est: np.ndarray, int
                       points_sensor=empty, n_features=0, times=sw.times)
     with sw.stage("geometry"):
         why = sensor_gate(sensor_image, gate)
+    if why is None:
+        with sw.stage("render"):
+            obs.render = render_checked(scene_map, intrinsics, world_from_est, "estimate")
+        with sw.stage("geometry"):
+            why = detail_gate(sensor_image, obs.render, gate)
     if why is not None:
         obs.failure = "cannot verify: " + why
     else:
-        with sw.stage("render"):
-            obs.render = render_checked(scene_map, intrinsics, world_from_est, "estimate")
         with sw.stage("geometry"):
             pts = good_features(obs.render, settings.features)
         obs.n_features = n = len(pts)
