@@ -143,24 +143,29 @@ def test_epipolar_geometry_that_fits_the_image_but_not_the_map_is_cannot_verify(
         assert not (v.verified and v.n_final < 0.5 * v.n_inliers)
 
 
-def test_a_frame_much_blurrier_than_the_map_cannot_verify(tiny):
-    """The detail gate: 15 px of motion blur leaves too little fine detail against the render at the estimate; the
-    clean frame of the same view passes, and the gate can be switched off."""
+def test_a_frame_much_blurrier_than_the_map_cannot_verify():
+    """The detail gate: 40 px of motion blur leaves the built-in room's sensor image 0.47 of the render's fine detail
+    (bound 0.5), though it still passes the sensor gate; the clean frame passes (1.03), and the gate can be switched
+    off."""
     import cv2
 
     from verf.monitors import LightConfig
     from verf.monitors.common import detail_gate
+    from verf.scenes import build_scene
 
-    K, T = tiny.intrinsics, tiny.views[3]
-    img = tiny.sensor_image(T, np.random.default_rng(0))
-    render = tiny.map.render(K, T)
+    room = build_scene("room")
+
+    K, T = room.intrinsics, room.views[0]
+    img = room.sensor_image(T, np.random.default_rng(0))
+    render = room.map.render(K, T)
     gate = SensorGateConfig()
-    kernel = np.zeros((15, 15), np.float32)
-    kernel[7, :] = 1.0 / 15.0  # horizontal motion blur
+    kernel = np.zeros((40, 40), np.float32)
+    kernel[20, :] = 1.0 / 40.0  # horizontal motion blur
     blurred = cv2.filter2D(img, -1, kernel, borderType=cv2.BORDER_REFLECT)
+    assert sensor_gate(blurred, gate) is None  # the image alone looks usable
     assert detail_gate(img, render, gate) is None
     assert "blurrier than the map" in detail_gate(blurred, render, gate)
-    for v in check_frame(MONITORS, blurred, T, K, EPS, tiny.map):
+    for v in check_frame(MONITORS, blurred, T, K, EPS, room.map):
         assert not v.verified and "blurrier than the map" in v.reason, (v.method, v.reason)
-    off = VerfLight(LightConfig(gate=SensorGateConfig(min_detail_ratio=None))).check(blurred, T, K, EPS, tiny.map)
+    off = VerfLight(LightConfig(gate=SensorGateConfig(min_detail_ratio=None))).check(blurred, T, K, EPS, room.map)
     assert off.reason is None or "blurrier" not in off.reason

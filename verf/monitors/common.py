@@ -77,12 +77,12 @@ class SensorGateConfig:
     max_noise_levels: float = 16.0
     """Most pixel noise, grey levels (Immerkaer's estimator: the mean absolute response of a Laplacian
     difference that cancels linear image structure). Sharp, textured photos give at most 7."""
-    min_detail_ratio: float | None = 0.6
+    min_detail_ratio: float | None = 0.5
     """Fewest fine detail in the sensor image, as a fraction of the render's at the estimate (``detail``: the mean
     absolute difference to a 2 px Gaussian blur). Below: the camera is much blurrier than the map (motion blur,
-    defocus), and flow on it is unreliable. Clean frames of room, terrain and LLFF fern gave at least 0.78 (75
-    frames, benchmarks/faults.py sources); 15 px of motion blur 0.32-0.86, 40 px 0.19-0.56. None: no check (for a
-    map much sharper than its camera)."""
+    defocus), and flow on it is unreliable. Clean frames gave at least 0.61 (terrain), 0.77 (room) and 1.26 (LLFF
+    fern) over the evaluation's tests (benchmarks/detail_gate.py); 40 px of motion blur 0.19-0.56, 15 px 0.32-0.86,
+    so the gate catches heavy blur, not all of it. None: no check (for a map much sharper than its camera)."""
 
 
 _NOISE_KERNEL = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
