@@ -90,6 +90,8 @@ def round_two() -> list[str]:
                 "| CLI tracebacks |", "|---|---|---|---|---|",
                 f"| {c['untyped_exceptions']} | {c['non_finite_verdicts']} | {c['invariant_violations']} | "
                 f"{c['constant_frame_accepts']} | {c['cli_tracebacks']} |", ""]
+        out += [f"CLI processes with an unexpected exit: {c.get('cli_bad_exit', 0)}. "
+                + (f"Commit: {z['commit']}. " if z.get("commit") else "") + (z.get("note") or ""), ""]
     d = load("drift_runs.json")
     if d is not None:
         out += ["## Monitoring a run: built-in drift runs", "", f"Command: `{d['command']}`  ",
