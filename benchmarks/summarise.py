@@ -326,6 +326,16 @@ def round_four() -> list[str]:
             out.append(f"| {variant} | (median rotation error of the PnP pose: "
                        f"{v['pnp_rotation_error_deg_median']:.3f} deg) | | | |")
         out.append("")
+    dg = load("detail_gate.json")
+    if dg:
+        out += ["## The detail gate on the evaluation's clean frames", "", f"Command: `{dg['command']}`  ",
+                f"Machine: {machine_line(dg['machine'])}", "",
+                f"Fine detail of the sensor image over that of the render at the estimate, for exactly the tests of each "
+                f"evaluation table (both variants); the gate refuses a frame below {dg['bound']:g}.", "",
+                "| source | tests | min | 1st percentile | median | below the bound |", "|---|---|---|---|---|---|"]
+        out += [f"| {k} | {v['tests']} | {v['min']:.2f} | {v['p1']:.2f} | {v['median']:.2f} | {v['below_bound']} |"
+                for k, v in dg["sources"].items()]
+        out.append("")
     ms = load("mpi_settings.json")
     if ms:
         out += ["## The learned map's settings, chosen on the validation split", "", f"Command: `{ms['command']}`"
