@@ -5,8 +5,9 @@ anything. The validation views are index % 8 == 4 (``PosedImages.validation_indi
 candidate setting is fitted on the remaining views for a fixed number of steps (a step budget,
 so a busy machine cannot favour one setting), and scored by its mean PSNR on the validation
 views. The candidates are the defaults of ``MPIFitConfig`` and one change each. A change is chosen
-only when it beats the defaults by at least ``--margin`` dB (0.1 dB: short fits rank settings
-within about that much of each other by chance); otherwise the defaults stay. The maps the
+only when its mean gain over the defaults, across the scenes, is at least ``--margin`` dB (0.1 dB:
+short fits rank settings within about that much of each other by chance); otherwise the defaults
+stay. Each scene's own best is reported too. The maps the
 benchmarks use are then fitted with the chosen settings on all non-held-out views.
 
     .venv/bin/python benchmarks/mpi_settings.py --scenes fern --steps 250
@@ -51,6 +52,7 @@ def main() -> None:
     ap.add_argument("--margin", type=float, default=0.1, help="dB a change must gain over the defaults to be chosen")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "mpi_settings.json")
     ap.add_argument("--rescore", action="store_true", help="only re-decide from the fits stored in --out")
+    ap.add_argument("--update", action="store_true", help="add these scenes to the ones stored in --out")
     args = ap.parse_args()
     if args.rescore:
         res = json.loads(args.out.read_text())
@@ -62,6 +64,12 @@ def main() -> None:
     res = {"command": "python benchmarks/mpi_settings.py " + " ".join(sys.argv[1:]), "machine": machine_info(),
            "protocol": "fit on views with index % 8 not in (0, 4); PSNR on index % 8 == 4; held-out views unused",
            "steps": args.steps, "scenes": {}}
+    if args.update and args.out.is_file():
+        before = json.loads(args.out.read_text())
+        if before.get("steps") != args.steps:
+            raise SystemExit(f"--update needs the same --steps as the stored run ({before.get('steps')})")
+        res["scenes"] = before["scenes"]
+        res["command"] = before["command"] + "; then " + res["command"]
     for name in args.scenes:
         ds = load_scene(name, args.data or shared_data())
         val = ds.validation_indices()
@@ -96,8 +104,14 @@ def choose(res: dict, margin: float) -> None:
         gain = rows[best]["validation_psnr"] - rows["default"]["validation_psnr"]
         sc.update(best=best, gain_over_default_db=gain, chosen=best if gain >= margin else "default")
         print(name, "best:", best, f"(+{gain:.2f} dB)", "chosen:", sc["chosen"], flush=True)
-    votes = [sc["chosen"] for sc in res["scenes"].values()]
-    res["chosen"] = max(set(votes), key=votes.count)
+    # over the scenes: the change with the largest mean gain over the defaults, if that gain reaches the margin
+    names = list(next(iter(res["scenes"].values()))["candidates"])
+    gains = {c: float(np.mean([sc["candidates"][c]["validation_psnr"] - sc["candidates"]["default"]["validation_psnr"]
+                               for sc in res["scenes"].values()])) for c in names if c != "default"}
+    best = max(gains, key=gains.get)
+    res["mean_gain_over_default_db"] = gains
+    res["chosen"] = best if gains[best] >= margin else "default"
+    print("over the scenes:", {k: round(v, 2) for k, v in gains.items()}, "chosen:", res["chosen"], flush=True)
 
 
 if __name__ == "__main__":

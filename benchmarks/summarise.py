@@ -341,12 +341,15 @@ def round_four() -> list[str]:
         out += ["## The learned map's settings, chosen on the validation split", "", f"Command: `{ms['command']}`"
                 + (f", then `--rescore` ({ms['rescored']})" if ms.get('rescored') else "") + "  ",
                 f"Machine: {machine_line(ms['machine'])}; {ms['protocol']}; {ms['steps']} steps per candidate; a change "
-                f"is chosen only when it gains at least {ms.get('margin_db', 0.1):g} dB over the defaults.", "",
+                f"is chosen only when its mean gain over the defaults across the scenes is at least {ms.get('margin_db', 0.1):g} dB.", "",
                 "| scene | candidate | validation PSNR |", "|---|---|---|"]
         for name, sc in ms["scenes"].items():
             for cand, r in sc["candidates"].items():
                 out.append(f"| {name} | {cand} | {r['validation_psnr']:.2f} dB |")
             out.append(f"| {name} | **chosen: {sc.get('chosen', sc.get('best'))}** (best {sc.get('best')}) | |")
+        if ms.get("mean_gain_over_default_db"):
+            out += ["", "Mean gain over the defaults across the scenes: " + ", ".join(
+                f"{k} {v:+.2f} dB" for k, v in ms["mean_gain_over_default_db"].items()) + f". **Chosen: {ms['chosen']}.**"]
         out.append("")
     return out
 
