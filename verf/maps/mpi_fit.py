@@ -8,9 +8,13 @@ patch. The learning rate decays exponentially over the budget (steps or
 minutes, whichever ends first). Checkpoints are written atomically, so an
 interrupted fit leaves the last good file, and ``resume=True`` continues one.
 
-Measured choices (2-minute fits, one CPU thread, held-out PSNR = mean over the
-views with index % 8 == 0; short runs rank settings, they do not predict the
-20-minute numbers):
+How the defaults were chosen, first (2-minute fits, one CPU thread, PSNR over the
+views with index % 8 == 0, the very views later used as held-out sensor images;
+short runs rank settings, they do not predict the 20-minute numbers). The
+protocol now chooses on a validation split instead (index % 8 == 4,
+``benchmarks/mpi_settings.py``); its 250-step sweep on fern and horns favours
+``color_groups = 32`` by 0.31 dB, against the first choice below, and is not yet
+adopted (the maps in use were fitted with these defaults):
 
 - ray batches instead of whole images: a step costs ~0.2 s for 16k rays x 32
   planes; the dense Adam step on all texels is cheap with ``fused=True`` (10 ms
