@@ -76,7 +76,7 @@ def main() -> None:
     estimators = {name: (lambda p1, p2, intr, c=c: estimate_relative_pose(p1, p2, intr, intr, c))
                   for name, c in settings.items()}
     for name, level in selection.items():
-        estimators[name] = VerfLight(replace(cfg, rotation_significance=level), flow=light.flow)._estimate_relative_pose
+        estimators[name] = VerfLight(replace(cfg, rotation_significance=level), flow=light.flow).essential_relative_pose
     if args.only:
         estimators = {k: v for k, v in estimators.items() if k in args.only}
     rows = []
@@ -109,7 +109,7 @@ def main() -> None:
                     ests["map-depth-pose"] = known_relative_pose(make_pose(sol.R, sol.t), cfg.essential.threshold_px)
             seen: dict = {}  # estimators that agree give one verdict: render the test image once
             for name, est in ests.items():
-                rel = (est or light._estimate_relative_pose)(obs.points, obs.points_sensor, intr) if obs.failure is None else None
+                rel = (est or light.essential_relative_pose)(obs.points, obs.points_sensor, intr) if obs.failure is None else None
                 key = None if rel is None else (rel.R.round(12).tobytes(), rel.t.round(12).tobytes(), rel.inliers.tobytes())
                 if key is None or key not in seen:
                     m = VerfLight(cfg, flow=light.flow, relative_pose=lambda *a, rel=rel: rel)

@@ -26,6 +26,12 @@ def machine_line(m: dict) -> str:
     return f"{m['cpu']}, {m['cores']} cores, GPU: {m.get('gpu') or 'none'}"
 
 
+def table(head: list[str], rows: list[list]) -> list[str]:
+    """A markdown table: the header, its rule and one line per row (cells as they are given)."""
+    return (["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+            + ["| " + " | ".join(str(c) for c in row) + " |" for row in rows])
+
+
 def pct(x) -> str:
     return "-" if x is None else f"{100 * x:.1f} %"
 
@@ -74,12 +80,11 @@ def round_two() -> list[str]:
         fo = f.get("fault_only_false_accepts")
         if fo is not None:
             out += ["False accepts under a fault that the clean frame of the same test did not make (FAR cells show "
-                    "them as +k, and the clean false accepts a fault avoided as -k):", "",
-                    "| source | fault | method | test | error / epsilon | confidence |", "|---|---|---|---|---|---|"]
-            out += [f"| {r['source'].split(':')[1] if r['source'].startswith('llff:') else r['source']} | {r['fault']} | "
-                    f"{r['method']} | {r['test']} | {r['error_over_epsilon']:.3f} | {r['confidence']:.2f} |"
-                    for r in sorted(fo, key=lambda r: (r["source"], r["fault"], r["method"]))]
-            out.append("")
+                    "them as +k, and the clean false accepts a fault avoided as -k):", ""]
+            out += table(["source", "fault", "method", "test", "error / epsilon", "confidence"],
+                         [[r["source"].split(":")[1] if r["source"].startswith("llff:") else r["source"], r["fault"],
+                           r["method"], r["test"], f"{r['error_over_epsilon']:.3f}", f"{r['confidence']:.2f}"]
+                          for r in sorted(fo, key=lambda r: (r["source"], r["fault"], r["method"]))]) + [""]
     z = load("fuzz.json")
     if z is not None:
         c = z["counts"]
@@ -220,15 +225,14 @@ def _latency_cpu(lat: dict) -> list[str]:
             "", f"Flow settings: `{lat.get('flow_settings', '')}`", "",
             f"One bare DIS-medium flow in the same run: {lat['bare_dis_medium_flow_cpu']['median_ms']:.1f} ms CPU, "
             f"{lat['bare_dis_medium_flow']['median_ms']:.1f} ms wall (median). Own work is everything but rendering; CPU time "
-            "of the checking thread is what a quiet machine's wall time would be, and a shared machine inflates it far less.", "",
-            "| method | own work, CPU (median ms) | in DIS flows (CPU) | own work, wall (median ms) | in DIS flows (wall) |",
-            "|---|---|---|---|---|"]
+            "of the checking thread is what a quiet machine's wall time would be, and a shared machine inflates it far less.", ""]
+    rows = []
     for m, ratio in lat["own_work_cpu_in_dis_flows"].items():
-        st = lat["per_method"][m]
-        wall = lat["own_work_in_dis_flows"].get(m)
-        out.append(f"| {m} | {st['monitor_cpu']['median_ms']:.1f} | {ratio:.2f} | "
-                   + (f"{st['monitor']['median_ms']:.1f} | {wall:.2f} |" if wall is not None else "- | - |"))
-    out.append("")
+        st, wall = lat["per_method"][m], lat["own_work_in_dis_flows"].get(m)
+        rows.append([m, f"{st['monitor_cpu']['median_ms']:.1f}", f"{ratio:.2f}"]
+                    + ([f"{st['monitor']['median_ms']:.1f}", f"{wall:.2f}"] if wall is not None else ["-", "-"]))
+    out += table(["method", "own work, CPU (median ms)", "in DIS flows (CPU)", "own work, wall (median ms)",
+                  "in DIS flows (wall)"], rows) + [""]
     return out
 
 
@@ -293,14 +297,13 @@ def round_three() -> list[str]:
         for name, r in es:
             if not r:
                 continue
-            out += [f"**{name}**, {len(r['rows'])} tests: `{r['command']}`" + (f" ({r['note']})" if r.get("note") else ""), "",
-                    "| setting | accuracy | coverage | false accepts | false rejects | median direction error |", "|---|---|---|---|---|---|"]
-            for k, v in r["summary"].items():
-                d = v["dir_err_median_deg"]
-                out.append(f"| {k} | {100 * v['accuracy']:.1f} % | {100 * v['coverage']:.1f} % | {v['fp']} | {v['fn']} | "
-                           + (f"{d:.2f} deg |" if d is not None else "- |"))
-            out.append("")
+            out += [f"**{name}**, {len(r['rows'])} tests: `{r['command']}`" + (f" ({r['note']})" if r.get("note") else ""), ""]
+            out += table(["setting", "accuracy", "coverage", "false accepts", "false rejects", "median direction error"],
+                         [[k, f"{100 * v['accuracy']:.1f} %", f"{100 * v['coverage']:.1f} %", v["fp"], v["fn"],
+                           "-" if v["dir_err_median_deg"] is None else f"{v['dir_err_median_deg']:.2f} deg"]
+                          for k, v in r["summary"].items()]) + [""]
     return out
+
 
 def round_four() -> list[str]:
     """Where VERF-PnP's offset bias comes from, and the map settings chosen on the validation split."""
@@ -311,42 +314,42 @@ def round_four() -> list[str]:
                 f"Machine: {machine_line(pb['machine'])}", "",
                 "Median relative error of the offset length (estimated - true) / true, on tests with an error above "
                 "0.3 epsilon; 'true rotation' solves only the translation, from the same 3-D points and PnP inliers, "
-                "with the rotation fixed to the true one.", "",
-                "| variant | offset from | median | median, 0.8-1.2 epsilon (tests) | median absolute |", "|---|---|---|---|---|"]
+                "with the rotation fixed to the true one.", ""]
+        rows = []
         for variant, v in pb["variants"].items():
             for name in ("pnp", "true-rotation"):
                 b = v[name]
                 if not b.get("n"):
                     continue
                 near = b["median_relative_error_near_epsilon"]
-                out.append(f"| {variant} | {'PnP pose' if name == 'pnp' else 'true rotation'} | "
-                           f"{100 * b['median_relative_error']:+.2f} % | "
-                           + (f"{100 * near:+.2f} %" if near is not None else "-") + f" ({b['n_near']}) | "
-                           f"{100 * b['median_abs_relative_error']:.2f} % |")
-            out.append(f"| {variant} | (median rotation error of the PnP pose: "
-                       f"{v['pnp_rotation_error_deg_median']:.3f} deg) | | | |")
+                rows.append([variant, "PnP pose" if name == "pnp" else "true rotation",
+                             f"{100 * b['median_relative_error']:+.2f} %",
+                             ("-" if near is None else f"{100 * near:+.2f} %") + f" ({b['n_near']})",
+                             f"{100 * b['median_abs_relative_error']:.2f} %"])
+            rows.append([variant, f"(median rotation error of the PnP pose: {v['pnp_rotation_error_deg_median']:.3f} deg)",
+                         "", "", ""])
+        out += table(["variant", "offset from", "median", "median, 0.8-1.2 epsilon (tests)", "median absolute"], rows)
         out.append("")
     dg = load("detail_gate.json")
     if dg:
         out += ["## The detail gate on the evaluation's clean frames", "", f"Command: `{dg['command']}`  ",
                 f"Machine: {machine_line(dg['machine'])}", "",
                 f"Fine detail of the sensor image over that of the render at the estimate, for exactly the tests of each "
-                f"evaluation table (both variants); the gate refuses a frame below {dg['bound']:g}.", "",
-                "| source | tests | min | 1st percentile | median | below the bound |", "|---|---|---|---|---|---|"]
-        out += [f"| {k} | {v['tests']} | {v['min']:.2f} | {v['p1']:.2f} | {v['median']:.2f} | {v['below_bound']} |"
-                for k, v in dg["sources"].items()]
-        out.append("")
+                f"evaluation table (both variants); the gate refuses a frame below {dg['bound']:g}.", ""]
+        out += table(["source", "tests", "min", "1st percentile", "median", "below the bound"],
+                     [[k, v["tests"], f"{v['min']:.2f}", f"{v['p1']:.2f}", f"{v['median']:.2f}", v["below_bound"]]
+                      for k, v in dg["sources"].items()]) + [""]
     ms = load("mpi_settings.json")
     if ms:
         out += ["## The learned map's settings, chosen on the validation split", "", f"Command: `{ms['command']}`"
                 + (f", then `--rescore` ({ms['rescored']})" if ms.get('rescored') else "") + "  ",
                 f"Machine: {machine_line(ms['machine'])}; {ms['protocol']}; {ms['steps']} steps per candidate; a change "
-                f"is chosen only when its mean gain over the defaults across the scenes is at least {ms.get('margin_db', 0.1):g} dB.", "",
-                "| scene | candidate | validation PSNR |", "|---|---|---|"]
+                f"is chosen only when its mean gain over the defaults across the scenes is at least {ms.get('margin_db', 0.1):g} dB.", ""]
+        rows = []
         for name, sc in ms["scenes"].items():
-            for cand, r in sc["candidates"].items():
-                out.append(f"| {name} | {cand} | {r['validation_psnr']:.2f} dB |")
-            out.append(f"| {name} | **chosen: {sc.get('chosen', sc.get('best'))}** (best {sc.get('best')}) | |")
+            rows += [[name, cand, f"{r['validation_psnr']:.2f} dB"] for cand, r in sc["candidates"].items()]
+            rows.append([name, f"**chosen: {sc.get('chosen', sc.get('best'))}** (best {sc.get('best')})", ""])
+        out += table(["scene", "candidate", "validation PSNR"], rows)
         if ms.get("mean_gain_over_default_db"):
             out += ["", "Mean gain over the defaults across the scenes: " + ", ".join(
                 f"{k} {v:+.2f} dB" for k, v in ms["mean_gain_over_default_db"].items()) + f". **Chosen: {ms['chosen']}.**"]

@@ -292,17 +292,24 @@ def pure_translation(p1: np.ndarray, p2: np.ndarray, intr1: Intrinsics, intr2: I
     return t if cheirality_mask(R, t, x1, x2).sum() >= cheirality_mask(R, -t, x1, x2).sum() else -t
 
 
-def relative_pose_given_rotation(R: np.ndarray, p1: np.ndarray, p2: np.ndarray, intr: Intrinsics,
-                                 threshold_px: float) -> RelativePose | None:
-    """cam2_from_cam1 with a known rotation R and the translation fitted for it (``pure_translation``), with the
-    points it explains (Sampson distance below ``threshold_px``, in front of both cameras) as inliers."""
-    t = pure_translation(p1, p2, intr, intr, R=R)
-    if t is None:
-        return None
+def relative_pose_with_inliers(R: np.ndarray, t: np.ndarray, p1: np.ndarray, p2: np.ndarray, intr: Intrinsics,
+                               threshold_px: float) -> RelativePose:
+    """cam2_from_cam1 = (R, t) with the points it explains as inliers: Sampson distance below ``threshold_px`` and in
+    front of both cameras. t is made unit length."""
+    R = np.asarray(R, float)
+    t = np.asarray(t, float) / max(float(np.linalg.norm(t)), 1e-300)
     K = intr.K
     keep = sampson_distance(fundamental_from_essential(essential_from_pose(R, t), K, K), p1, p2) < threshold_px
     keep &= cheirality_mask(R, t, normalise(p1, K), normalise(p2, K))
-    return RelativePose(np.asarray(R, float), t, keep)
+    return RelativePose(R, t, keep)
+
+
+def relative_pose_given_rotation(R: np.ndarray, p1: np.ndarray, p2: np.ndarray, intr: Intrinsics,
+                                 threshold_px: float) -> RelativePose | None:
+    """cam2_from_cam1 with a known rotation R and the translation fitted for it (``pure_translation``), with the
+    points it explains as inliers (``relative_pose_with_inliers``)."""
+    t = pure_translation(p1, p2, intr, intr, R=R)
+    return None if t is None else relative_pose_with_inliers(R, t, p1, p2, intr, threshold_px)
 
 
 def prefer_no_rotation(rel: RelativePose, p1: np.ndarray, p2: np.ndarray, intr: Intrinsics, threshold_px: float,
@@ -332,6 +339,4 @@ def prefer_no_rotation(rel: RelativePose, p1: np.ndarray, p2: np.ndarray, intr: 
     s2 = max(float(np.sum(r_full**2)) / (n - 5), 1e-12)
     if (float(np.sum(r_pure**2)) - float(np.sum(r_full**2))) / s2 > chi2.ppf(1.0 - significance, 3):
         return rel
-    keep = sampson_distance(F0, p1, p2) < threshold_px
-    keep &= cheirality_mask(I, t0, normalise(p1, K), normalise(p2, K))
-    return RelativePose(I, t0 / np.linalg.norm(t0), keep)
+    return relative_pose_with_inliers(I, t0, p1, p2, intr, threshold_px)

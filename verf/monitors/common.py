@@ -100,23 +100,26 @@ def detail(gray: np.ndarray) -> float:
     return float(cv2.mean(cv2.absdiff(g, cv2.GaussianBlur(g, (0, 0), 2.0)))[0])
 
 
-def detail_gate(image: np.ndarray, render: np.ndarray, config: SensorGateConfig) -> str | None:
-    """Why the sensor image is too blurred against the render at the estimate, or None."""
+def detail_gate(image: np.ndarray, render: np.ndarray, config: SensorGateConfig,
+                gray: np.ndarray | None = None) -> str | None:
+    """Why the sensor image is too blurred against the render at the estimate, or None. ``gray``: the sensor
+    image's ``to_gray_u8``, when the caller has it already."""
     if config.min_detail_ratio is None:
         return None
     ref = detail(to_gray_u8(render))
     if ref <= 0.0:
         return None  # a render without detail: the feature count decides
-    ratio = detail(to_gray_u8(image)) / ref
+    ratio = detail(to_gray_u8(image) if gray is None else gray) / ref
     if ratio < config.min_detail_ratio:
         return (f"the sensor image is much blurrier than the map's render at the estimate ({100 * ratio:.0f} % of its "
                 f"fine detail, at least {100 * config.min_detail_ratio:.0f} % needed): motion blur or defocus")
     return None
 
 
-def sensor_gate(image: np.ndarray, config: SensorGateConfig) -> str | None:
-    """Why the sensor image cannot be used, or None when it can."""
-    gray = to_gray_u8(image)
+def sensor_gate(image: np.ndarray, config: SensorGateConfig, gray: np.ndarray | None = None) -> str | None:
+    """Why the sensor image cannot be used, or None when it can. ``gray``: its ``to_gray_u8``, when the caller has
+    it already."""
+    gray = to_gray_u8(image) if gray is None else gray
     contrast = float(cv2.meanStdDev(gray)[1][0, 0])
     if contrast < config.min_contrast:
         return (f"the sensor image is nearly uniform (contrast {contrast:.1f} grey levels < {config.min_contrast:g}): "
@@ -197,12 +200,13 @@ def observe(scene_map, sensor_image: np.ndarray, world_from_est: np.ndarray, int
     obs = Observation(sensor_image, world_from_est, intrinsics, epsilon, render=np.zeros(0), points=empty,
                       points_sensor=empty, n_features=0, times=sw.times)
     with sw.stage("geometry"):
-        why = sensor_gate(sensor_image, gate)
+        gray = to_gray_u8(sensor_image)  # both gates look at it
+        why = sensor_gate(sensor_image, gate, gray)
     if why is None:
         with sw.stage("render"):
             obs.render = render_checked(scene_map, intrinsics, world_from_est, "estimate")
         with sw.stage("geometry"):
-            why = detail_gate(sensor_image, obs.render, gate)
+            why = detail_gate(sensor_image, obs.render, gate, gray)
     if why is not None:
         obs.failure = "cannot verify: " + why
     else:

@@ -32,7 +32,7 @@ from verf.flow import FlowBackend
 from verf.geometry import (
     EssentialConfig, RelativePose, cheirality_mask, essential_from_pose, estimate_relative_pose,
     fundamental_from_essential, normalise, points_at_infinity, prefer_no_rotation, project_onto_epipolar_lines,
-    relative_pose_given_rotation, sampson_distance,
+    relative_pose_given_rotation, relative_pose_with_inliers, sampson_distance,
 )
 from verf.errors import InvalidInputError
 from verf.monitors.base import Stopwatch, Verdict, check_config, decided, render_checked, unverified
@@ -98,20 +98,12 @@ class LightConfig:
             raise InvalidInputError(f"LightConfig.rotation_from must be map-depth or essential, got {self.rotation_from!r}")
 
 
-
 def known_relative_pose(gt_from_est: np.ndarray, threshold_px: float) -> RelativePoseEstimator:
     """An estimator that returns a known gt_from_est (the paper's "true E" study), with the inliers it implies."""
-    R = np.asarray(gt_from_est, float)[:3, :3]
-    t = np.asarray(gt_from_est, float)[:3, 3]
-    t = t / max(float(np.linalg.norm(t)), 1e-300)
+    R, t = np.asarray(gt_from_est, float)[:3, :3], np.asarray(gt_from_est, float)[:3, 3]
 
     def estimate(p1: np.ndarray, p2: np.ndarray, intr: Intrinsics) -> RelativePose | None:
-        if len(p1) < 5:
-            return None
-        K = intr.K
-        keep = sampson_distance(fundamental_from_essential(essential_from_pose(R, t), K, K), p1, p2) < threshold_px
-        keep &= cheirality_mask(R, t, normalise(p1, K), normalise(p2, K))
-        return RelativePose(R, t, keep)
+        return None if len(p1) < 5 else relative_pose_with_inliers(R, t, p1, p2, intr, threshold_px)
 
     return estimate
 
@@ -128,7 +120,8 @@ class VerfLight(ObservingMonitor):
         self.given_relative_pose = relative_pose
         """An injected estimator (the true-E study) replaces the monitor's own, or None."""
 
-    def _estimate_relative_pose(self, p1: np.ndarray, p2: np.ndarray, intr: Intrinsics) -> RelativePose | None:
+    def essential_relative_pose(self, p1: np.ndarray, p2: np.ndarray, intr: Intrinsics) -> RelativePose | None:
+        """gt_from_est from the essential matrix alone (rotation_from=essential, and the fallback)."""
         cfg = self.config
         rel = estimate_relative_pose(p1, p2, intr, intr, cfg.essential)
         if rel is None or cfg.rotation_significance is None:
@@ -150,7 +143,7 @@ class VerfLight(ObservingMonitor):
                 if rel is not None:
                     return rel, "map-depth"
         with sw.stage("geometry"):
-            return self._estimate_relative_pose(obs.points, obs.points_sensor, obs.intrinsics), "essential"
+            return self.essential_relative_pose(obs.points, obs.points_sensor, obs.intrinsics), "essential"
 
     def decide(self, obs: Observation, scene_map, sw: Stopwatch) -> Verdict:
         cfg, eps = self.config, obs.epsilon
