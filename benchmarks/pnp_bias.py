@@ -14,6 +14,8 @@ variant: the median relative error of the offset length, over all tests with an 
 epsilon and within 0.8-1.2 epsilon, and the rotation error of the PnP pose.
 
     .venv/bin/python benchmarks/pnp_bias.py ../shared/data/llff/fern runs/maps/fern.pt --n-tests 100
+    .venv/bin/python benchmarks/pnp_bias.py ../shared/data/llff/fern runs/maps/fern.pt --n-tests 100 \
+        --partner right --baseline-factor 2 --out benchmarks/results/pnp_bias_fern_right.json
 """
 
 from __future__ import annotations
@@ -59,6 +61,10 @@ def main() -> None:
     ap.add_argument("map")
     ap.add_argument("--n-tests", type=int, default=100, help="tests per variant (translation, rotation)")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--partner", choices=("offset", "right"), default=None,
+                    help="where the stereo partner is rendered (default: VERF-PnP's own setting, offset)")
+    ap.add_argument("--baseline-factor", type=float, default=None,
+                    help="stereo baseline in epsilon (default: VERF-PnP's own setting)")
     ap.add_argument("--out", type=Path, default=None, help="default: benchmarks/results/pnp_bias_NAME.json")
     args = ap.parse_args()
     cv2.setNumThreads(1)
@@ -71,7 +77,12 @@ def main() -> None:
     from verf.poses import rotation_angle_deg
 
     source, views = photo_source(args.dataset, args.map, "held-out", 0.05)
-    pnp = VerfPnP()
+    from dataclasses import replace
+    from verf.monitors.pnp import PnPMonitorConfig
+    cfg = PnPMonitorConfig()
+    changes = {k: v for k, v in (("partner", args.partner), ("baseline_factor", args.baseline_factor)) if v is not None}
+    cfg = replace(cfg, stereo=replace(cfg.stereo, **changes))
+    pnp = VerfPnP(cfg)
     t0 = time.time()
     out: dict = {}
     for variant in ("translation", "rotation"):
@@ -105,7 +116,7 @@ def main() -> None:
         print(variant, json.dumps(out[variant]), flush=True)
     path = args.out or Path(__file__).parent / "results" / f"pnp_bias_{Path(args.dataset).name}.json"
     path.write_text(json.dumps({"command": "python benchmarks/pnp_bias.py " + " ".join(sys.argv[1:]),
-                                "machine": machine_info(), "wall_s": time.time() - t0, "variants": out}, indent=1))
+                                "machine": machine_info(), "stereo": repr(cfg.stereo), "wall_s": time.time() - t0, "variants": out}, indent=1))
     print("written", path)
 
 

@@ -82,7 +82,7 @@ def test_fused_times_count_the_shared_observation_once():
     t = VerfFused().combine(light, pnp, shared=shared).times
     assert (t.render, t.flow, t.geometry, t.total) == pytest.approx((0.35, 0.06, 0.025, 0.45))
     reused = SimpleNamespace(times=StageTimes(render=0.05, flow=0.01, geometry=0.005, total=0.07))
-    shared.shared = {"map-depth-pose": reused}  # and the stereo pose both used, once
+    shared.shared = {("map-depth-pose", ""): reused}  # and the stereo pose both used, once
     t = VerfFused().combine(light, pnp, shared=shared).times
     assert (t.render, t.flow, t.geometry, t.total) == pytest.approx((0.30, 0.05, 0.02, 0.38))
     alone = VerfFused().combine(light, pnp).times  # nothing shared: both monitors' times
@@ -91,7 +91,7 @@ def test_fused_times_count_the_shared_observation_once():
 
 def test_fused_check_shares_one_observation(tiny_scene):
     """VerfFused.check renders the estimate and the stereo pair once for both monitors: three renders (estimate,
-    stereo right, VERF-Light's test image), not five."""
+    stereo partner, VERF-Light's test image), not five."""
     scene = tiny_scene
 
     class Counting:

@@ -129,6 +129,7 @@ def _config(name: str):
     ("PnPMonitorConfig", {"sigma_rel": float("nan")}, "sigma_rel"),
     ("PnPMonitorConfig", {"min_points": 2.5}, "min_points"),
     ("StereoPnPConfig", {"baseline_factor": 0.0}, "baseline_factor"),
+    ("StereoPnPConfig", {"partner": "left"}, "partner"),
     ("DisparityConfig", {"sigma_px": True}, "sigma_px"),
 ])
 def test_monitor_settings_out_of_range_are_refused_by_name(config, kwargs, field):

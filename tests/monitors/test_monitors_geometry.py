@@ -179,6 +179,32 @@ def test_light_takes_its_rotation_from_the_map_depth_pose(room):
         assert v.rotation_error_deg == pytest.approx(pnp.rotation_error_deg, abs=1e-9)  # the same pose
 
 
+def test_stereo_partner_lies_along_the_offset_and_the_pose_is_the_same_either_way(room):
+    """partner=offset (the default) renders the stereo partner along the essential matrix's direction to the
+    sensor camera: within a few degrees of the true offset on exact renders. partner=right is the paper's pair.
+    On exact renders both give the true offset within 5 % of epsilon (measured: at most 3.1 %)."""
+    from dataclasses import replace
+
+    from verf.monitors.base import Stopwatch
+    from verf.monitors.stereo import StereoPnPConfig, map_depth_pose
+
+    pnp = VerfPnP()
+    right = replace(pnp.config.stereo, partner="right", baseline_factor=2.0)
+    for T, E, d in cases(room, 1.0, 4, 11):
+        obs = pnp.observe(exact_image(room, T), E, room.intrinsics, EPS, room.map)
+        true_offset = (np.linalg.inv(E) @ T)[:3, 3]
+        for cfg in (StereoPnPConfig(), right):
+            depth = map_depth_pose(obs, room.map, pnp.render_flow, cfg, Stopwatch())
+            if cfg.partner == "offset":
+                angle = np.degrees(np.arccos(np.clip(depth.direction @ true_offset / np.linalg.norm(true_offset), -1, 1)))
+                assert angle < 5.0, angle
+                assert depth.baseline == pytest.approx(EPS)
+            else:
+                assert np.allclose(depth.direction, [1.0, 0.0, 0.0]) and depth.baseline == pytest.approx(2 * EPS)
+            offset = -depth.solution.R.T @ depth.solution.t
+            assert np.linalg.norm(offset - true_offset) < 0.05 * EPS, (cfg.partner, offset, true_offset)
+
+
 def test_cheaper_flow_option_keeps_the_verdicts_on_exact_renders(room):
     """FlowSettings.cheaper(), the documented faster option, still separates 0.4 from 2.5 epsilon."""
     from verf.monitors import FlowSettings, PnPMonitorConfig

@@ -12,6 +12,7 @@ computes it once per frame and hands it to every monitor that shares its setting
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any, Callable
 
 import cv2
 import numpy as np
@@ -168,12 +169,37 @@ class Observation:
     """Why no verdict can be given on this frame, or None."""
     extras: dict = field(default_factory=dict)
     shared: dict = field(default_factory=dict)
-    """Later per-frame results that monitors sharing this observation reuse (``stereo.map_depth_pose``), by key."""
+    """Later per-frame work that monitors sharing this observation reuse (``shared_work``), by key."""
 
     def fail(self, method: str, cutoff: float) -> Verdict:
         assert self.failure is not None
         return unverified(method, self.epsilon, self.failure, cutoff, n_features=self.n_features,
                           times=StageTimes(**vars(self.times)), extras=dict(self.extras))
+
+
+@dataclass
+class SharedWork:
+    """One piece of per-frame work kept on an observation, and what it cost."""
+
+    value: object
+    times: StageTimes
+
+
+def shared_work(obs: Observation, key: tuple, compute: Callable[[Stopwatch], Any], sw: Stopwatch) -> Any:
+    """``compute(stopwatch)`` once per observation and key; every monitor that asks is charged its time.
+
+    The pieces are disjoint (``compute`` must not call ``shared_work`` itself), so a caller that sums
+    the work of several monitors on one observation subtracts each piece once (``VerfFused``).
+    """
+    entry = obs.shared.get(key)
+    if entry is None:
+        own = Stopwatch()
+        value = compute(own)
+        entry = obs.shared[key] = SharedWork(value, own.finish())
+        sw.add(entry.times, elapsed=False)  # the caller's clock ran meanwhile
+    else:
+        sw.add(entry.times, elapsed=True)  # as if this monitor had done the work itself
+    return entry.value
 
 
 def track(flow: FlowBackend, image0: np.ndarray, image1: np.ndarray, points: np.ndarray,

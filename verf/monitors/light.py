@@ -37,7 +37,7 @@ from verf.geometry import (
 from verf.errors import InvalidInputError
 from verf.monitors.base import Stopwatch, Verdict, check_config, decided, render_checked, unverified
 from verf.monitors.common import FlowSettings, ObservingMonitor, Observation, SensorGateConfig, track
-from verf.monitors.stereo import StereoPnPConfig, map_depth_pose
+from verf.monitors.stereo import StereoPnPConfig, essential_pose, map_depth_pose
 from verf.poses import invert, make_pose, rotation_angle_deg
 
 RelativePoseEstimator = Callable[[np.ndarray, np.ndarray, Intrinsics], "RelativePose | None"]
@@ -121,7 +121,8 @@ class VerfLight(ObservingMonitor):
         """An injected estimator (the true-E study) replaces the monitor's own, or None."""
 
     def essential_relative_pose(self, p1: np.ndarray, p2: np.ndarray, intr: Intrinsics) -> RelativePose | None:
-        """gt_from_est from the essential matrix alone (rotation_from=essential, and the fallback)."""
+        """gt_from_est from the essential matrix alone, on bare points: what ``relative_pose`` gives with
+        rotation_from=essential (as an estimator for benchmarks/essential_study.py)."""
         cfg = self.config
         rel = estimate_relative_pose(p1, p2, intr, intr, cfg.essential)
         if rel is None or cfg.rotation_significance is None:
@@ -142,8 +143,12 @@ class VerfLight(ObservingMonitor):
                                                        cfg.essential.threshold_px)
                 if rel is not None:
                     return rel, "map-depth"
-        with sw.stage("geometry"):
-            return self.essential_relative_pose(obs.points, obs.points_sensor, obs.intrinsics), "essential"
+        rel = essential_pose(obs, cfg.essential, sw)  # shared with the stereo partner's placement
+        if rel is not None and cfg.rotation_significance is not None:
+            with sw.stage("geometry"):
+                rel = prefer_no_rotation(rel, obs.points, obs.points_sensor, obs.intrinsics, cfg.essential.threshold_px,
+                                         cfg.rotation_significance)
+        return rel, "essential"
 
     def decide(self, obs: Observation, scene_map, sw: Stopwatch) -> Verdict:
         cfg, eps = self.config, obs.epsilon

@@ -1,5 +1,14 @@
 """The pose of the sensor camera from the map's depth: a rendered stereo pair, then PnP.
 
+The stereo partner is rendered along the direction to the sensor camera that the essential matrix
+between the render and the sensor image gives, not to the camera's right as in the paper. Dense flow
+is not equally accurate in every direction and at every motion: it smooths the parallax between near
+and far points, and more so across the flow than along it. With a partner to the right, PnP then
+explains part of a vertical or forward offset with a rotation and shortens the offset (LLFF fern:
+median -2.4 % translation, -2.8 % rotation variant). With the partner along the offset, the stereo
+flow and the sensor flow are distorted alike and the bias nearly cancels (-0.1 % and -0.9 %;
+benchmarks/pnp_bias.py --partner right|offset).
+
 VERF-PnP decides on this pose's offset. VERF-Light takes its rotation: over the small baselines a
 monitor sees, an essential matrix trades a rotation for a sideways translation (both move the image
 alike), while 3-D points pin the rotation down (benchmarks/essential_study.py). The result is kept
@@ -10,21 +19,30 @@ it once per frame.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Literal
 
 import numpy as np
 
 from verf.flow import FlowBackend
-from verf.geometry import AbsolutePose, PnPConfig, solve_pnp, triangulate_rendered_pair
-from verf.monitors.base import StageTimes, Stopwatch, check_config, render_checked
-from verf.monitors.common import Observation, track
+from verf.geometry import (
+    AbsolutePose, EssentialConfig, PnPConfig, RelativePose, estimate_relative_pose, solve_pnp, triangulate_rendered_pair,
+)
+from verf.errors import InvalidInputError
+from verf.monitors.base import Stopwatch, check_config, render_checked
+from verf.monitors.common import Observation, shared_work, track
 
 
 @dataclass(frozen=True)
 class StereoPnPConfig:
     """The rendered stereo pair, its triangulation, and the PnP solve."""
 
-    baseline_factor: float = 2.0
-    """Stereo baseline in units of epsilon (the paper's 2 epsilon, to the camera's right)."""
+    partner: Literal["offset", "right"] = "offset"
+    """Where the stereo partner is rendered. offset: along the direction to the sensor camera from the essential
+    matrix between the render and the sensor image (``essential``), or to the right when there is none. right:
+    to the camera's right (the paper)."""
+    baseline_factor: float = 1.0
+    """Stereo baseline in units of epsilon (the paper: 2, to the right; along the offset 1 gave the smallest offset
+    bias on LLFF fern, 2 and 4 about -1.2 %)."""
     max_triangulation_error_px: float = 1.0
     """Reprojection bound for a triangulated point in the two renders."""
     baseline_retries: int = 2
@@ -32,11 +50,19 @@ class StereoPnPConfig:
     baseline divided by 4, at most this many times."""
     min_points: int = 12
     """Fewer triangulated points than this: no pose."""
+    min_shift_px: float = 0.5
+    """The partner must shift the points by at least this much (median), or the pair cannot measure depth at this
+    epsilon: no pose (VERF-PnP answers "cannot verify at this epsilon"). The same 0.5 px as VERF-Light's bound on
+    an epsilon move."""
     pnp: PnPConfig = field(default_factory=PnPConfig)
+    essential: EssentialConfig = field(default_factory=EssentialConfig)
+    """The essential matrix whose direction places the partner (partner=offset)."""
 
     def __post_init__(self) -> None:
-        check_config(self, positive=("baseline_factor", "max_triangulation_error_px"),
+        check_config(self, positive=("baseline_factor", "max_triangulation_error_px"), nonnegative=("min_shift_px",),
                      counts=("baseline_retries", "min_points"))
+        if self.partner not in ("offset", "right"):
+            raise InvalidInputError(f"StereoPnPConfig.partner must be offset or right, got {self.partner!r}")
 
 
 
@@ -49,10 +75,12 @@ class MapDepthPose:
     valid: np.ndarray
     """(N,) triangulated within the reprojection bound and inside both renders."""
     baseline: float
+    direction: np.ndarray
+    """(3,) unit direction from the estimate to the stereo partner, in the estimate's frame."""
+    shift_px: float
+    """Median shift of the points between the estimate's render and the partner, pixels."""
     solution: AbsolutePose | None
     """sensor_from_estimate (R, t) with its inliers among the valid points; None when PnP found no pose."""
-    times: StageTimes
-    """The work this took (added to the time of every monitor that uses it)."""
 
     @property
     def n_valid(self) -> int:
@@ -62,45 +90,59 @@ class MapDepthPose:
 def map_depth_pose(obs: Observation, scene_map, render_flow: FlowBackend, config: StereoPnPConfig,
                    sw: Stopwatch) -> MapDepthPose:
     """The pose of the sensor camera from a rendered stereo pair, solved once per observation and settings."""
-    key = ("map-depth-pose", repr(config))  # its poselib option dicts make the config unhashable
-    cached = obs.shared.get(key)
-    if cached is None:
-        own = Stopwatch()
-        X, valid, baseline = _triangulate(obs, scene_map, render_flow, config, own)
+    direction = np.array([1.0, 0.0, 0.0])  # the camera's right
+    if config.partner == "offset":
+        rel = essential_pose(obs, config.essential, sw)
+        if rel is not None:
+            direction = rel.centre2_in_cam1
+
+    def solve(own: Stopwatch) -> MapDepthPose:
+        X, valid, baseline, shift = _triangulate(obs, scene_map, render_flow, config, direction, own)
         sol = None
-        if valid.sum() >= config.min_points:
+        if valid.sum() >= config.min_points and shift >= config.min_shift_px:
             with own.stage("geometry"):
                 sol = solve_pnp(X[valid], obs.points_sensor[valid], obs.intrinsics, config.pnp)
-        result = obs.shared[key] = MapDepthPose(X, valid, baseline, sol, own.finish())
-        sw.add(result.times, elapsed=False)  # the caller's clock ran meanwhile
-    else:
-        result = cached
-        sw.add(result.times, elapsed=True)  # as if this monitor had done the work itself
-    return result
+        return MapDepthPose(X, valid, baseline, direction, shift, sol)
+
+    # repr: its poselib option dicts make the config unhashable; it fixes the direction too
+    return shared_work(obs, ("map-depth-pose", repr(config)), solve, sw)
 
 
-def _triangulate(obs: Observation, scene_map, render_flow: FlowBackend, cfg: StereoPnPConfig,
-                 sw: Stopwatch) -> tuple[np.ndarray, np.ndarray, float]:
-    """3-D points in the estimate's frame from a rendered stereo pair; (X (N, 3), valid (N,), baseline).
+def essential_pose(obs: Observation, config: EssentialConfig, sw: Stopwatch) -> RelativePose | None:
+    """gt_from_est from the essential matrix between the render and the sensor image, once per observation."""
+    def solve(own: Stopwatch) -> RelativePose | None:
+        with own.stage("geometry"):
+            return estimate_relative_pose(obs.points, obs.points_sensor, obs.intrinsics, obs.intrinsics, config)
 
-    The paper's baseline is 2 epsilon. When the scene is so close that the stereo flow fails
-    (hundreds of pixels of disparity, e.g. 80 m of baseline at 200 m altitude), retry with a
-    shorter one: the baseline sets triangulation precision, not the answer's scale.
+    return shared_work(obs, ("essential", repr(config)), solve, sw)
+
+
+def _triangulate(obs: Observation, scene_map, render_flow: FlowBackend, cfg: StereoPnPConfig, direction: np.ndarray,
+                 sw: Stopwatch) -> tuple[np.ndarray, np.ndarray, float, float]:
+    """3-D points in the estimate's frame from a rendered stereo pair; (X (N, 3), valid (N,), baseline, median
+    shift of the points between the pair in pixels).
+
+    The partner is ``baseline_factor`` epsilon along ``direction`` (estimate's frame). When the scene
+    is so close that the stereo flow fails (hundreds of pixels of disparity, e.g. 80 m of baseline
+    at 200 m altitude), retry with a shorter one: the baseline sets triangulation precision, not the
+    answer's scale.
     """
     T_est, K = obs.world_from_est, obs.intrinsics.K
     baseline = cfg.baseline_factor * obs.epsilon
     for attempt in range(cfg.baseline_retries + 1):
-        world_from_right = T_est.copy()
-        world_from_right[:3, 3] += baseline * T_est[:3, 0]  # camera x axis = right
+        world_from_partner = T_est.copy()
+        world_from_partner[:3, 3] += baseline * (T_est[:3, :3] @ direction)
         with sw.stage("render"):
-            I_right = render_checked(scene_map, obs.intrinsics, world_from_right, "stereo right")
+            I_partner = render_checked(scene_map, obs.intrinsics, world_from_partner, "stereo partner")
         with sw.stage("flow"):
-            p_right, in_r = track(render_flow, obs.render, I_right, obs.points, obs.intrinsics)
+            p_partner, inside = track(render_flow, obs.render, I_partner, obs.points, obs.intrinsics)
         with sw.stage("geometry"):
-            X, valid = triangulate_rendered_pair(obs.points, p_right, K, np.eye(3),
-                                                 np.array([-baseline, 0.0, 0.0]), cfg.max_triangulation_error_px)
-            valid &= in_r
+            X, valid = triangulate_rendered_pair(obs.points, p_partner, K, np.eye(3), -baseline * direction,
+                                                 cfg.max_triangulation_error_px)
+            valid &= inside
+            moved = np.linalg.norm(p_partner - obs.points, axis=1)[inside]
+            shift = float(np.median(moved)) if moved.size else 0.0
         if valid.sum() >= max(cfg.min_points, 0.25 * len(obs.points)) or attempt == cfg.baseline_retries:
             break
         baseline /= 4.0
-    return X, valid, baseline
+    return X, valid, baseline, shift
