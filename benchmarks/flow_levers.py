@@ -30,6 +30,9 @@ SETTINGS = {
     "s1-st6-gd12-var2": ("fast", {"FinestScale": 1, "PatchStride": 6, "GradientDescentIterations": 12,
                                   "VariationalRefinementIterations": 2}),
 }
+SPARSE = {"lk-21-l3": dict(winSize=(21, 21), maxLevel=3), "lk-15-l3": dict(winSize=(15, 15), maxLevel=3)}
+"""Sparse pyramidal Lucas-Kanade at the points themselves, not a dense field: between two renders of one map the
+appearance is identical, which LK assumes (render to photo it is much worse: exposure and gamma differ)."""
 PRESETS = {"ultrafast": cv2.DISOPTICAL_FLOW_PRESET_ULTRAFAST, "fast": cv2.DISOPTICAL_FLOW_PRESET_FAST,
            "medium": cv2.DISOPTICAL_FLOW_PRESET_MEDIUM}
 
@@ -69,7 +72,7 @@ def main() -> None:
     scene = build_scene(args.scene)
     tests = generate_tests(scene.views, scene.epsilon, args.n_tests, seed=5)
     rng = np.random.default_rng(0)
-    res = {n: {"sensor_ms": [], "sensor_err": [], "render_ms": [], "render_err": []} for n in SETTINGS}
+    res = {n: {"sensor_ms": [], "sensor_err": [], "render_ms": [], "render_err": []} for n in list(SETTINGS) + list(SPARSE)}
     for t in tests:
         intr, T_est = scene.intrinsics, t.world_from_est
         render = scene.map.render(intr, T_est)
@@ -95,6 +98,19 @@ def main() -> None:
                 fl = f[np.clip(np.round(p[:, 1]).astype(int), 0, f.shape[0] - 1),
                        np.clip(np.round(p[:, 0]).astype(int), 0, f.shape[1] - 1)]
                 res[name][key + "_err"].extend(np.linalg.norm(p + fl - gt[ok], axis=1).tolist())
+        for name, lk in SPARSE.items():
+            crit = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 30, 0.01)
+            for key, gt, ok, other in (("sensor", gt_sensor, ok_s, g1), ("render", gt_test, ok_t, g2)):
+                p = pts[ok].astype(np.float32).reshape(-1, 1, 2)
+                ts = []
+                for _ in range(3):
+                    t0 = time.thread_time()
+                    q, st, _err = cv2.calcOpticalFlowPyrLK(g0, other, p, None, criteria=crit, **lk)
+                    ts.append(time.thread_time() - t0)
+                res[name][key + "_ms"].append(1e3 * min(ts))
+                good = st.reshape(-1) == 1
+                e = np.linalg.norm(q.reshape(-1, 2) - gt[ok], axis=1)
+                res[name][key + "_err"].extend(np.where(good, e, np.inf).tolist())  # a lost point counts as wrong
     table = {}
     for name, r in res.items():
         table[name] = {
@@ -110,6 +126,7 @@ def main() -> None:
     out = args.out or Path(__file__).parent / "results" / f"flow_levers_{args.scene}.json"
     out.write_text(json.dumps({"command": f"python benchmarks/flow_levers.py --scene {args.scene} --n-tests {args.n_tests}",
                                "machine": machine_info(), "load": os.getloadavg(), "settings": {k: [v[0], v[1]] for k, v in SETTINGS.items()},
+                               "sparse": {k: {kk: list(vv) if isinstance(vv, tuple) else vv for kk, vv in v.items()} for k, v in SPARSE.items()},
                                "table": table}, indent=1))
 
 

@@ -1,6 +1,7 @@
 """verf-fused: one calibrated probability from VERF-Light and VERF-PnP, with a conformal operating point."""
 
 import json
+from types import SimpleNamespace
 import math
 
 import numpy as np
@@ -107,3 +108,30 @@ def test_fused_check_shares_one_observation(tiny_scene):
     v = VerfFused().check(scene.sensor_image(T, np.random.default_rng(0)), T_est, scene.intrinsics, scene.epsilon,
                           Counting())
     assert v.verified and Counting.renders == 3, Counting.renders
+
+
+def test_shared_work_is_done_once_and_charged_to_every_monitor():
+    """shared_work computes a per-frame piece once; the first caller's clock ran while it did, a later caller is
+    charged the same stage times as if it had done the work."""
+    import time
+
+    from verf.monitors.base import Stopwatch
+    from verf.monitors.common import shared_work
+
+    obs = SimpleNamespace(shared={})
+    calls = []
+
+    def compute(sw):
+        calls.append(1)
+        with sw.stage("geometry"):
+            time.sleep(0.02)
+        return "pose"
+
+    first, second = Stopwatch(), Stopwatch()
+    assert shared_work(obs, ("k",), compute, first) == "pose"
+    assert shared_work(obs, ("k",), compute, second) == "pose"
+    assert len(calls) == 1
+    a, b = first.finish(), second.finish()
+    assert a.geometry == pytest.approx(b.geometry) and a.geometry >= 0.02
+    assert b.total >= 0.02 and a.total >= 0.02  # the second was charged the elapsed time too
+    assert shared_work(obs, ("other",), compute, Stopwatch()) == "pose" and len(calls) == 2

@@ -4,16 +4,10 @@ The stereo partner is rendered along the direction to the sensor camera that the
 between the render and the sensor image gives, not to the camera's right as in the paper. Dense flow
 is not equally accurate in every direction and at every motion: it smooths the parallax between near
 and far points, and more so across the flow than along it. With a partner to the right, PnP then
-explains part of a vertical or forward offset with a rotation and shortens the offset (LLFF fern:
-median -2.4 % translation, -2.8 % rotation variant). With the partner along the offset, the stereo
-flow and the sensor flow are distorted alike and the bias nearly cancels (-0.1 % and -0.9 %;
-benchmarks/pnp_bias.py --partner right|offset).
-
-VERF-PnP decides on this pose's offset. VERF-Light takes its rotation: over the small baselines a
-monitor sees, an essential matrix trades a rotation for a sideways translation (both move the image
-alike), while 3-D points pin the rotation down (benchmarks/essential_study.py). The result is kept
-on the frame's :class:`Observation`, so monitors that share an observation and these settings solve
-it once per frame.
+explains part of a vertical or forward offset with a rotation and shortens the offset (LLFF fern
+held-out, 100 tests a variant: median -2.9 % translation, -3.1 % rotation variant). With the partner
+along the offset, the stereo flow and the sensor flow are distorted alike and the bias mostly
+cancels (-0.6 % and -0.7 %; benchmarks/pnp_bias.py, with --partner right for the paper's pair).
 """
 
 from __future__ import annotations
