@@ -308,28 +308,30 @@ def round_three() -> list[str]:
 def round_four() -> list[str]:
     """Where VERF-PnP's offset bias comes from, and the map settings chosen on the validation split."""
     out: list[str] = []
-    pb = load("pnp_bias_fern.json")
-    if pb:
-        out += ["## VERF-PnP's offset bias: the PnP pose or its rotation", "", f"Command: `{pb['command']}`  ",
-                f"Machine: {machine_line(pb['machine'])}", "",
+    runs = [(name, r) for name, r in (("the paper's pair, 2 epsilon to the right", load("pnp_bias_fern_right.json")),
+                                      ("partner 1 epsilon along the offset (default)", load("pnp_bias_fern.json"))) if r]
+    if runs:
+        out += ["## VERF-PnP's offset bias: the PnP pose, its rotation, and where the stereo partner is", "",
                 "Median relative error of the offset length (estimated - true) / true, on tests with an error above "
                 "0.3 epsilon; 'true rotation' solves only the translation, from the same 3-D points and PnP inliers, "
                 "with the rotation fixed to the true one.", ""]
-        rows = []
-        for variant, v in pb["variants"].items():
-            for name in ("pnp", "true-rotation"):
-                b = v[name]
-                if not b.get("n"):
-                    continue
-                near = b["median_relative_error_near_epsilon"]
-                rows.append([variant, "PnP pose" if name == "pnp" else "true rotation",
-                             f"{100 * b['median_relative_error']:+.2f} %",
-                             ("-" if near is None else f"{100 * near:+.2f} %") + f" ({b['n_near']})",
-                             f"{100 * b['median_abs_relative_error']:.2f} %"])
-            rows.append([variant, f"(median rotation error of the PnP pose: {v['pnp_rotation_error_deg_median']:.3f} deg)",
-                         "", "", ""])
-        out += table(["variant", "offset from", "median", "median, 0.8-1.2 epsilon (tests)", "median absolute"], rows)
-        out.append("")
+        for title, pb in runs:
+            out += [f"**{title}**: `{pb['command']}`  ", f"Machine: {machine_line(pb['machine'])}", ""]
+            rows = []
+            for variant, v in pb["variants"].items():
+                for name in ("pnp", "true-rotation"):
+                    b = v[name]
+                    if not b.get("n"):
+                        continue
+                    near = b["median_relative_error_near_epsilon"]
+                    rows.append([variant, "PnP pose" if name == "pnp" else "true rotation",
+                                 f"{100 * b['median_relative_error']:+.2f} %",
+                                 ("-" if near is None else f"{100 * near:+.2f} %") + f" ({b['n_near']})",
+                                 f"{100 * b['median_abs_relative_error']:.2f} %"])
+                rows.append([variant, f"(median rotation error of the PnP pose: {v['pnp_rotation_error_deg_median']:.3f} deg)",
+                             "", "", ""])
+            out += table(["variant", "offset from", "median", "median, 0.8-1.2 epsilon (tests)", "median absolute"], rows)
+            out.append("")
     dg = load("detail_gate.json")
     if dg:
         out += ["## The detail gate on the evaluation's clean frames", "", f"Command: `{dg['command']}`  ",
