@@ -93,8 +93,9 @@ MUTATIONS = [
              "offset (and direction) flipped; its length unchanged"),
     Mutation("pnp-offset-frame", "monitors", P, "offset_world = T_est[:3, :3] @ offset_est", "offset_world = offset_est",
              "offset reported in the camera frame as if it were the world's"),
-    Mutation("pnp-stereo-baseline-left", "monitors", S, "world_from_right[:3, 3] += baseline * T_est[:3, 0]",
-             "world_from_right[:3, 3] -= baseline * T_est[:3, 0]", "stereo render to the left, triangulated as right"),
+    Mutation("pnp-stereo-partner-opposite", "monitors", S, "world_from_partner[:3, 3] += baseline * (T_est[:3, :3] @ direction)",
+             "world_from_partner[:3, 3] -= baseline * (T_est[:3, :3] @ direction)",
+             "stereo partner rendered opposite to where it is triangulated"),
     # Disparity Check
     Mutation("disparity-confidence-inverted", "monitors", D, "q = 2.0 * (1.0 - float(ndtr(disparity / cfg.sigma_px)))",
              "q = 1.0 - 2.0 * (1.0 - float(ndtr(disparity / cfg.sigma_px)))", "q -> 1 - q"),
@@ -217,7 +218,8 @@ def main() -> None:
     def write(results: list[dict], done: bool) -> dict:
         if previous is not None:  # earlier rows first, in their order; the rows run now replace theirs
             now = {r["name"] for r in results}
-            results = [r for r in previous["mutations"] if r["name"] not in now] + results
+            known = {m.name for m in MUTATIONS}  # a mutation since removed from the list is dropped
+            results = [r for r in previous["mutations"] if r["name"] not in now and r["name"] in known] + results
         applied = [r for r in results if r["status"] == "applied"]
         summary = {w: {"killed": sum(r[w]["killed"] for r in applied), "applied": len(applied)} for w in args.suites}
         if {"new", "existing"} <= set(args.suites):
