@@ -127,7 +127,7 @@ def _config(name: str):
     ("LightConfig", {"cutoff": 1.5}, "cutoff"),
     ("LightConfig", {"rotation_from": "pnp"}, "rotation_from"),
     ("PnPMonitorConfig", {"sigma_rel": float("nan")}, "sigma_rel"),
-    ("PnPMonitorConfig", {"min_points": 2.5}, "min_points"),
+    ("StereoPnPConfig", {"min_points": 2.5}, "min_points"),
     ("StereoPnPConfig", {"baseline_factor": 0.0}, "baseline_factor"),
     ("StereoPnPConfig", {"partner": "left"}, "partner"),
     ("DisparityConfig", {"sigma_px": True}, "sigma_px"),

@@ -38,8 +38,6 @@ class PnPMonitorConfig:
     cannot be resolved: cannot verify at this epsilon."""
     cutoff: float = 0.5
     min_features: int = 20
-    min_points: int = 12
-    """Fewer triangulated points or PnP inliers than this: cannot verify."""
     min_inlier_fraction: float = 0.25
     """Fewer PnP inliers than this fraction of the triangulated points: cannot verify (the sensor image does
     not show the mapped scene from anywhere near the estimate)."""
@@ -53,7 +51,7 @@ class PnPMonitorConfig:
 
     def __post_init__(self) -> None:
         check_config(self, positive=("sigma_rel", "max_offset_std_rel"), fractions=("cutoff", "min_inlier_fraction"),
-                     counts=("min_features", "min_points"))
+                     counts=("min_features",))
 
 
 
@@ -75,13 +73,14 @@ class VerfPnP(ObservingMonitor):
                               f"{depth.baseline / eps:.3g} epsilon away shifts the image by {depth.shift_px:.3f} px; "
                               f"at least {cfg.stereo.min_shift_px:g} px is needed to measure depth", cfg.cutoff,
                               n_features=obs.n_features, n_inliers=n1, times=sw.finish())
-        if n1 < cfg.min_points:
+        min_points = cfg.stereo.min_points
+        if n1 < min_points:
             return unverified(self.name, eps, f"too few points triangulated from the rendered stereo pair "
-                              f"({n1} < {cfg.min_points})", cfg.cutoff, n_features=obs.n_features, n_inliers=n1,
+                              f"({n1} < {min_points})", cfg.cutoff, n_features=obs.n_features, n_inliers=n1,
                               times=sw.finish())
         sol = depth.solution
         n2 = 0 if sol is None else int(sol.inliers.sum())
-        need = max(cfg.min_points, cfg.min_inlier_fraction * n1)
+        need = max(min_points, cfg.min_inlier_fraction * n1)
         if sol is None or n2 < need:
             return unverified(self.name, eps, f"PnP RANSAC found no pose consistent with the sensor image ({n2} of {n1} "
                               f"points are inliers, at least {need:.0f} needed)", cfg.cutoff,

@@ -43,7 +43,8 @@ class StereoPnPConfig:
     """If fewer than a quarter of the points triangulate (stereo flow failed on a near scene), retry with the
     baseline divided by 4, at most this many times."""
     min_points: int = 12
-    """Fewer triangulated points than this: no pose."""
+    """Fewer triangulated points than this: no pose (and VERF-PnP, which also needs this many PnP inliers, cannot
+    verify)."""
     min_shift_px: float = 0.5
     """The partner must shift the points by at least this much (median), or the pair cannot measure depth at this
     epsilon: no pose (VERF-PnP answers "cannot verify at this epsilon"). The same 0.5 px as VERF-Light's bound on
