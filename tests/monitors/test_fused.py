@@ -72,14 +72,13 @@ def test_conformal_threshold_bounds_exchangeable_false_accepts():
 
 def test_fused_times_count_the_shared_observation_once():
     """verf-fused does both monitors' work on one observation: the observation's time is counted once."""
-    from types import SimpleNamespace
 
     from verf.monitors.base import StageTimes
 
     light, pnp = _verdict("verf-light", 0.9), _verdict("verf-pnp", 0.8, offset=0.2 * EPS)
     light.times = StageTimes(render=0.3, flow=0.05, geometry=0.01, total=0.37)
     pnp.times = StageTimes(render=0.25, flow=0.04, geometry=0.02, total=0.32)
-    shared = SimpleNamespace(times=StageTimes(render=0.2, flow=0.03, geometry=0.005, total=0.24))
+    shared = SimpleNamespace(times=StageTimes(render=0.2, flow=0.03, geometry=0.005, total=0.24), shared={})
     t = VerfFused().combine(light, pnp, shared=shared).times
     assert (t.render, t.flow, t.geometry, t.total) == pytest.approx((0.35, 0.06, 0.025, 0.45))
     reused = SimpleNamespace(times=StageTimes(render=0.05, flow=0.01, geometry=0.005, total=0.07))

@@ -131,7 +131,7 @@ class VerfFused:
         once = StageTimes()
         if shared is not None:  # the observation and the work both monitors reused from it (the map-depth pose)
             once = shared.times
-            for reused in getattr(shared, "shared", {}).values():  # SharedWork pieces
+            for reused in shared.shared.values():  # SharedWork pieces
                 once = once + reused.times
         times = light.times + pnp.times - once
         if not light.verified and not pnp.verified:
