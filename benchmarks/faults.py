@@ -150,11 +150,17 @@ def run_task(task: tuple) -> list[dict]:
     return rows
 
 
+def clean_false_accepts(rows: list[dict]) -> set[tuple]:
+    """(source, test, method) of every false accept on a clean frame: the baseline a fault is paired with."""
+    return {(r["source"], r["test"], r["method"]) for r in rows if r["fault"] == "clean" and r["accepted"]
+            and not r["label"]}
+
+
 def summarise(rows: list[dict]) -> dict:
     """Per fault and method: rates, and the false accepts paired with the clean frame of the same test (a fault's
     own false accepts: accepted under the fault, not when clean; and the reverse)."""
     out: dict = {}
-    clean_fa = {(r["test"], r["method"]) for r in rows if r["fault"] == "clean" and r["accepted"] and not r["label"]}
+    clean_fa = clean_false_accepts(rows)
     for fault in FAULTS:
         for method in sorted({r["method"] for r in rows}):
             rs = [r for r in rows if r["fault"] == fault and r["method"] == method]
@@ -170,9 +176,10 @@ def summarise(rows: list[dict]) -> dict:
                 "accuracy_verified": float(np.mean([r["accepted"] == r["label"] for r in ver])) if ver else None,
                 "n_over_epsilon": len(neg),
                 "false_accepts": int(sum(r["accepted"] for r in neg)),
-                "false_accepts_not_clean": int(sum(r["accepted"] and (r["test"], method) not in clean_fa for r in neg)),
-                "clean_false_accepts_not_here": int(sum((not r["accepted"]) and (r["test"], method) in clean_fa
-                                                        for r in neg)),
+                "false_accepts_not_clean": int(sum(r["accepted"] and (r["source"], r["test"], method) not in clean_fa
+                                                   for r in neg)),
+                "clean_false_accepts_not_here": int(sum((not r["accepted"]) and (r["source"], r["test"], method)
+                                                        in clean_fa for r in neg)),
             }
     return out
 
@@ -251,8 +258,7 @@ def main() -> None:
         per_source[name] = {"summary": s, "table_markdown": table_markdown(s), "bar": bar_check(s)}
     failed = {src: [k for k, ok in v["bar"].items() if not ok] for src, v in per_source.items()}
     # every false accept that the clean frame of the same test did not make: how far over epsilon it was
-    clean_fa = {(r["source"], r["test"], r["method"]) for r in rows
-                if r["fault"] == "clean" and r["accepted"] and not r["label"]}
+    clean_fa = clean_false_accepts(rows)
     fault_only = [{k: r[k] for k in ("source", "fault", "method", "test", "error_over_epsilon", "confidence")}
                   for r in rows if r["fault"] not in ("clean",) + NO_SCENE_FAULTS and r["accepted"] and not r["label"]
                   and (r["source"], r["test"], r["method"]) not in clean_fa]
