@@ -2,7 +2,9 @@
 
 Protocol tests (both regimes, translation variant) on the built-in `room` and `terrain`
 scenes and, with a learned map, on LLFF photos. Each test's sensor image is corrupted by
-each fault in turn and checked by all three monitors. Per fault and monitor it reports the
+each fault in turn and checked by all three monitors, and by verf-fused from the same VERF-Light
+and VERF-PnP verdicts, at its calibrated cut-off and at its conformal threshold (the operating
+point with a false-accept bound). Per fault and monitor it reports the
 false-accept rate (accepted while the error is at least epsilon), the cannot-verify rate and
 the accuracy on the verified tests, beside the clean figures. For the faults that show
 another place or nothing at all (constant frames, a photo of a different place) the truth
@@ -121,7 +123,11 @@ def _init(specs: list[str]) -> None:
     from verf.monitors import DisparityCheck, VerfLight, VerfPnP
 
     _W["sources"] = {s: _source(s)[0] for s in specs}
+    from verf.monitors.fused import FusedConfig, VerfFused
+
     _W["monitors"] = [VerfLight(), VerfPnP(), DisparityCheck()]
+    # verf-fused from the same two verdicts, at its calibrated cut-off and at the conformal threshold
+    _W["fused"] = {"verf-fused": VerfFused(), "verf-fused-conformal": VerfFused(FusedConfig(operating_point="conformal"))}
 
 
 def _resized(img: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -143,8 +149,11 @@ def run_task(task: tuple) -> list[dict]:
     for fault in FAULTS:
         img = apply_fault(fault, clean, np.random.default_rng([seed, test.index, FAULTS.index(fault)]), other_place,
                           other_scene)
-        for v in check_frame(_W["monitors"], img, test.world_from_est, intr, test.epsilon, src.map):
-            rows.append({"source": spec, "test": test.index, "fault": fault, "method": v.method, "label": test.label,
+        light, pnp, disparity = check_frame(_W["monitors"], img, test.world_from_est, intr, test.epsilon, src.map)
+        verdicts = [(v.method, v) for v in (light, pnp, disparity)]
+        verdicts += [(name, fused.combine(light, pnp)) for name, fused in _W["fused"].items()]
+        for method, v in verdicts:
+            rows.append({"source": spec, "test": test.index, "fault": fault, "method": method, "label": test.label,
                          "error_over_epsilon": test.position_error / test.epsilon, "accepted": v.accepted,
                          "verified": v.verified, "confidence": v.confidence, "reason": v.reason or ""})
     return rows
