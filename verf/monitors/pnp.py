@@ -68,15 +68,15 @@ class VerfPnP(ObservingMonitor):
         cfg, eps = self.config, obs.epsilon
         depth = map_depth_pose(obs, scene_map, self.render_flow, cfg.stereo, sw)
         n1 = depth.n_valid
-        if depth.shift_px < cfg.stereo.min_shift_px:
-            return unverified(self.name, eps, f"cannot verify at this epsilon: a stereo partner "
-                              f"{depth.baseline / eps:.3g} epsilon away shifts the image by {depth.shift_px:.3f} px; "
-                              f"at least {cfg.stereo.min_shift_px:g} px is needed to measure depth", cfg.cutoff,
-                              n_features=obs.n_features, n_inliers=n1, times=sw.finish())
         min_points = cfg.stereo.min_points
         if n1 < min_points:
-            return unverified(self.name, eps, f"too few points triangulated from the rendered stereo pair "
-                              f"({n1} < {min_points})", cfg.cutoff, n_features=obs.n_features, n_inliers=n1,
+            if depth.shift_px < cfg.stereo.min_shift_px:
+                why = (f"cannot verify at this epsilon: a stereo partner {depth.baseline / eps:.3g} epsilon away shifts "
+                       f"the image by {depth.shift_px:.3f} px, and {n1} points triangulated (at least {min_points} "
+                       f"needed); a shift of {cfg.stereo.min_shift_px:g} px or more is needed to measure depth")
+            else:
+                why = f"too few points triangulated from the rendered stereo pair ({n1} < {min_points})"
+            return unverified(self.name, eps, why, cfg.cutoff, n_features=obs.n_features, n_inliers=n1,
                               times=sw.finish())
         sol = depth.solution
         n2 = 0 if sol is None else int(sol.inliers.sum())

@@ -46,9 +46,10 @@ class StereoPnPConfig:
     """Fewer triangulated points than this: no pose (and VERF-PnP, which also needs this many PnP inliers, cannot
     verify)."""
     min_shift_px: float = 0.5
-    """The partner must shift the points by at least this much (median), or the pair cannot measure depth at this
-    epsilon: no pose (VERF-PnP answers "cannot verify at this epsilon"). The same 0.5 px as VERF-Light's bound on
-    an epsilon move."""
+    """When too few points triangulate and the partner shifts them by less than this (median), the pair could not
+    measure depth at this epsilon, and VERF-PnP says so ("cannot verify at this epsilon", with the shift). The
+    same 0.5 px as VERF-Light's bound on an epsilon move. Where points do triangulate, the offset's own
+    uncertainty decides (``PnPMonitorConfig.max_offset_std_rel``)."""
     pnp: PnPConfig = field(default_factory=PnPConfig)
     essential: EssentialConfig = field(default_factory=EssentialConfig)
     """The essential matrix whose direction places the partner (partner=offset)."""
@@ -94,7 +95,7 @@ def map_depth_pose(obs: Observation, scene_map, render_flow: FlowBackend, config
     def solve(own: Stopwatch) -> MapDepthPose:
         X, valid, baseline, shift = _triangulate(obs, scene_map, render_flow, config, direction, own)
         sol = None
-        if valid.sum() >= config.min_points and shift >= config.min_shift_px:
+        if valid.sum() >= config.min_points:
             with own.stage("geometry"):
                 sol = solve_pnp(X[valid], obs.points_sensor[valid], obs.intrinsics, config.pnp)
         return MapDepthPose(X, valid, baseline, direction, shift, sol)
