@@ -35,8 +35,9 @@ class StereoPnPConfig:
     matrix between the render and the sensor image (``essential``), or to the right when there is none. right:
     to the camera's right (the paper)."""
     baseline_factor: float = 1.0
-    """Stereo baseline in units of epsilon (the paper: 2, to the right; along the offset 1 gave the smallest offset
-    bias on LLFF fern, 2 and 4 about -1.2 %)."""
+    """Stereo baseline in units of epsilon (the paper: 2, to the right). Along the offset, 1 gave the smallest offset
+    bias on LLFF fern (2 and 4: about -1.2 %); on room-far, where an epsilon move shifts the image by under a pixel,
+    2 was more precise (VERF-PnP 95.0 against 92.5 %)."""
     max_triangulation_error_px: float = 1.0
     """Reprojection bound for a triangulated point in the two renders."""
     baseline_retries: int = 2
