@@ -308,13 +308,18 @@ def round_three() -> list[str]:
 def round_four() -> list[str]:
     """Where VERF-PnP's offset bias comes from, and the map settings chosen on the validation split."""
     out: list[str] = []
-    runs = [(name, r) for name, r in (("the paper's pair, 2 epsilon to the right", load("pnp_bias_fern_right.json")),
-                                      ("partner 1 epsilon along the offset (default)", load("pnp_bias_fern.json"))) if r]
+    runs = [(name, r) for name, r in (
+        ("the paper's pair, 2 epsilon to the right", load("pnp_bias_fern_right.json")),
+        ("the paper's pair, with the map's own render at the true pose as the sensor image",
+         load("pnp_bias_fern_right_render.json")),
+        ("partner 1 epsilon along the offset (default)", load("pnp_bias_fern.json"))) if r]
     if runs:
         out += ["## VERF-PnP's offset bias: the PnP pose, its rotation, and where the stereo partner is", "",
                 "Median relative error of the offset length (estimated - true) / true, on tests with an error above "
                 "0.3 epsilon; 'true rotation' solves only the translation, from the same 3-D points and PnP inliers, "
-                "with the rotation fixed to the true one.", ""]
+                "with the rotation fixed to the true one. The parallax slope is the median share of the depth-dependent "
+                "sensor flow, predicted from the triangulated points and the true pose, that the measured flow shows "
+                "(1: none smoothed away).", ""]
         for title, pb in runs:
             out += [f"**{title}**: `{pb['command']}`  ", f"Machine: {machine_line(pb['machine'])}", ""]
             rows = []
@@ -328,8 +333,9 @@ def round_four() -> list[str]:
                                  f"{100 * b['median_relative_error']:+.2f} %",
                                  ("-" if near is None else f"{100 * near:+.2f} %") + f" ({b['n_near']})",
                                  f"{100 * b['median_abs_relative_error']:.2f} %"])
-                rows.append([variant, f"(median rotation error of the PnP pose: {v['pnp_rotation_error_deg_median']:.3f} deg)",
-                             "", "", ""])
+                slope = v.get("parallax_slope_median")
+                rows.append([variant, f"(median rotation error of the PnP pose: {v['pnp_rotation_error_deg_median']:.3f} deg"
+                             + ("" if slope is None else f"; parallax slope {slope:.3f}") + ")", "", "", ""])
             out += table(["variant", "offset from", "median", "median, 0.8-1.2 epsilon (tests)", "median absolute"], rows)
             out.append("")
     dg = load("detail_gate.json")
