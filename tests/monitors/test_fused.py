@@ -81,10 +81,13 @@ def test_fused_times_count_the_shared_observation_once():
     shared = SimpleNamespace(times=StageTimes(render=0.2, flow=0.03, geometry=0.005, total=0.24), shared={})
     t = VerfFused().combine(light, pnp, shared=shared).times
     assert (t.render, t.flow, t.geometry, t.total) == pytest.approx((0.35, 0.06, 0.025, 0.45))
-    reused = SimpleNamespace(times=StageTimes(render=0.05, flow=0.01, geometry=0.005, total=0.07))
+    reused = SimpleNamespace(times=StageTimes(render=0.05, flow=0.01, geometry=0.005, total=0.07), uses=2)
     shared.shared = {("map-depth-pose", ""): reused}  # and the stereo pose both used, once
     t = VerfFused().combine(light, pnp, shared=shared).times
     assert (t.render, t.flow, t.geometry, t.total) == pytest.approx((0.30, 0.05, 0.02, 0.38))
+    shared.shared = {("essential", ""): SimpleNamespace(times=reused.times, uses=1)}  # only one monitor used it
+    t = VerfFused().combine(light, pnp, shared=shared).times
+    assert t.total == pytest.approx(0.45)  # counted once already: nothing to take off
     alone = VerfFused().combine(light, pnp).times  # nothing shared: both monitors' times
     assert alone.total == pytest.approx(0.69)
 
@@ -111,7 +114,7 @@ def test_fused_check_shares_one_observation(tiny_scene):
 
 def test_shared_work_is_done_once_and_charged_to_every_monitor():
     """shared_work computes a per-frame piece once; the first caller's clock ran while it did, a later caller is
-    charged the same stage times as if it had done the work."""
+    charged the same stage times as if it had done the work, and a caller that asks twice is charged once."""
     import time
 
     from verf.monitors.base import Stopwatch
@@ -129,7 +132,9 @@ def test_shared_work_is_done_once_and_charged_to_every_monitor():
     first, second = Stopwatch(), Stopwatch()
     assert shared_work(obs, ("k",), compute, first) == "pose"
     assert shared_work(obs, ("k",), compute, second) == "pose"
+    assert shared_work(obs, ("k",), compute, second) == "pose"  # asking again is not charged again
     assert len(calls) == 1
+    assert obs.shared[("k",)].uses == 2
     a, b = first.finish(), second.finish()
     assert a.geometry == pytest.approx(b.geometry) and a.geometry >= 0.02
     assert b.total >= 0.02 and a.total >= 0.02  # the second was charged the elapsed time too

@@ -179,17 +179,24 @@ class Observation:
 
 @dataclass
 class SharedWork:
-    """One piece of per-frame work kept on an observation, and what it cost."""
+    """One piece of per-frame work kept on an observation, what it cost, and who was charged for it."""
 
     value: object
     times: StageTimes
+    charged: list = field(default_factory=list)
+    """The stopwatches (one per monitor's decision) that count this work, each once."""
+
+    @property
+    def uses(self) -> int:
+        return len(self.charged)
 
 
 def shared_work(obs: Observation, key: tuple, compute: Callable[[Stopwatch], Any], sw: Stopwatch) -> Any:
-    """``compute(stopwatch)`` once per observation and key; every monitor that asks is charged its time.
+    """``compute(stopwatch)`` once per observation and key; every monitor that asks is charged its time, once
+    however often it asks.
 
     The pieces are disjoint (``compute`` must not call ``shared_work`` itself), so a caller that sums
-    the work of several monitors on one observation subtracts each piece once (``VerfFused``).
+    the work of several monitors on one observation subtracts each piece ``uses - 1`` times (``VerfFused``).
     """
     entry = obs.shared.get(key)
     if entry is None:
@@ -197,8 +204,10 @@ def shared_work(obs: Observation, key: tuple, compute: Callable[[Stopwatch], Any
         value = compute(own)
         entry = obs.shared[key] = SharedWork(value, own.finish())
         sw.add(entry.times, elapsed=False)  # the caller's clock ran meanwhile
-    else:
+        entry.charged.append(sw)
+    elif not any(s is sw for s in entry.charged):
         sw.add(entry.times, elapsed=True)  # as if this monitor had done the work itself
+        entry.charged.append(sw)
     return entry.value
 
 

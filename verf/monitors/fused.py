@@ -131,8 +131,9 @@ class VerfFused:
         once = StageTimes()
         if shared is not None:  # the observation and the work both monitors reused from it (the map-depth pose)
             once = shared.times
-            for reused in shared.shared.values():  # SharedWork pieces
-                once = once + reused.times
+            for reused in shared.shared.values():  # SharedWork pieces, counted by each monitor that used them
+                for _ in range(reused.uses - 1):
+                    once = once + reused.times
         times = light.times + pnp.times - once
         if not light.verified and not pnp.verified:
             return unverified(self.name, light.epsilon, f"neither monitor could verify (verf-light: {light.reason}; "

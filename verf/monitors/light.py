@@ -123,8 +123,12 @@ class VerfLight(ObservingMonitor):
     def essential_relative_pose(self, p1: np.ndarray, p2: np.ndarray, intr: Intrinsics) -> RelativePose | None:
         """gt_from_est from the essential matrix alone, on bare points: what ``relative_pose`` gives with
         rotation_from=essential (as an estimator for benchmarks/essential_study.py)."""
+        return self._rotation_test(estimate_relative_pose(p1, p2, intr, intr, self.config.essential), p1, p2, intr)
+
+    def _rotation_test(self, rel: RelativePose | None, p1: np.ndarray, p2: np.ndarray,
+                       intr: Intrinsics) -> RelativePose | None:
+        """With rotation_significance set, keep the essential matrix's rotation only when it is significant."""
         cfg = self.config
-        rel = estimate_relative_pose(p1, p2, intr, intr, cfg.essential)
         if rel is None or cfg.rotation_significance is None:
             return rel
         return prefer_no_rotation(rel, p1, p2, intr, cfg.essential.threshold_px, cfg.rotation_significance)
@@ -144,11 +148,8 @@ class VerfLight(ObservingMonitor):
                 if rel is not None:
                     return rel, "map-depth"
         rel = essential_pose(obs, cfg.essential, sw)  # shared with the stereo partner's placement
-        if rel is not None and cfg.rotation_significance is not None:
-            with sw.stage("geometry"):
-                rel = prefer_no_rotation(rel, obs.points, obs.points_sensor, obs.intrinsics, cfg.essential.threshold_px,
-                                         cfg.rotation_significance)
-        return rel, "essential"
+        with sw.stage("geometry"):
+            return self._rotation_test(rel, obs.points, obs.points_sensor, obs.intrinsics), "essential"
 
     def decide(self, obs: Observation, scene_map, sw: Stopwatch) -> Verdict:
         cfg, eps = self.config, obs.epsilon
