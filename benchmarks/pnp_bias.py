@@ -58,8 +58,9 @@ def parallax_slope(X: np.ndarray, x_ref: np.ndarray, x: np.ndarray, R: np.ndarra
     about their means (the mean is what a rotation can also explain); the slope of measured on predicted is 1
     when the flow keeps the depth-dependent part, below 1 when it smooths it away.
     """
-    Y = X @ R.T + t
-    pred = (Y[:, :2] / Y[:, 2:3]) @ K[:2, :2].T + K[:2, 2] - x_ref
+    from verf.poses import invert, make_pose, project
+
+    pred = project(K, invert(make_pose(R, t)), X)[0] - x_ref  # X in the estimate's frame; (R, t) = gt_from_est
     meas = x - x_ref
     pc, mc = pred - pred.mean(0), meas - meas.mean(0)
     return float((pc * mc).sum() / max((pc * pc).sum(), 1e-12))
