@@ -34,10 +34,12 @@ class StereoPnPConfig:
     """Where the stereo partner is rendered. offset: along the direction to the sensor camera from the essential
     matrix between the render and the sensor image (``essential``), or to the right when there is none. right:
     to the camera's right (the paper)."""
-    baseline_factor: float = 1.0
-    """Stereo baseline in units of epsilon (the paper: 2, to the right). Along the offset, 1 gave the smallest offset
-    bias on LLFF fern (2 and 4: about -1.2 %); on room-far, where an epsilon move shifts the image by under a pixel,
-    2 was more precise (VERF-PnP 95.0 against 92.5 %)."""
+    baseline_factor: float = 2.0
+    """Stereo baseline in units of epsilon (the paper's 2). Along the offset, 2 and 1 scored alike on room, terrain and
+    LLFF held-out (200 tests a table, every table within 0.5 points; VERF-Light 98.0 against 97.92 % over LLFF's
+    held-out tables), and 2 triangulates more precisely where an epsilon move shifts the image by under a pixel
+    (room-far: VERF-PnP 95.0 against 92.5 %). On LLFF fern's offset bias alone, 1 was slightly better (-0.6 against
+    about -1.2 %, benchmarks/pnp_bias.py)."""
     max_triangulation_error_px: float = 1.0
     """Reprojection bound for a triangulated point in the two renders."""
     baseline_retries: int = 2
