@@ -21,6 +21,26 @@ import numpy as np
 RESULTS = Path(__file__).parent / "results"
 
 
+def ceiling(folders: list[Path], design, rows_of) -> dict:
+    """How far any fusion of these features could go on the scored folders: a diagnostic, not a result.
+
+    A logistic model fitted on the scored folders themselves (in-sample, so it is the best a model of this form
+    could be, not a figure any shipped calibration can claim), and the accuracy of an oracle that, per test, takes
+    whichever of VERF-Light and VERF-PnP is right. Where both are wrong no fusion of their verdicts helps.
+    """
+    from sklearn.linear_model import LogisticRegression
+
+    parts = [design(rows_of(f)) for f in folders]
+    X, y = np.vstack([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+    in_sample = LogisticRegression(C=100.0, max_iter=5000).fit(X, y)
+    light_ok = (X[:, 1] > 0) & ((X[:, 0] >= 0.5) == y) | (X[:, 1] == 0) & ~y
+    pnp_ok = (X[:, 3] > 0) & ((X[:, 2] >= 0.5) == y) | (X[:, 3] == 0) & ~y
+    return {"folders": [f.name for f in folders], "n": int(len(y)),
+            "in_sample_logistic_accuracy": float(np.mean(in_sample.predict(X) == y)),
+            "either_monitor_right": float(np.mean(light_ok | pnp_ok)),
+            "both_monitors_wrong": int(np.sum(~light_ok & ~pnp_ok))}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--fit", nargs="+", type=Path, required=True)
@@ -54,12 +74,16 @@ def main() -> None:
                 "conformal_accept_rate_of_positives": float(np.mean(conf_acc[y])) if y.any() else None,
                 "precision_coverage_auc": precision_coverage(y, p)[2],
             }
+    out["ceiling"] = ceiling(args.score, design, rows_of)
     (RESULTS / "fused_eval.json").write_text(json.dumps(out, indent=2))
     print(f"conformal threshold {cal.conformal_threshold:.4f} at alpha {args.alpha}")
     for name, r in out["folders"].items():
         print(f"{name:>20} ({r['role']}, {r['n']}): accuracy {100 * r['accuracy']:.1f} %, AUROC {r['auroc']:.3f}, "
               f"ECE {r['ece']:.3f}, FAR {100 * (r['false_accept_rate'] or 0):.1f} %, conformal FAR "
               f"{100 * (r['conformal_false_accept_rate'] or 0):.1f} %")
+    c = out["ceiling"]
+    print(f"ceiling over the scored folders ({c['n']} tests): in-sample logistic {100 * c['in_sample_logistic_accuracy']:.2f} %, "
+          f"either monitor right {100 * c['either_monitor_right']:.2f} % ({c['both_monitors_wrong']} tests both wrong)")
 
 
 if __name__ == "__main__":

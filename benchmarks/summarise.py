@@ -36,6 +36,31 @@ def pct(x) -> str:
     return "-" if x is None else f"{100 * x:.1f} %"
 
 
+def _faults_pooled(f: dict) -> list[str]:
+    """Per method, over every source and every fault that still shows the scene: the false-accept rate of the faulted
+    over-epsilon tests against the clean one, and the false accepts that only a fault made."""
+    no_scene = {"black", "white", "grey", "other-place", "other-scene"}
+    rows = []
+    methods = sorted({m for v in f["per_source"].values() for m in v["summary"]["clean"]})
+    for m in methods:
+        clean_fa = clean_n = fa = n = only = avoided = 0
+        for v in f["per_source"].values():
+            for fault, per in v["summary"].items():
+                s = per.get(m)
+                if s is None or fault in no_scene:
+                    continue
+                if fault == "clean":
+                    clean_fa, clean_n = clean_fa + s["false_accepts"], clean_n + s["n_over_epsilon"]
+                else:
+                    fa, n = fa + s["false_accepts"], n + s["n_over_epsilon"]
+                    only, avoided = only + s["false_accepts_not_clean"], avoided + s["clean_false_accepts_not_here"]
+        rows.append([m, f"{clean_fa} / {clean_n} ({pct(clean_fa / max(clean_n, 1))})",
+                     f"{fa} / {n} ({pct(fa / max(n, 1))})", str(only), str(avoided)])
+    return (["Pooled over the sources and every fault that still shows the scene (the over-epsilon tests):", ""]
+            + table(["method", "clean false accepts", "faulted false accepts", "made only under a fault",
+                     "clean ones a fault avoided"], rows))
+
+
 def round_two() -> list[str]:
     """This round's results: hardened monitors, fusion, faults, fuzzing, runs, splat maps, mutations."""
     out = ["# This round", ""]
@@ -66,6 +91,13 @@ def round_two() -> list[str]:
                        f"{r['brier']:.3f} | {pct(r['false_accept_rate'])} | {pct(r['conformal_false_accept_rate'])} | "
                        f"{pct(r['conformal_accept_rate_of_positives'])} |")
         out.append("")
+        c = fe.get("ceiling")
+        if c is not None:
+            out += [f"How far any fusion of these features could go on the scored folders ({c['n']} tests; a "
+                    f"diagnostic, not a result): a logistic model fitted on those very tests scores "
+                    f"{pct(c['in_sample_logistic_accuracy'])}; an oracle that takes whichever of VERF-Light and "
+                    f"VERF-PnP is right scores {pct(c['either_monitor_right'])} ({c['both_monitors_wrong']} tests where "
+                    "both are wrong).", ""]
     f = load("faults.json")
     if f is not None:
         out += ["## Fault injection", "", f"Command: `{f['command']}`  ", f"Machine: {machine_line(f['machine'])}; "
@@ -77,6 +109,7 @@ def round_two() -> list[str]:
         for src, v in f["per_source"].items():
             out += [f"### {src}", "", v["table_markdown"], "",
                     f"Bar failures: {', '.join(f['bar_failures'][src]) or 'none'}", ""]
+        out += _faults_pooled(f) + [""]
         fo = f.get("fault_only_false_accepts")
         if fo is not None:
             out += ["False accepts under a fault that the clean frame of the same test did not make (FAR cells show "

@@ -216,3 +216,28 @@ def test_cheaper_flow_option_keeps_the_verdicts_on_exact_renders(room):
             for T, E, _ in cases(room, factor, 2, 7):
                 v = m.check(exact_image(room, T), E, room.intrinsics, EPS, room.map)
                 assert v.verified and v.accepted == accept, (m.name, factor, v.confidence, v.reason)
+
+
+def test_light_keeps_only_test_pairs_that_fit_the_known_geometry():
+    """VERF-Light's filter on the (render, test image) pairs: a flow error off the epipolar line, or one along it but
+    pointing the wrong way (a point behind a camera), is dropped; exact pairs all stay."""
+    from verf.camera import Intrinsics
+    from verf.geometry import essential_from_pose, fundamental_from_essential
+    from verf.monitors.light import pairs_fit_known_geometry
+
+    rng = np.random.default_rng(3)
+    intr = Intrinsics(fx=400.0, fy=400.0, cx=252.0, cy=189.0, width=504, height=378)
+    K = intr.K
+    X = np.c_[rng.uniform(-1.5, 1.5, (60, 2)), rng.uniform(2.0, 6.0, 60)]  # in the estimate's camera frame
+    R, t = np.eye(3), np.array([-0.2, 0.0, 0.0])  # test_from_est: the test camera 0.2 to the right
+    proj = lambda P: (K @ P.T).T[:, :2] / P[:, 2:3]  # noqa: E731
+    pts, p_test = proj(X), proj((R @ X.T).T + t)
+    F = fundamental_from_essential(essential_from_pose(R, t / np.linalg.norm(t)), K, K)
+    assert pairs_fit_known_geometry(F, R, t, K, pts, p_test, 1.0).all()
+
+    bad = p_test.copy()
+    bad[:10, 1] += 5.0  # 5 px off the (horizontal) epipolar lines
+    bad[10:20] = pts[10:20] - (p_test[10:20] - pts[10:20])  # on the line, but moved the other way
+    keep = pairs_fit_known_geometry(F, R, t, K, pts, bad, 1.0)
+    assert not keep[:20].any()
+    assert keep[20:].all()

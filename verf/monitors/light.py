@@ -98,6 +98,16 @@ class LightConfig:
             raise InvalidInputError(f"LightConfig.rotation_from must be map-depth or essential, got {self.rotation_from!r}")
 
 
+def pairs_fit_known_geometry(F: np.ndarray, test_from_est_R: np.ndarray, test_from_est_t: np.ndarray, K: np.ndarray,
+                           pts: np.ndarray, p_test: np.ndarray, threshold_px: float) -> np.ndarray:
+    """(N,) which (render, test image) pairs fit the exactly known geometry between the two renders: within
+    ``threshold_px`` of their epipolar lines (Sampson distance under F) and in front of both cameras. A pair that
+    fails is a flow error (an occlusion, a repeated texture), not a measurement of the offset."""
+    keep = sampson_distance(F, pts, p_test) < threshold_px
+    keep &= cheirality_mask(test_from_est_R, test_from_est_t, normalise(pts, K), normalise(p_test, K))
+    return keep
+
+
 def known_relative_pose(gt_from_est: np.ndarray, threshold_px: float) -> RelativePoseEstimator:
     """An estimator that returns a known gt_from_est (the paper's "true E" study), with the inliers it implies."""
     R, t = np.asarray(gt_from_est, float)[:3, :3], np.asarray(gt_from_est, float)[:3, 3]
@@ -188,8 +198,7 @@ class VerfLight(ObservingMonitor):
                                   times=sw.finish(), **common)
             # E_est,test is known exactly from the two rendered poses; it equals E_est,gt up to scale.
             F = fundamental_from_essential(essential_from_pose(R_t, t_t / np.linalg.norm(t_t)), K, K)
-            keep = inside & (sampson_distance(F, pts, p_test) < cfg.essential.threshold_px)
-            keep &= cheirality_mask(R_t, t_t, normalise(pts, K), normalise(p_test, K))
+            keep = inside & pairs_fit_known_geometry(F, R_t, t_t, K, pts, p_test, cfg.essential.threshold_px)
             n2 = int(keep.sum())
             need = max(cfg.min_inliers, cfg.min_final_fraction * len(pts))
             if n2 < need:

@@ -1,6 +1,7 @@
 """VERF-PnP (the paper, Section IV) and its pose correction (the appendix).
 
-Render a stereo pair at the estimate and 2 epsilon to its right, triangulate the
+Render a stereo pair at the estimate and 2 epsilon away (the paper: to its right; here, by
+default, along the direction to the sensor camera: verf.monitors.stereo), triangulate the
 good features from the flow between the two renders, track the same points into
 the sensor image, and solve PnP with RANSAC. The sensor camera's centre in the
 estimate's frame is the estimated offset; confidence = P(|offset| < epsilon) with
