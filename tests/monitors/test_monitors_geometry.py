@@ -198,7 +198,7 @@ def test_stereo_partner_lies_along_the_offset_and_the_pose_is_the_same_either_wa
             if cfg.partner == "offset":
                 angle = np.degrees(np.arccos(np.clip(depth.direction @ true_offset / np.linalg.norm(true_offset), -1, 1)))
                 assert angle < 5.0, angle
-                assert depth.baseline == pytest.approx(EPS)
+                assert depth.baseline == pytest.approx(cfg.baseline_factor * EPS)
             else:
                 assert np.allclose(depth.direction, [1.0, 0.0, 0.0]) and depth.baseline == pytest.approx(2 * EPS)
             offset = -depth.solution.R.T @ depth.solution.t
