@@ -35,11 +35,10 @@ class StereoPnPConfig:
     matrix between the render and the sensor image (``essential``), or to the right when there is none. right:
     to the camera's right (the paper)."""
     baseline_factor: float = 2.0
-    """Stereo baseline in units of epsilon (the paper's 2). Along the offset, 2 and 1 scored alike on room, terrain and
-    LLFF held-out (200 tests a table, every table within 0.5 points; VERF-Light 98.0 against 97.92 % over LLFF's
-    held-out tables), and 2 triangulates more precisely where an epsilon move shifts the image by under a pixel
-    (room-far: VERF-PnP 95.0 against 92.5 %). On LLFF fern's offset bias alone, 1 was slightly better (-0.6 against
-    about -1.2 %, benchmarks/pnp_bias.py)."""
+    """Stereo baseline in units of epsilon (the paper's 2). Chosen on the built-in scenes: 1 and 2 along the offset
+    scored alike on room and terrain (200 tests a table, every table within 0.5 points), and 2 triangulates more
+    precisely where an epsilon move shifts the image by under a pixel (room-far: VERF-PnP 95.0 against 92.5 %). On
+    LLFF fern's offset bias alone, 1 was slightly better (benchmarks/pnp_bias.py --baseline-factor 1)."""
     max_triangulation_error_px: float = 1.0
     """Reprojection bound for a triangulated point in the two renders."""
     baseline_retries: int = 2
