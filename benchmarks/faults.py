@@ -229,6 +229,38 @@ def bar_check(summary: dict) -> dict:
     return out
 
 
+def plot(res: dict, path: Path) -> None:
+    """One panel per source: per fault (rows) and monitor (columns) the false-accept rate (for the faults that no
+    longer show the scene, the accept rate), each cell also saying how many tests it could not verify."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    sources = list(res["per_source"])
+    fig, axes = plt.subplots(1, len(sources), figsize=(4.2 * len(sources), 7.0), squeeze=False)
+    for ax, src in zip(axes[0], sources):
+        summary = res["per_source"][src]["summary"]
+        methods = list(summary["clean"])
+        far = np.array([[(summary[f][m]["accept_rate"] if f in NO_SCENE_FAULTS else summary[f][m]["false_accept_rate"])
+                         or 0.0 for m in methods] for f in summary])
+        cv = np.array([[summary[f][m]["cannot_verify_rate"] for m in methods] for f in summary])
+        ax.imshow(far, cmap="Reds", vmin=0.0, vmax=0.2, aspect="auto")
+        for i in range(far.shape[0]):
+            for j in range(far.shape[1]):
+                ax.text(j, i, f"{100 * far[i, j]:.0f}%\n({100 * cv[i, j]:.0f}% cv)", ha="center", va="center",
+                        fontsize=6.5, color="white" if far[i, j] > 0.12 else "black")
+        ax.set_xticks(range(len(methods)), [m.replace("verf-", "") for m in methods], rotation=40, ha="right",
+                      fontsize=8)
+        ax.set_yticks(range(len(summary)), [f + (" (any)" if f in NO_SCENE_FAULTS else "") for f in summary], fontsize=8)
+        ax.set_title(src, fontsize=10)
+    fig.suptitle("false-accept rate per fault (cv: cannot verify); (any): accept rate, must be 0", fontsize=10)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", nargs="+", default=["room", "terrain"])
@@ -240,7 +272,14 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--workers", type=int, default=0)
     ap.add_argument("--out", type=Path, default=RESULTS / "faults.json")
+    ap.add_argument("--figure", type=Path, default=RESULTS / "figures" / "faults.png",
+                    help="where the heat map of the results goes")
+    ap.add_argument("--plot-only", type=Path, default=None, metavar="JSON",
+                    help="draw the figure from an earlier results file and stop")
     args = ap.parse_args()
+    if args.plot_only is not None:
+        plot(json.loads(args.plot_only.read_text()), args.figure)
+        return
 
     from tqdm import tqdm
 
@@ -276,6 +315,7 @@ def main() -> None:
            "bar_failures": failed, "fault_only_false_accepts": fault_only}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(res, indent=2))
+    plot(res, args.figure)
     for src, v in per_source.items():
         print(f"\n## {src}\n\n{v['table_markdown']}\n\nbar failures: {failed[src] or 'none'}")
 

@@ -106,6 +106,7 @@ def round_two() -> list[str]:
                 "FAR: accepted while the error is at least epsilon, over those tests; for faults marked (any), the "
                 "image no longer shows the true pose, so the figure is the accept rate over all tests. The bar: "
                 "no fault raises the false-accept rate above the clean one, and (any) faults are never accepted.", ""]
+        out += ["![faults](results/figures/faults.png)", ""]
         for src, v in f["per_source"].items():
             out += [f"### {src}", "", v["table_markdown"], "",
                     f"Bar failures: {', '.join(f['bar_failures'][src]) or 'none'}", ""]
