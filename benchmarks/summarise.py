@@ -346,7 +346,8 @@ def round_four() -> list[str]:
         ("the paper's pair, 2 epsilon to the right", load("pnp_bias_fern_right.json")),
         ("the paper's pair, with the map's own render at the true pose as the sensor image",
          load("pnp_bias_fern_right_render.json")),
-        ("partner 1 epsilon along the offset (default)", load("pnp_bias_fern.json"))) if r]
+        ("partner 1 epsilon along the offset", load("pnp_bias_fern_b1.json")),
+        ("partner 2 epsilon along the offset (default)", load("pnp_bias_fern.json"))) if r]
     if runs:
         out += ["## VERF-PnP's offset bias: the PnP pose, its rotation, and where the stereo partner is", "",
                 "Median relative error of the offset length (estimated - true) / true, on tests with an error above "

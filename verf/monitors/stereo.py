@@ -6,8 +6,10 @@ is not equally accurate in every direction and at every motion: it smooths the p
 and far points, and more so across the flow than along it. With a partner to the right, PnP then
 explains part of a vertical or forward offset with a rotation and shortens the offset (LLFF fern
 held-out, 100 tests a variant: median -2.9 % translation, -3.1 % rotation variant). With the partner
-along the offset, the stereo flow and the sensor flow are distorted alike and the bias mostly
-cancels (-0.6 % and -0.7 %; benchmarks/pnp_bias.py, with --partner right for the paper's pair).
+along the offset, the stereo flow and the sensor flow are distorted alike and most of the bias
+cancels (2 epsilon away, the default: -1.3 % and -1.5 %; 1 epsilon away: -0.6 % and -0.7 %, with the
+same median absolute error of about 1.5 %; benchmarks/pnp_bias.py, with --partner right for the
+paper's pair).
 """
 
 from __future__ import annotations
