@@ -39,7 +39,7 @@ def pct(x) -> str:
 def _faults_pooled(f: dict) -> list[str]:
     """Per method, over every source and every fault that still shows the scene: the false-accept rate of the faulted
     over-epsilon tests against the clean one, and the false accepts that only a fault made."""
-    no_scene = {"black", "white", "grey", "other-place", "other-scene"}
+    from faults import NO_SCENE_FAULTS as no_scene  # benchmarks/faults.py, beside this script
     rows = []
     methods = sorted({m for v in f["per_source"].values() for m in v["summary"]["clean"]})
     for m in methods:
