@@ -81,6 +81,19 @@ def test_undecodable_images_are_typed_for_cli_and_datasets(tmp_path, content):
         dataset_base.read_image(tmp_path / "x.png")
 
 
+def test_a_corrupt_png_gets_our_message_and_nothing_from_libpng(tmp_path, capfd):
+    ok, buf = cv2.imencode(".png", np.random.default_rng(0).integers(0, 255, (40, 50, 3), dtype=np.uint8))
+    good = buf.tobytes()
+    bad_checksum = good[:60] + bytes([good[60] ^ 0xFF]) + good[61:]  # a flipped byte inside the image data
+    for name, content in (("crc.png", bad_checksum), ("cut.png", good[: len(good) // 2])):
+        (tmp_path / name).write_bytes(content)
+        with pytest.raises(ImageFileError, match="corrupt or truncated PNG"):
+            read_image(tmp_path / name)
+    assert "libpng" not in capfd.readouterr().err
+    (tmp_path / "good.png").write_bytes(good)
+    assert read_image(tmp_path / "good.png").shape == (40, 50, 3)
+
+
 def test_missing_image_and_unusable_names(tmp_path):
     for name in (tmp_path / "nope.png", tmp_path / ("a" * 5000 + ".png"), tmp_path):
         with pytest.raises(ImageFileError, match="not found"):

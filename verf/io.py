@@ -80,6 +80,28 @@ def image_to_rgb(raw: np.ndarray, source: str = "image") -> np.ndarray:
     return np.ascontiguousarray(img[:, :, ::-1])  # BGR -> RGB
 
 
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _check_png(p: Path) -> None:
+    """A PNG's chunks and checksums, checked by Pillow before OpenCV decodes it: libpng, inside OpenCV, prints its own
+    error for a corrupt file straight to the process's stderr (past OpenCV's log level), so the user would see
+    "libpng error: ..." before our message."""
+    try:
+        with p.open("rb") as f:
+            if f.read(len(_PNG_SIGNATURE)) != _PNG_SIGNATURE:
+                return
+    except OSError as e:
+        raise ImageFileError(f"cannot read image {p}: {e.strerror or e}") from None
+    from PIL import Image
+
+    try:
+        with Image.open(p) as im:
+            im.verify()
+    except Exception as e:  # Pillow raises OSError, SyntaxError or ValueError for a broken file
+        raise ImageFileError(f"cannot decode image {p}: a corrupt or truncated PNG ({type(e).__name__}: {e})") from None
+
+
 def read_image(path: str | os.PathLike) -> np.ndarray:
     """An image file -> float32 RGB (H, W, 3) in [0, 1]; ImageFileError if missing, undecodable or unsupported."""
     import cv2
@@ -87,6 +109,7 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     p = Path(path)
     if not is_file(p):
         raise ImageFileError(f"image file not found: {p}")
+    _check_png(p)
     level = cv2.utils.logging.getLogLevel()
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # a broken file gets our message, not libpng's
     try:
