@@ -30,11 +30,11 @@ def ceiling(folders: list[Path], design, rows_of) -> dict:
     """
     from sklearn.linear_model import LogisticRegression
 
-    parts = [design(rows_of(f)) for f in folders]
-    X, y = np.vstack([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+    rows = [r for f in folders for r in rows_of(f)]
+    X, y = design(rows)
     in_sample = LogisticRegression(C=100.0, max_iter=5000).fit(X, y)
-    light_ok = (X[:, 1] > 0) & ((X[:, 0] >= 0.5) == y) | (X[:, 1] == 0) & ~y
-    pnp_ok = (X[:, 3] > 0) & ((X[:, 2] >= 0.5) == y) | (X[:, 3] == 0) & ~y
+    # each monitor's own verdict, as the run recorded it ("cannot verify" is not an accept)
+    light_ok, pnp_ok = ((np.array([r[m + ".accepted"] == "True" for r in rows]) == y) for m in ("verf-light", "verf-pnp"))
     return {"folders": [f.name for f in folders], "n": int(len(y)),
             "in_sample_logistic_accuracy": float(np.mean(in_sample.predict(X) == y)),
             "either_monitor_right": float(np.mean(light_ok | pnp_ok)),

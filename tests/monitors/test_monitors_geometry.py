@@ -224,14 +224,15 @@ def test_light_keeps_only_test_pairs_that_fit_the_known_geometry():
     from verf.camera import Intrinsics
     from verf.geometry import essential_from_pose, fundamental_from_essential
     from verf.monitors.light import pairs_fit_known_geometry
+    from verf.poses import invert, make_pose, project
 
     rng = np.random.default_rng(3)
     intr = Intrinsics(fx=400.0, fy=400.0, cx=252.0, cy=189.0, width=504, height=378)
     K = intr.K
     X = np.c_[rng.uniform(-1.5, 1.5, (60, 2)), rng.uniform(2.0, 6.0, 60)]  # in the estimate's camera frame
     R, t = np.eye(3), np.array([-0.2, 0.0, 0.0])  # test_from_est: the test camera 0.2 to the right
-    proj = lambda P: (K @ P.T).T[:, :2] / P[:, 2:3]  # noqa: E731
-    pts, p_test = proj(X), proj((R @ X.T).T + t)
+    pts = project(K, np.eye(4), X)[0]
+    p_test = project(K, invert(make_pose(R, t)), X)[0]  # world = the estimate's frame; (R, t) = test_from_est
     F = fundamental_from_essential(essential_from_pose(R, t / np.linalg.norm(t)), K, K)
     assert pairs_fit_known_geometry(F, R, t, K, pts, p_test, 1.0).all()
 
