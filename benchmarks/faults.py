@@ -278,7 +278,14 @@ def main() -> None:
                     help="draw the figure from an earlier results file and stop")
     args = ap.parse_args()
     if args.plot_only is not None:
-        plot(json.loads(args.plot_only.read_text()), args.figure)
+        try:
+            res = json.loads(args.plot_only.read_text())
+            sources = res["per_source"]
+        except (OSError, ValueError, KeyError, TypeError) as e:
+            ap.error(f"--plot-only needs a results file written by this script: {args.plot_only}: {e}")
+        if not sources:
+            ap.error(f"--plot-only: {args.plot_only} holds no sources")
+        plot(res, args.figure)
         return
 
     from tqdm import tqdm
