@@ -195,10 +195,11 @@ def summarise(rows: list[dict]) -> dict:
 
 def table_markdown(summary: dict) -> str:
     methods = list(next(iter(summary.values())))
-    head = "| fault | " + " | ".join(f"{m} FAR | {m} cannot verify | {m} acc. verified" for m in methods) + " |"
-    sep = "|---|" + "---|---|---|" * len(methods)
+    from verf.evaluation.report import markdown_table
+
+    head = ["fault", *(f"{m} {what}" for m in methods for what in ("FAR", "cannot verify", "acc. verified"))]
     # FAR cells: the rate, then (false accepts under this fault only / clean-frame false accepts this fault avoids)
-    lines = [head, sep]
+    rows = []
     pct = lambda x: "-" if x is None else f"{100 * x:.1f} %"  # noqa: E731
     for fault, per in summary.items():
         cells = []
@@ -209,8 +210,8 @@ def table_markdown(summary: dict) -> str:
                 f" (+{s['false_accepts_not_clean']}/-{s['clean_false_accepts_not_here']})"
             cells += [pct(far) + (" (any)" if fault in NO_SCENE_FAULTS else paired), pct(s["cannot_verify_rate"]),
                       pct(s["accuracy_verified"])]
-        lines.append(f"| {fault} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
+        rows.append([fault, *cells])
+    return "\n".join(markdown_table(head, rows))
 
 
 def bar_check(summary: dict) -> dict:

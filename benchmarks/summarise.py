@@ -8,6 +8,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from verf.evaluation.report import markdown_table
+
 HERE = Path(__file__).parent
 RESULTS = HERE / "results"
 PAPER = {  # docs/protocol.md, the paper's accuracies (1000 tests, 0.5 cut-off)
@@ -26,10 +28,7 @@ def machine_line(m: dict) -> str:
     return f"{m['cpu']}, {m['cores']} cores, GPU: {m.get('gpu') or 'none'}"
 
 
-def table(head: list[str], rows: list[list]) -> list[str]:
-    """A markdown table: the header, its rule and one line per row (cells as they are given)."""
-    return (["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
-            + ["| " + " | ".join(str(c) for c in row) + " |" for row in rows])
+table = markdown_table  # short name for the many tables below
 
 
 def pct(x) -> str:
@@ -68,14 +67,12 @@ def round_two() -> list[str]:
     if r is not None:
         out += ["## Scene tables with this round's monitors", "",
                 "Sensor gate, forward-backward flow, resolution checks, verf-fused. "
-                f"Command per row: `{r['command']}`. {r['note']}", "",
-                "| scene, variant (tests) | method | accuracy | AUROC | ECE | false accepts | false rejects | coverage "
-                "| precision-coverage area |", "|---|---|---|---|---|---|---|---|---|"]
-        for run in r["runs"]:
-            for m, ms in run["summary"].items():
-                out.append(f"| {run['scene']}, {run['variant']} ({ms['n']}) | {m} | {pct(ms['accuracy'])} | "
-                           f"{ms['auroc']:.3f} | {ms['ece']:.3f} | {pct(ms['false_accept_rate'])} | "
-                           f"{pct(ms['false_reject_rate'])} | {pct(ms['coverage'])} | {ms['precision_coverage_auc']:.3f} |")
+                f"Command per row: `{r['command']}`. {r['note']}", ""]
+        out += table(["scene, variant (tests)", "method", "accuracy", "AUROC", "ECE", "false accepts", "false rejects",
+                      "coverage", "precision-coverage area"],
+                     [[f"{run['scene']}, {run['variant']} ({ms['n']})", m, pct(ms["accuracy"]), f"{ms['auroc']:.3f}",
+                       f"{ms['ece']:.3f}", pct(ms["false_accept_rate"]), pct(ms["false_reject_rate"]), pct(ms["coverage"]),
+                       f"{ms['precision_coverage_auc']:.3f}"] for run in r["runs"] for m, ms in run["summary"].items()])
         out += [f"Machine: {machine_line(r['machine'])}.", ""]
     fe = load("fused_eval.json")
     if fe is not None:
@@ -83,13 +80,12 @@ def round_two() -> list[str]:
         out += ["## verf-fused: fitted on the built-in scenes, scored on scenes it never saw", "",
                 f"Command: `{fe['command']}`  ", f"Machine: {machine_line(fe['machine'])}", "",
                 f"Fitted on {', '.join(cal['fitted_on'])} ({cal['n_calibration']} tests; half fit the logistic model, "
-                f"half set the conformal threshold {cal['conformal_threshold']:.4f} at alpha {cal['alpha']:g}).", "",
-                "| run folder | role | tests | accuracy | AUROC | ECE | Brier | false accepts (0.5) | false accepts "
-                "(conformal) | positives accepted (conformal) |", "|---|---|---|---|---|---|---|---|---|---|"]
-        for name, r in fe["folders"].items():
-            out.append(f"| {name} | {r['role']} | {r['n']} | {pct(r['accuracy'])} | {r['auroc']:.3f} | {r['ece']:.3f} | "
-                       f"{r['brier']:.3f} | {pct(r['false_accept_rate'])} | {pct(r['conformal_false_accept_rate'])} | "
-                       f"{pct(r['conformal_accept_rate_of_positives'])} |")
+                f"half set the conformal threshold {cal['conformal_threshold']:.4f} at alpha {cal['alpha']:g}).", ""]
+        out += table(["run folder", "role", "tests", "accuracy", "AUROC", "ECE", "Brier", "false accepts (0.5)",
+                      "false accepts (conformal)", "positives accepted (conformal)"],
+                     [[name, r["role"], r["n"], pct(r["accuracy"]), f"{r['auroc']:.3f}", f"{r['ece']:.3f}",
+                       f"{r['brier']:.3f}", pct(r["false_accept_rate"]), pct(r["conformal_false_accept_rate"]),
+                       pct(r["conformal_accept_rate_of_positives"])] for name, r in fe["folders"].items()])
         out.append("")
         c = fe.get("ceiling")
         if c is not None:
@@ -124,26 +120,27 @@ def round_two() -> list[str]:
         c = z["counts"]
         out += ["## Fuzzing the public boundary", "", f"Command: `{z['command']}`  ",
                 f"Machine: {machine_line(z['machine'])}; {z['seconds'] / 60:.0f} min; "
-                f"{z['examples_total']} examples ({z['monitor_check_calls']} monitor checks), complete: {z['complete']}", "",
-                "| untyped exceptions | non-finite numbers in a verdict | broken invariants | constant frames accepted "
-                "| CLI tracebacks |", "|---|---|---|---|---|",
-                f"| {c['untyped_exceptions']} | {c['non_finite_verdicts']} | {c['invariant_violations']} | "
-                f"{c['constant_frame_accepts']} | {c['cli_tracebacks']} |", ""]
+                f"{z['examples_total']} examples ({z['monitor_check_calls']} monitor checks), complete: {z['complete']}", ""]
+        out += table(["untyped exceptions", "non-finite numbers in a verdict", "broken invariants",
+                      "constant frames accepted", "CLI tracebacks"],
+                     [[c["untyped_exceptions"], c["non_finite_verdicts"], c["invariant_violations"],
+                       c["constant_frame_accepts"], c["cli_tracebacks"]]]) + [""]
         out += [f"CLI processes with an unexpected exit: {c.get('cli_bad_exit', 0)}. "
                 + (f"Commit: {z['commit']}. " if z.get("commit") else "") + (z.get("note") or ""), ""]
     d = load("drift_runs.json")
     if d is not None:
         out += ["## Monitoring a run: built-in drift runs", "", f"Command: `{d['command']}`  ",
-                f"Machine: {machine_line(d['machine'])}", "",
-                "| run | frames | bad spans (peak error) | detection delay | frames to clear | false alarms per 100 "
-                "frames under 0.8 eps | missed | dropout reported blind | bar |", "|---|---|---|---|---|---|---|---|---|"]
+                f"Machine: {machine_line(d['machine'])}", ""]
+        rows = []
         for name, run in d["runs"].items():
             sc = run["score"]
             spans = ", ".join(f"{b['first_frame']}-{b['last_frame']} ({b['peak_error_over_epsilon']:.2f} eps)"
                               for b in sc["bad_spans"])
-            out.append(f"| {name} | {run['frames']} | {spans} | {sc['detection_delay_frames']} | {sc['frames_to_clear']} "
-                       f"| {sc['false_alarms_per_100_frames']:.1f} | {sc['missed_spans']} | "
-                       f"{sc['dropout']['reported_blind']} | {'passed' if run['bar']['passed'] else 'failed'} |")
+            rows.append([name, run["frames"], spans, sc["detection_delay_frames"], sc["frames_to_clear"],
+                         f"{sc['false_alarms_per_100_frames']:.1f}", sc["missed_spans"], sc["dropout"]["reported_blind"],
+                         "passed" if run["bar"]["passed"] else "failed"])
+        out += table(["run", "frames", "bad spans (peak error)", "detection delay", "frames to clear",
+                      "false alarms per 100 frames under 0.8 eps", "missed", "dropout reported blind", "bar"], rows)
         out += ["", "![room-drift](results/figures/room-drift_timeline.png)", "",
                 "![terrain-drift](results/figures/terrain-drift_timeline.png)", ""]
     g = load("gaussians_render.json")
@@ -151,11 +148,11 @@ def round_two() -> list[str]:
         out += ["## Gaussian-splat maps", "", f"Render time, command: `{g['command']}`  ",
                 *[f"Rows merged in by: `{mr['command']}` (load average {', '.join(f'{x:.1f}' for x in mr['load_average_at_start'])} "
                   f"at its start)  " for mr in g.get("merged_runs", [])],
-                f"Machine: {machine_line(g['machine'])} (shared with other jobs while it ran)", "",
-                "| Gaussians | threads | median (s) | peak memory (MB) | load average (1, 5, 15 min) |", "|---|---|---|---|---|"]
-        for x in g["renders"]:
-            la = ", ".join(f"{v:.1f}" for v in x["load_average"]) if "load_average" in x else "-"
-            out.append(f"| {x['gaussians']} | {x['threads']} | {x['median_s']:.2f} | {x['peak_rss_mb']:.0f} | {la} |")
+                f"Machine: {machine_line(g['machine'])} (shared with other jobs while it ran)", ""]
+        out += table(["Gaussians", "threads", "median (s)", "peak memory (MB)", "load average (1, 5, 15 min)"],
+                     [[x["gaussians"], x["threads"], f"{x['median_s']:.2f}", f"{x['peak_rss_mb']:.0f}",
+                       ", ".join(f"{v:.1f}" for v in x["load_average"]) if "load_average" in x else "-"]
+                      for x in g["renders"]])
         v = g.get("verf_light_check_300k")
         if v:
             out += ["", f"A full VERF-Light check with {v['gaussians']} Gaussians: median {v['median_s']:.2f} s."]
@@ -168,10 +165,8 @@ def round_two() -> list[str]:
                     "At the scenes' true poses: dense DIS flow from the mesh-map render to the splat render at good "
                     "features (the mesh map's own flow to the sensor image beside it), photometric error, mean gradient, "
                     "and VERF-Light at the truth and at 0.7 epsilon from it (sensor images as in the protocol).", "",
-                    f"Commands: `{diag['before']['command']}`; `{diag['after']['command']}`", "",
-                    "| scene | map | Gaussians | median flow mesh->splat (px) | median vector (px) | splat->sensor (px) "
-                    "| mesh->sensor (px) | MAE | grad splat / mesh | VERF-Light correct at 0 / 0.7 eps "
-                    "| rotation found at truth (deg) |", "|---|---|---|---|---|---|---|---|---|---|---|"]
+                    f"Commands: `{diag['before']['command']}`; `{diag['after']['command']}`", ""]
+            rows = []
             for tag, d in diag.items():
                 for scene, r in d["scenes"].items():
                     sm = r["summary"]
@@ -179,10 +174,13 @@ def round_two() -> list[str]:
                     lc = " / ".join(f"{mon[k]['light_correct'] * 100:.0f} %" for k in ("0eps", "0.7eps") if k in mon)
                     rot = mon.get("0eps", {}).get("light_est_rotation_deg", float("nan"))
                     vec = ", ".join(f"{x:+.2f}" for x in sm["mesh_to_splat_median_vec_px"])
-                    out.append(f"| {scene} | {tag} | {r['gaussians']} | {sm['mesh_to_splat_median_mag_px']:.2f} | ({vec}) "
-                               f"| {sm['splat_to_sensor_median_mag_px']:.2f} | {sm['mesh_to_sensor_median_mag_px']:.2f} "
-                               f"| {sm['photometric_mae']:.3f} | {sm['grad_mean']['splat']:.2f} / {sm['grad_mean']['mesh']:.2f} "
-                               f"| {lc} | {rot:.2f} |")
+                    rows.append([scene, tag, r["gaussians"], f"{sm['mesh_to_splat_median_mag_px']:.2f}", f"({vec})",
+                                 f"{sm['splat_to_sensor_median_mag_px']:.2f}", f"{sm['mesh_to_sensor_median_mag_px']:.2f}",
+                                 f"{sm['photometric_mae']:.3f}",
+                                 f"{sm['grad_mean']['splat']:.2f} / {sm['grad_mean']['mesh']:.2f}", lc, f"{rot:.2f}"])
+            out += table(["scene", "map", "Gaussians", "median flow mesh->splat (px)", "median vector (px)",
+                          "splat->sensor (px)", "mesh->sensor (px)", "MAE", "grad splat / mesh",
+                          "VERF-Light correct at 0 / 0.7 eps", "rotation found at truth (deg)"], rows)
             out.append("")
         for scene in ("room", "terrain"):
             t = load(f"gaussians/{scene}_splat_results.json")
@@ -196,21 +194,19 @@ def round_two() -> list[str]:
         sm = mc["summary"]
         out += ["## Mutation check", "", f"Command: `{mc['command']}` (complete: {mc['complete']})", "",
                 f"Mutations killed by the new tests: {sm['new']['killed']} of {sm['new']['applied']}; by the tests "
-                f"before this round: {sm['existing']['killed']} of {sm['existing']['applied']}.", "",
-                "| mutation | where | killed (new tests) | killed (earlier tests) |", "|---|---|---|---|"]
-        for m in mc["mutations"]:
-            if m.get("status") != "applied":
-                continue
-            out.append(f"| {m['name']}: {m['what']} | {m['file']} | {m['new']['killed']} | {m['existing']['killed']} |")
+                f"before this round: {sm['existing']['killed']} of {sm['existing']['applied']}.", ""]
+        out += table(["mutation", "where", "killed (new tests)", "killed (earlier tests)"],
+                     [[f"{m['name']}: {m['what']}", m["file"], m["new"]["killed"], m["existing"]["killed"]]
+                      for m in mc["mutations"] if m.get("status") == "applied"])
         out.append("")
     lat = load("latency.json")
     if lat is not None and "own_work_in_dis_flows" in lat:
         out += ["## Latency as a ratio to one DIS flow", "", f"Command: `{lat['command']}`  ",
                 f"Machine: {machine_line(lat['machine'])}", "",
-                f"One bare DIS-medium flow in the same run: {lat['bare_dis_medium_flow']['median_ms']:.1f} ms (median).", "",
-                "| method | own work (median ms) | in DIS flows |", "|---|---|---|"]
-        for m, ratio in lat["own_work_in_dis_flows"].items():
-            out.append(f"| {m} | {lat['per_method'][m]['monitor']['median_ms']:.1f} | {ratio:.2f} |")
+                f"One bare DIS-medium flow in the same run: {lat['bare_dis_medium_flow']['median_ms']:.1f} ms (median).", ""]
+        out += table(["method", "own work (median ms)", "in DIS flows"],
+                     [[m, f"{lat['per_method'][m]['monitor']['median_ms']:.1f}", f"{ratio:.2f}"]
+                      for m, ratio in lat["own_work_in_dis_flows"].items()])
         out.append("")
     return out
 
@@ -226,17 +222,15 @@ def mpi_check_time() -> list[str]:
            f"{r['opencv_threads']}; 1-minute load average {lb:.2f} before, {la:.2f} after (2 cores)", "",
            f"Map `{r['map']}`: {r['map_planes']} planes, {r['map_color_groups']} colour groups, textures "
            f"{r['map_texture'][1]}x{r['map_texture'][0]}; {r['repeats']} protocol tests at the held-out views "
-           f"{r['held_out_views']}, {r['image_size_hw'][1]}x{r['image_size_hw'][0]}.", "",
-           "| what | median (ms) | p95 (ms) |", "|---|---|---|",
-           f"| render (`MPIMap.render`, CPU path) | {r['render']['median_ms']:.1f} | {r['render']['p95_ms']:.1f} |",
-           f"| render, torch reference path (`render_reference`) | {r['render_reference']['median_ms']:.1f} | "
-           f"{r['render_reference']['p95_ms']:.1f} |",
-           f"| one bare DIS-medium flow | {r['bare_dis_medium_flow']['median_ms']:.1f} | "
-           f"{r['bare_dis_medium_flow']['p95_ms']:.1f} |"]
+           f"{r['held_out_views']}, {r['image_size_hw'][1]}x{r['image_size_hw'][0]}.", ""]
+    timed = [("render (`MPIMap.render`, CPU path)", r["render"]),
+             ("render, torch reference path (`render_reference`)", r["render_reference"]),
+             ("one bare DIS-medium flow", r["bare_dis_medium_flow"])]
     for m, x in r["per_method"].items():
-        out.append(f"| {m}: full check | {x['check']['median_ms']:.1f} | {x['check']['p95_ms']:.1f} |")
-        out.append(f"| {m}: of which renders | {x['render_in_check']['median_ms']:.1f} | {x['render_in_check']['p95_ms']:.1f} |")
-        out.append(f"| {m}: of which own work | {x['own_work']['median_ms']:.1f} | {x['own_work']['p95_ms']:.1f} |")
+        timed += [(f"{m}: full check", x["check"]), (f"{m}: of which renders", x["render_in_check"]),
+                  (f"{m}: of which own work", x["own_work"])]
+    out += table(["what", "median (ms)", "p95 (ms)"],
+                 [[what, f"{st['median_ms']:.1f}", f"{st['p95_ms']:.1f}"] for what, st in timed])
     out += ["", f"Render speed-up over the torch path: {r['render_speedup']:.1f}x; largest pixel difference between the "
             f"two over these renders: {r['render_max_abs_diff_to_reference']:.1e}. A full check in DIS flows: "
             + ", ".join(f"{m} {x['check_in_dis_flows']:.1f}" for m, x in r["per_method"].items())
@@ -284,24 +278,21 @@ def round_three() -> list[str]:
         for name, r in levers:
             if not r:
                 continue
-            out += [f"**{name}**: `{r['command']}`, load {r['load'][0]:.1f}", "",
-                    "| setting | render->sensor ms | median / p90 error px | render->render ms | median / p90 error px |",
-                    "|---|---|---|---|---|"]
-            for k, v in r["table"].items():
-                out.append(f"| {k} | {v['sensor_ms']:.1f} | {v['sensor_err_median_px']:.3f} / {v['sensor_err_p90_px']:.2f} | "
-                           f"{v['render_ms']:.1f} | {v['render_err_median_px']:.3f} / {v['render_err_p90_px']:.2f} |")
+            out += [f"**{name}**: `{r['command']}`, load {r['load'][0]:.1f}", ""]
+            out += table(["setting", "render->sensor ms", "median / p90 error px", "render->render ms",
+                          "median / p90 error px"],
+                         [[k, f"{v['sensor_ms']:.1f}", f"{v['sensor_err_median_px']:.3f} / {v['sensor_err_p90_px']:.2f}",
+                           f"{v['render_ms']:.1f}", f"{v['render_err_median_px']:.3f} / {v['render_err_p90_px']:.2f}"]
+                          for k, v in r["table"].items()])
             out.append("")
     ab = load("flow_settings_ab.json")
     if ab:
         out += ["## Flow settings A/B (paired tests)", "", f"Command: `{ab['command']}` (runs: `benchmarks/flow_settings_ab.py run ...`)", ""]
         out += [f"- **{k}**: {v}" for k, v in ab["settings"].items()] + [""]
         settings = [k for k in ab["settings"] if any(k in ms for vs in ab["table"].values() for m in vs.values() for ms in m.values())]
-        out += ["| source | variant | method | " + " | ".join(settings) + " |", "|---|---|---|" + "---|" * len(settings)]
-        for source, vs in ab["table"].items():
-            for variant, ms in vs.items():
-                for m, st in ms.items():
-                    out.append(f"| {source} | {variant} | {m} | " + " | ".join(
-                        f"{100 * st[k]['accuracy']:.1f} %" if k in st else "-" for k in settings) + " |")
+        out += table(["source", "variant", "method", *settings],
+                     [[source, variant, m, *(f"{100 * st[k]['accuracy']:.1f} %" if k in st else "-" for k in settings)]
+                      for source, vs in ab["table"].items() for variant, ms in vs.items() for m, st in ms.items()])
         out.append("")
         for k in settings[1:]:
             f = [x for x in ab["flips"] if x["setting"] == k]
@@ -313,13 +304,12 @@ def round_three() -> list[str]:
                            + " epsilon.")
         out.append("")
         if ab.get("pnp_offset_bias"):
-            out += ["VERF-PnP's offset, " + ab["pnp_offset_bias_definition"] + ":", "",
-                    "| run | variant | median relative error | near epsilon | median absolute relative error |", "|---|---|---|---|---|"]
-            for run, vs in sorted(ab["pnp_offset_bias"].items()):
-                for variant, b in vs.items():
-                    out.append(f"| {run} | {variant} | {100 * b['median_relative_error']:+.2f} % | "
-                               f"{100 * b['median_relative_error_near_epsilon']:+.2f} % ({b['n_near']}) | "
-                               f"{100 * b['median_abs_relative_error']:.2f} % |")
+            out += ["VERF-PnP's offset, " + ab["pnp_offset_bias_definition"] + ":", ""]
+            out += table(["run", "variant", "median relative error", "near epsilon", "median absolute relative error"],
+                         [[run, variant, f"{100 * b['median_relative_error']:+.2f} %",
+                           f"{100 * b['median_relative_error_near_epsilon']:+.2f} % ({b['n_near']})",
+                           f"{100 * b['median_abs_relative_error']:.2f} %"]
+                          for run, vs in sorted(ab["pnp_offset_bias"].items()) for variant, b in vs.items()])
             out.append("")
     es = [(n, load(f"essential_study_{n}.json")) for n in ("room", "fern", "room_rotation_test", "fern_rotation_test",
                                                            "fern_depth_rotation")]
@@ -431,20 +421,18 @@ def main() -> None:
     alt = load("altitude.json")
     if alt:
         out += ["## Altitude experiment (terrain, fixed 15 m error, epsilon 40 m)", "", f"Command: `{alt['command']}`  ",
-                f"Machine: {machine_line(alt['machine'])}", "", "Fraction accepted (all estimates are correct):", "",
-                "| method | " + " | ".join(next(iter(alt["accept_rate_by_altitude"].values())).keys()) + " |",
-                "|---|" + "---|" * len(next(iter(alt["accept_rate_by_altitude"].values())))]
-        for m, s in alt["accept_rate_by_altitude"].items():
-            out.append(f"| {m} | " + " | ".join(f"{100 * x:.0f} %" for x in s.values()) + " |")
+                f"Machine: {machine_line(alt['machine'])}", "", "Fraction accepted (all estimates are correct):", ""]
+        by_alt = alt["accept_rate_by_altitude"]
+        out += table(["method", *next(iter(by_alt.values())).keys()],
+                     [[m, *(f"{100 * x:.0f} %" for x in s.values())] for m, s in by_alt.items()])
         out += ["", "![altitude](results/altitude.png)", ""]
     lat = load("latency.json")
     if lat:
         out += ["## Latency (one check at 504x378, default flow)", "", f"Command: `{lat['command']}`  ",
-                f"Machine: {machine_line(lat['machine'])}, OpenCV threads {lat['opencv_threads']}", "",
-                "| method | stage | median (ms) | p95 (ms) |", "|---|---|---|---|"]
-        for m, st in lat["per_method"].items():
-            for k, s in st.items():
-                out.append(f"| {m} | {k} | {s['median_ms']:.1f} | {s['p95_ms']:.1f} |")
+                f"Machine: {machine_line(lat['machine'])}, OpenCV threads {lat['opencv_threads']}", ""]
+        out += table(["method", "stage", "median (ms)", "p95 (ms)"],
+                     [[m, k, f"{s['median_ms']:.1f}", f"{s['p95_ms']:.1f}"]
+                      for m, st in lat["per_method"].items() for k, s in st.items()])
         out += ["", "'monitor' is everything but map rendering (target: at most 60 ms per check).", ""]
     for name, title in (("flow_backends.json", "Flow backends"), ("geometry_solvers.json", "Geometry solvers")):
         r = load(name)
@@ -455,13 +443,13 @@ def main() -> None:
     if mq:
         rt = load("map_render_time.json")
         out += ["## Learned maps (MPI) on LLFF, held-out views (index % 8 == 0)", "", f"Command: `python benchmarks/{mq['command']}`  ",
-                f"Machine: {mq['machine']['cpu']}, torch threads {mq['machine']['torch_threads']}, device {mq['machine']['device']}", "",
-                "| scene | views (train) | fit | held-out PSNR | render (fit run) | render (quiet) | flow photo->render median | p90 |",
-                "|---|---|---|---|---|---|---|---|"]
-        for name, v in mq["scenes"].items():
-            quiet = f"{rt['render'][name]['median_s']:.2f} s" if rt and name in rt["render"] else "-"
-            out.append(f"| {name} | {v['views']} ({v['train_views']}) | {v['fit_s'] / 60:.1f} min | {v['heldout_psnr']:.2f} dB | "
-                       f"{v['render_s_median']:.2f} s | {quiet} | {v['flow_px_median']:.2f} px | {v['flow_px_p90']:.2f} px |")
+                f"Machine: {mq['machine']['cpu']}, torch threads {mq['machine']['torch_threads']}, device {mq['machine']['device']}", ""]
+        out += table(["scene", "views (train)", "fit", "held-out PSNR", "render (fit run)", "render (quiet)",
+                      "flow photo->render median", "p90"],
+                     [[name, f"{v['views']} ({v['train_views']})", f"{v['fit_s'] / 60:.1f} min", f"{v['heldout_psnr']:.2f} dB",
+                       f"{v['render_s_median']:.2f} s",
+                       f"{rt['render'][name]['median_s']:.2f} s" if rt and name in rt["render"] else "-",
+                       f"{v['flow_px_median']:.2f} px", f"{v['flow_px_p90']:.2f} px"] for name, v in mq["scenes"].items()])
         out += ["", f"Mean held-out PSNR: {mq['mean_heldout_psnr']:.2f} dB. 'render (fit run)' was timed while other benchmark "
                 "jobs shared the two cores; 'render (quiet)' is `benchmarks/map_render_time.py`." if rt else "", ""]
     for name in sorted(RESULTS.glob("llff_*.json")):

@@ -9,7 +9,7 @@ import numpy as np
 
 from verf.evaluation.machine import machine_info
 from verf.evaluation.protocol import TestCase
-from verf.evaluation.report import COLOURS, PRETTY, methods_in, run_folder, write_csv, write_json
+from verf.evaluation.report import COLOURS, PRETTY, markdown_table, methods_in, run_folder, write_csv, write_json
 from verf.evaluation.runner import MonitorSet, TestResult, run_tests
 from verf.evaluation.sources import SceneSource
 from verf.poses import make_pose
@@ -71,11 +71,9 @@ def altitude_experiment(out: str | Path, error_m: float = 15.0, seed: int = 0, w
                     "accept_rate_by_altitude": summary, "rows": [r.to_jsonable() for r in rows]}, tmp / "results.json")
         lines = ["# Altitude experiment (terrain scene)", "", f"Command: `{command}`", "",
                  f"Every one of the {len(rows)} ascent views, estimate displaced {error_m:g} m in a random direction, "
-                 f"epsilon {scene.epsilon:g} m: every estimate is correct, so the right answer is always 'accept'.", "",
-                 "| method | " + " | ".join(summary[next(iter(summary))].keys()) + " |",
-                 "|---|" + "---|" * len(summary[next(iter(summary))])]
-        for m, s in summary.items():
-            lines.append(f"| {PRETTY.get(m, m)} | " + " | ".join(f"{100 * v:.0f} %" for v in s.values()) + " |")
+                 f"epsilon {scene.epsilon:g} m: every estimate is correct, so the right answer is always 'accept'.", ""]
+        lines += markdown_table(["method", *summary[next(iter(summary))]],
+                                [[PRETTY.get(m, m), *(f"{100 * v:.0f} %" for v in s.values())] for m, s in summary.items()])
         lines += ["", "Fraction of estimates accepted per altitude band.", "", "![altitude](altitude.png)", ""]
         (tmp / "report.md").write_text("\n".join(lines))
     return summary

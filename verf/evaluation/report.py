@@ -12,7 +12,7 @@ import os
 import shutil
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -66,24 +66,28 @@ def summarise_rows(results: Sequence[TestResult]) -> dict:
     return out
 
 
+def markdown_table(head: Sequence[object], rows: Iterable[Sequence[object]]) -> list[str]:
+    """The lines of a Markdown table (every table in reports, RESULTS.md and the benchmarks goes through here)."""
+    return (["| " + " | ".join(str(c) for c in head) + " |", "|" + "---|" * len(head)]
+            + ["| " + " | ".join(str(c) for c in row) + " |" for row in rows])
+
+
 def table_markdown(summary: dict) -> str:
+    """The paper's table (confusion counts, accuracy) with the calibration and coverage rows, one column a method."""
     methods = list(summary)
     pos = next(iter(summary.values()))["positives"]
     neg = next(iter(summary.values()))["n"] - pos
-    head = "| | " + " | ".join(PRETTY.get(m, m) for m in methods) + " |"
-    lines = [head, "|---|" + "---|" * len(methods)]
-    rows = [("True Positives (%d)" % pos, "tp"), ("True Negatives (%d)" % neg, "tn"), ("False Positives", "fp"),
-            ("False Negatives", "fn")]
-    for label, k in rows:
-        lines.append(f"| {label} | " + " | ".join(str(summary[m][k]) for m in methods) + " |")
-    lines.append("| **Accuracy** | " + " | ".join(f"**{100 * summary[m]['accuracy']:.1f} %**" for m in methods) + " |")
+    rows = [[label, *(summary[m][k] for m in methods)]
+            for label, k in (("True Positives (%d)" % pos, "tp"), ("True Negatives (%d)" % neg, "tn"),
+                             ("False Positives", "fp"), ("False Negatives", "fn"))]
+    rows.append(["**Accuracy**", *(f"**{100 * summary[m]['accuracy']:.1f} %**" for m in methods)])
     for label, k, fmt in (("AUROC", "auroc", "{:.3f}"), ("ECE (10 bins)", "ece", "{:.3f}"), ("Brier", "brier", "{:.3f}"),
                           ("false-accept rate", "false_accept_rate", "{:.1%}"),
                           ("false-reject rate", "false_reject_rate", "{:.1%}"), ("cannot verify", "unverified", "{}"),
                           ("coverage", "coverage", "{:.1%}"),
                           ("precision-coverage area", "precision_coverage_auc", "{:.3f}")):
-        lines.append(f"| {label} | " + " | ".join(fmt.format(summary[m][k]) for m in methods) + " |")
-    return "\n".join(lines)
+        rows.append([label, *(fmt.format(summary[m][k]) for m in methods)])
+    return "\n".join(markdown_table(["", *(PRETTY.get(m, m) for m in methods)], rows))
 
 
 def table_text(summary: dict) -> str:
@@ -102,12 +106,9 @@ def table_text(summary: dict) -> str:
 
 
 def latency_markdown(summary: dict) -> str:
-    lines = ["| method | stage | median (ms) | p95 (ms) |", "|---|---|---|---|"]
-    for m, s in summary.items():
-        for st in ("render", "flow", "geometry", "monitor", "total"):
-            l = s["latency"][st]
-            lines.append(f"| {PRETTY.get(m, m)} | {st} | {l['median_ms']:.1f} | {l['p95_ms']:.1f} |")
-    return "\n".join(lines)
+    rows = [[PRETTY.get(m, m), st, f"{s['latency'][st]['median_ms']:.1f}", f"{s['latency'][st]['p95_ms']:.1f}"]
+            for m, s in summary.items() for st in ("render", "flow", "geometry", "monitor", "total")]
+    return "\n".join(markdown_table(["method", "stage", "median (ms)", "p95 (ms)"], rows))
 
 
 def short_units(units: str) -> str:
