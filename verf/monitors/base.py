@@ -36,6 +36,10 @@ class StageTimes:
         """The times of two pieces of work done one after the other."""
         return StageTimes(**{k: getattr(self, k) + getattr(other, k) for k in vars(self)})
 
+    def __mul__(self, k: float) -> "StageTimes":
+        """These times k times over (work counted by k monitors)."""
+        return StageTimes(**{name: getattr(self, name) * k for name in vars(self)})
+
     def __sub__(self, other: "StageTimes") -> "StageTimes":
         """These times without ``other``'s, which they include (a shared observation counted twice)."""
         return StageTimes(**{k: max(getattr(self, k) - getattr(other, k), 0.0) for k in vars(self)})

@@ -129,11 +129,10 @@ class VerfFused:
         one), is counted once, and so is the work they reused from it (the map-depth pose).
         """
         once = StageTimes()
-        if shared is not None:  # the observation and the work both monitors reused from it (the map-depth pose)
-            once = shared.times
-            for reused in shared.shared.values():  # SharedWork pieces, counted by each monitor that used them
-                for _ in range(reused.uses - 1):
-                    once = once + reused.times
+        if shared is not None:  # the observation, and the SharedWork pieces reused from it (the map-depth pose),
+            once = shared.times  # which every monitor that used them counts
+            for reused in shared.shared.values():
+                once = once + reused.times * (reused.uses - 1)
         times = light.times + pnp.times - once
         if not light.verified and not pnp.verified:
             return unverified(self.name, light.epsilon, f"neither monitor could verify (verf-light: {light.reason}; "
