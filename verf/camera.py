@@ -20,7 +20,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from verf.errors import InvalidImageError, InvalidInputError
+from verf.errors import InvalidImageError, InvalidInputError, real_array
 
 MIN_SIZE = 8
 """Smallest image side, pixels (flow and features need a few pixels)."""
@@ -148,17 +148,7 @@ class Intrinsics:
     @classmethod
     def from_K(cls, K: np.ndarray, width: int, height: int) -> "Intrinsics":
         """From a 3x3 calibration matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] and the image size."""
-        try:
-            M = np.asarray(K)
-        except (TypeError, ValueError, RecursionError):
-            raise InvalidInputError(f"K must be a 3x3 numeric matrix, got {type(K).__name__}") from None
-        if M.dtype.kind not in "iuf":
-            raise InvalidInputError(f"K must hold real numbers, got dtype {M.dtype}")
-        if M.shape != (3, 3):
-            raise InvalidInputError(f"K must be 3x3, got shape {M.shape}")
-        M = M.astype(np.float64)
-        if not np.all(np.isfinite(M)):
-            raise InvalidInputError("K contains NaN or infinite values")
+        M = real_array(K, "K (a 3x3 calibration matrix)", shape=(3, 3))
         if abs(M[0, 1]) > 1e-9 or abs(M[1, 0]) > 1e-9 or abs(M[2, 0]) > 1e-9 or abs(M[2, 1]) > 1e-9 \
                 or abs(M[2, 2] - 1) > 1e-9:
             raise InvalidInputError("K must be [[fx,0,cx],[0,fy,cy],[0,0,1]] (no skew, last row 0 0 1)")

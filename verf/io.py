@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from verf.camera import Intrinsics
-from verf.errors import ImageFileError, InvalidInputError, MapLoadError
+from verf.errors import ImageFileError, InvalidInputError, MapLoadError, real_array
 from verf.maps.base import SceneMap
 from verf.poses import check_pose
 
@@ -174,13 +174,7 @@ def _numbers(obj: object, what: str) -> np.ndarray:
             raise InvalidInputError(f"{what} must hold only numbers in a 4x4 list (no true/false, a few dozen values)")
         if isinstance(item, list):
             stack.extend(item)
-    try:
-        M = np.asarray(obj)
-    except (ValueError, TypeError, RecursionError, OverflowError):
-        raise InvalidInputError(f"{what} must be a (nested) list of numbers") from None
-    if M.dtype.kind not in "iuf":
-        raise InvalidInputError(f"{what} must hold only numbers, got {M.dtype} values (bool, text, null or ragged rows)")
-    return M.astype(np.float64)
+    return real_array(obj, f"{what} (only numbers in nested lists: no true/false, text, null or ragged rows)", finite=False)
 
 
 def read_pose(path_or_text: str | os.PathLike) -> np.ndarray:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from verf.errors import InvalidInputError, InvalidPoseError
+from verf.errors import InvalidInputError, InvalidPoseError, real_array
 
 ROTATION_TOLERANCE = 1e-4
 """Largest allowed deviation of R^T R from I (and of det R from 1)."""
@@ -31,19 +31,7 @@ def check_pose(pose: object, name: str = "pose") -> np.ndarray:
     Raises InvalidPoseError for a wrong shape, non-finite entries, a bottom row
     other than [0, 0, 0, 1], or a rotation block that is not a rotation.
     """
-    try:
-        raw = np.asarray(pose)
-    except (TypeError, ValueError, RecursionError, OverflowError):
-        raise InvalidPoseError(f"{name} must be a 4x4 numeric matrix, got {type(pose).__name__}") from None
-    if raw.dtype.kind not in "iuf":
-        raise InvalidPoseError(
-            f"{name} must be a 4x4 matrix of real numbers, got {type(pose).__name__} of dtype {raw.dtype}"
-        )
-    if raw.shape != (4, 4):
-        raise InvalidPoseError(f"{name} must be a 4x4 world_from_cam matrix, got shape {raw.shape}")
-    T = raw.astype(np.float64)
-    if not np.all(np.isfinite(T)):
-        raise InvalidPoseError(f"{name} contains NaN or infinite values")
+    T = real_array(pose, f"{name} (a 4x4 world_from_cam matrix)", InvalidPoseError, shape=(4, 4))
     if np.abs(T[:3, 3]).max() > MAX_TRANSLATION:
         raise InvalidPoseError(
             f"{name} translation {T[:3, 3].tolist()} is beyond +-{MAX_TRANSLATION:g} map units; renderers work in "

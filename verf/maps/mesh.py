@@ -25,7 +25,7 @@ import numba
 import numpy as np
 
 from verf.camera import Intrinsics, pixel_grid, real_number
-from verf.errors import InvalidInputError, MapLoadError
+from verf.errors import InvalidInputError, MapLoadError, real_array
 from verf.poses import check_pose
 
 
@@ -63,7 +63,7 @@ class TexturedMesh:
 
     def __post_init__(self) -> None:
         """Validate every field (InvalidInputError naming it) and normalise dtypes; a mesh that passes renders."""
-        self.vertices = _real_array(self.vertices, "vertices")
+        self.vertices = real_array(self.vertices, "vertices")
         if self.vertices.ndim != 2 or self.vertices.shape[1] != 3 or len(self.vertices) < 3:
             raise InvalidInputError(f"vertices must be (V, 3) with V >= 3, got {self.vertices.shape}")
         if np.abs(self.vertices).max() > MAX_COORDINATE:
@@ -82,12 +82,12 @@ class TexturedMesh:
                 f"{len(self.vertices)} vertices)"
             )
         F = len(self.faces)
-        self.face_albedo = _real_array(self.face_albedo, "face_albedo").astype(np.float32)
+        self.face_albedo = real_array(self.face_albedo, "face_albedo").astype(np.float32)
         if self.face_albedo.shape != (F, 3):
             raise InvalidInputError(f"face_albedo must be (F, 3) = ({F}, 3), one RGB per face; got {self.face_albedo.shape}")
         if self.face_albedo.min() < 0.0 or self.face_albedo.max() > 1.0:
             raise InvalidInputError("face_albedo must lie in [0, 1]")
-        self.texture = _real_array(self.texture, "texture").astype(np.float32)
+        self.texture = real_array(self.texture, "texture").astype(np.float32)
         t = self.texture.shape
         if self.texture.ndim != 3 or t[2] != 3 or t[0] != t[1] or t[0] < 2 or t[0] > 32767:
             raise InvalidInputError(f"texture must be a square (T, T, 3) RGB tile with 2 <= T <= 32767, got {t}")
@@ -102,25 +102,25 @@ class TexturedMesh:
                 raise InvalidInputError(f"layers[{i}].texels_per_unit must be in [1e-9, 1e9] texels per unit, got {tpu!r}")
             real_number(layer.weight, f"layers[{i}].weight")
             real_number(layer.rotation_deg, f"layers[{i}].rotation_deg")
-            off = _real_array(layer.offset, f"layers[{i}].offset")
+            off = real_array(layer.offset, f"layers[{i}].offset")
             if off.shape != (2,):
                 raise InvalidInputError(f"layers[{i}].offset must be 2 numbers, got shape {off.shape}")
         self.layers = layers
         if self.face_texture_offset is None:
             self.face_texture_offset = np.zeros((F, 2))
-        self.face_texture_offset = _real_array(self.face_texture_offset, "face_texture_offset")
+        self.face_texture_offset = real_array(self.face_texture_offset, "face_texture_offset")
         if self.face_texture_offset.shape != (F, 2):
             raise InvalidInputError(
                 f"face_texture_offset must be (F, 2) = ({F}, 2), got {self.face_texture_offset.shape}"
             )
-        light = _real_array(self.light_dir, "light_dir")
+        light = real_array(self.light_dir, "light_dir")
         if light.shape != (3,) or np.linalg.norm(light) < 1e-12 or not np.isfinite(np.linalg.norm(light)):
             raise InvalidInputError(f"light_dir must be a non-zero 3-vector, got {light.tolist()}")
         self.light_dir = tuple(float(x) for x in light)
         self.ambient = real_number(self.ambient, "ambient")
         if not 0.0 <= self.ambient <= 1.0:
             raise InvalidInputError(f"ambient must lie in [0, 1], got {self.ambient!r}")
-        bg = _real_array(self.background, "background")
+        bg = real_array(self.background, "background")
         if bg.shape != (3,) or bg.min() < 0.0 or bg.max() > 1.0:
             raise InvalidInputError(f"background must be 3 numbers (RGB) in [0, 1], got {bg.tolist()}")
         self.background = tuple(float(x) for x in bg)
@@ -135,20 +135,6 @@ MAX_COORDINATE = 1e15
 """Largest |coordinate| of a mesh vertex, world units."""
 RAY_CACHE_SIZE = 8
 """Camera ray grids a MeshMap keeps (least recently used evicted): about 1.1 MiB each at 252x189."""
-
-
-def _real_array(value: object, name: str) -> np.ndarray:
-    """A finite float64 array of real numbers, or InvalidInputError naming the field."""
-    try:
-        arr = np.asarray(value)
-    except (TypeError, ValueError, RecursionError):
-        raise InvalidInputError(f"{name} must be an array of real numbers") from None
-    if arr.dtype.kind not in "iuf":
-        raise InvalidInputError(f"{name} must hold real numbers, got dtype {arr.dtype}")
-    arr = arr.astype(np.float64)
-    if not np.all(np.isfinite(arr)):
-        raise InvalidInputError(f"{name} contains NaN or infinite values")
-    return arr
 
 
 def _sample_points(texture: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -349,7 +335,7 @@ def load_mesh(path: str | os.PathLike) -> TexturedMesh:
         return real_number(a.reshape(()).item(), key)
 
     try:
-        layers_arr = _real_array(arrays["layers"], "layers")
+        layers_arr = real_array(arrays["layers"], "layers")
         if layers_arr.size == 0:
             layers_arr = layers_arr.reshape(0, 5)
         if layers_arr.ndim != 2 or layers_arr.shape[1] != 5:
