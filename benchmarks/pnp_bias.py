@@ -1,6 +1,7 @@
 """Where VERF-PnP's offset bias comes from: the PnP pose, or the rotation it trades for translation.
 
-For protocol tests on LLFF held-out views (learned map), each test's observation and its map-depth
+For protocol tests on LLFF held-out views (learned map; ``--sensor-views train`` for the map's training views,
+where a setting can be tried without looking at the held-out ones), each test's observation and its map-depth
 pose (the rendered stereo pair, triangulation and PnP that VERF-PnP and VERF-Light share) are made
 once. The estimated offset (the sensor camera's centre in the estimate's frame) is then taken
 
@@ -21,6 +22,8 @@ epsilon and within 0.8-1.2 epsilon, and the rotation error of the PnP pose.
     .venv/bin/python benchmarks/pnp_bias.py ../shared/data/llff/fern runs/maps/fern.pt --n-tests 100
     .venv/bin/python benchmarks/pnp_bias.py ../shared/data/llff/fern runs/maps/fern.pt --n-tests 100 \
         --partner right --baseline-factor 2 --out benchmarks/results/pnp_bias_fern_right.json
+    .venv/bin/python benchmarks/pnp_bias.py ../shared/data/llff/fern runs/maps/fern.pt --n-tests 100 \
+        --sensor-views train --dis-alpha 10 --out benchmarks/results/pnp_bias_fern_train_alpha10.json
 """
 
 from __future__ import annotations
@@ -89,6 +92,11 @@ def main() -> None:
     ap.add_argument("--sensor", choices=("photo", "render"), default="photo",
                     help="render: the map's own render at the true pose replaces the photo (rules out the map's "
                          "geometry and the photo's appearance as the cause)")
+    ap.add_argument("--dis-alpha", type=float, default=None,
+                    help="DIS variational smoothness weight for every flow (default: the preset's, 20)")
+    ap.add_argument("--sensor-views", choices=("held-out", "train"), default="held-out",
+                    help="as in verf evaluate: held-out (index %% 8 == 0, never fitted) or the map's training views "
+                         "(where a monitor setting may be chosen without looking at the held-out ones)")
     ap.add_argument("--out", type=Path, default=None, help="default: benchmarks/results/pnp_bias_NAME.json")
     args = ap.parse_args()
     cv2.setNumThreads(1)
@@ -100,12 +108,18 @@ def main() -> None:
     from verf.monitors.stereo import map_depth_pose
     from verf.poses import rotation_angle_deg
 
-    source, views = photo_source(args.dataset, args.map, "held-out", 0.05)
     from dataclasses import replace
+
     from verf.monitors.pnp import PnPMonitorConfig
+
+    source, views = photo_source(args.dataset, args.map, args.sensor_views, 0.05)
     cfg = PnPMonitorConfig()
     changes = {k: v for k, v in (("partner", args.partner), ("baseline_factor", args.baseline_factor)) if v is not None}
     cfg = replace(cfg, stereo=replace(cfg.stereo, **changes))
+    if args.dis_alpha is not None:
+        flow = cfg.flow
+        cfg = replace(cfg, flow=replace(flow, backend=replace(flow.backend, variational_alpha=args.dis_alpha),
+                                        render_backend=replace(flow.render_backend, variational_alpha=args.dis_alpha)))
     pnp = VerfPnP(cfg)
     t0 = time.time()
     out: dict = {}
@@ -143,7 +157,7 @@ def main() -> None:
         print(variant, json.dumps(out[variant]), flush=True)
     path = args.out or Path(__file__).parent / "results" / f"pnp_bias_{Path(args.dataset).name}.json"
     path.write_text(json.dumps({"command": "python benchmarks/pnp_bias.py " + " ".join(sys.argv[1:]),
-                                "machine": machine_info(), "stereo": repr(cfg.stereo), "wall_s": time.time() - t0, "variants": out}, indent=1))
+                                "machine": machine_info(), "stereo": repr(cfg.stereo), "flow": repr(cfg.flow), "sensor_views": args.sensor_views, "wall_s": time.time() - t0, "variants": out}, indent=1))
     print("written", path)
 
 

@@ -38,6 +38,13 @@ def test_backend_names_and_errors():
     assert DISConfig().setup().name == "dis" and FarnebackConfig().setup().name == "farneback"
     assert flow_preset("dis-fast") == DISConfig("fast") and flow_preset("farneback").setup().name == "farneback"
     assert DISConfig(variational_iterations=2).setup()._dis.getVariationalRefinementIterations() == 2
+    dis = DISConfig(variational_alpha=10, variational_delta=4.5, variational_gamma=0).setup()._dis
+    assert (dis.getVariationalRefinementAlpha(), dis.getVariationalRefinementDelta(),
+            dis.getVariationalRefinementGamma()) == (10.0, 4.5, 0.0)
+    for bad in (dict(variational_alpha=-1.0), dict(variational_gamma=float("nan")), dict(variational_delta="5"),
+                dict(variational_alpha=True)):
+        with pytest.raises(InvalidInputError, match="DISConfig.variational"):
+            DISConfig(**bad)
     with pytest.raises(InvalidInputError, match="unknown flow backend"):
         flow_preset("lucas")
     with pytest.raises(InvalidImageError):

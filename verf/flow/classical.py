@@ -49,6 +49,15 @@ class DISConfig:
     """Override the preset's inverse-search iterations per patch (medium 25, fast 16, ultrafast 12)."""
     variational_iterations: int | None = None
     """Override the preset's variational refinement iterations (medium and fast 5, ultrafast 0)."""
+    variational_alpha: float | None = None
+    """Override the smoothness weight of the variational refinement (20 in every preset). Dense flow smooths away
+    part of the parallax, and PnP explains what is missing with a rotation: on LLFF fern's training views, VERF-PnP's
+    offset (median absolute relative error, translation variant, 100 tests) was 1.53 % off with 20, 1.24 % with 10
+    and 1.79 % with 40 for every flow (benchmarks/pnp_bias.py --sensor-views train --dis-alpha A)."""
+    variational_delta: float | None = None
+    """Override the colour-constancy weight of the variational refinement (5 in every preset)."""
+    variational_gamma: float | None = None
+    """Override the gradient-constancy weight of the variational refinement (10 in every preset)."""
 
     def __post_init__(self) -> None:
         bounds = {"finest_scale": (0, 6), "patch_size": (2, 64), "patch_stride": (1, 64),
@@ -57,6 +66,10 @@ class DISConfig:
             v = getattr(self, name)
             if v is not None and (isinstance(v, bool) or not isinstance(v, int) or not lo <= v <= hi):
                 raise InvalidInputError(f"DISConfig.{name} must be an integer in [{lo}, {hi}] or None, got {v!r}")
+        for name in ("variational_alpha", "variational_delta", "variational_gamma"):
+            v = getattr(self, name)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float)) or not 0.0 <= v <= 1e4):
+                raise InvalidInputError(f"DISConfig.{name} must be a number in [0, 10000] or None, got {v!r}")
         if self.patch_stride is not None and self.patch_size is not None and self.patch_stride > self.patch_size:
             raise InvalidInputError(f"DISConfig.patch_stride ({self.patch_stride}) must not exceed patch_size "
                                     f"({self.patch_size}): patches would leave gaps")
@@ -78,6 +91,11 @@ class DISFlow:
                               (config.variational_iterations, self._dis.setVariationalRefinementIterations)):
             if value is not None:
                 setter(int(value))
+        for value, setter in ((config.variational_alpha, self._dis.setVariationalRefinementAlpha),
+                              (config.variational_delta, self._dis.setVariationalRefinementDelta),
+                              (config.variational_gamma, self._dis.setVariationalRefinementGamma)):
+            if value is not None:
+                setter(float(value))
 
     def flow(self, image0: np.ndarray, image1: np.ndarray) -> np.ndarray:
         _check_pair(image0, image1)
