@@ -8,6 +8,10 @@ their error (a flip at 0.99 epsilon is a coin toss, one at 0.5 epsilon is not).
     .venv/bin/python benchmarks/flow_settings_ab.py run base room --n-tests 200 --out runs/flow_ab/base-room
     (run folders are named SETTING-SOURCE; llff:fern -> base-fern)
     .venv/bin/python benchmarks/flow_settings_ab.py collect runs/flow_ab
+
+A ``verf evaluate`` run folder made with the same flow setting as the monitors' default serves as well (same
+seed, same tests, same verdicts); the round-7 A/B (``--out benchmarks/results/flow_settings_ab_r7.json``) links
+the 200-test evaluation folders of room, terrain and the three LLFF held-out scenes under these names.
 """
 
 from __future__ import annotations
@@ -22,6 +26,8 @@ SETTINGS = {
     "base": "DIS medium for every flow (the earlier default)",
     "s6g8-fast": "render <-> sensor: DIS medium with patch stride 6 and 8 descent iterations; render <-> render: DIS fast",
     "fast-fast": "DIS fast for every flow",
+    "s4g16": "DIS medium with patch stride 4 and 16 descent iterations (the fast preset's) for every flow",
+    "alpha10": "DIS medium with variational smoothness weight 10 (the preset's is 20) for every flow",
 }
 
 
@@ -33,6 +39,9 @@ def flow_settings(name: str):
         "base": FlowSettings(backend=DISConfig(), render_backend=DISConfig()),
         "s6g8-fast": FlowSettings.cheaper(),
         "fast-fast": FlowSettings(backend=DISConfig("fast"), render_backend=DISConfig("fast")),
+        "s4g16": FlowSettings(backend=DISConfig(patch_stride=4, gradient_descent_iterations=16),
+                              render_backend=DISConfig(patch_stride=4, gradient_descent_iterations=16)),
+        "alpha10": FlowSettings(backend=DISConfig(variational_alpha=10.0), render_backend=DISConfig(variational_alpha=10.0)),
     }[name]
 
 

@@ -285,9 +285,32 @@ def round_three() -> list[str]:
                            f"{v['render_ms']:.1f}", f"{v['render_err_median_px']:.3f} / {v['render_err_p90_px']:.2f}"]
                           for k, v in r["table"].items()])
             out.append("")
-    ab = load("flow_settings_ab.json")
+    for ab_file in sorted(RESULTS.glob("flow_settings_ab*.json")):
+        out += flow_settings_ab(json.loads(ab_file.read_text()), ab_file.stem)
+    es = [(n, load(f"essential_study_{n}.json")) for n in ("room", "fern", "room_rotation_test", "fern_rotation_test",
+                                                           "fern_depth_rotation")]
+    if any(r for _, r in es):
+        out += ["## VERF-Light's essential matrix, estimated several ways", "",
+                "Each test's observation is made once; VERF-Light then decides with each setting of the essential-matrix "
+                "estimate, and with the true E (the paper's study). Direction error: of the test render, on tests with an "
+                "error above half epsilon.", ""]
+        for name, r in es:
+            if not r:
+                continue
+            out += [f"**{name}**, {len(r['rows'])} tests: `{r['command']}`" + (f" ({r['note']})" if r.get("note") else ""), ""]
+            out += table(["setting", "accuracy", "coverage", "false accepts", "false rejects", "median direction error"],
+                         [[k, f"{100 * v['accuracy']:.1f} %", f"{100 * v['coverage']:.1f} %", v["fp"], v["fn"],
+                           "-" if v["dir_err_median_deg"] is None else f"{v['dir_err_median_deg']:.2f} deg"]
+                          for k, v in r["summary"].items()]) + [""]
+    return out
+
+
+def flow_settings_ab(ab: dict, name: str) -> list[str]:
+    """One paired A/B of flow settings (benchmarks/flow_settings_ab.py collect)."""
+    out: list[str] = []
     if ab:
-        out += ["## Flow settings A/B (paired tests)", "", f"Command: `{ab['command']}` (runs: `benchmarks/flow_settings_ab.py run ...`)", ""]
+        out += [f"## Flow settings A/B (paired tests): {name}", "",
+                f"Command: `{ab['command']}` (runs: `benchmarks/flow_settings_ab.py run ...`)", ""]
         out += [f"- **{k}**: {v}" for k, v in ab["settings"].items()] + [""]
         settings = [k for k in ab["settings"] if any(k in ms for vs in ab["table"].values() for m in vs.values() for ms in m.values())]
         out += table(["source", "variant", "method", *settings],
@@ -311,21 +334,6 @@ def round_three() -> list[str]:
                            f"{100 * b['median_abs_relative_error']:.2f} %"]
                           for run, vs in sorted(ab["pnp_offset_bias"].items()) for variant, b in vs.items()])
             out.append("")
-    es = [(n, load(f"essential_study_{n}.json")) for n in ("room", "fern", "room_rotation_test", "fern_rotation_test",
-                                                           "fern_depth_rotation")]
-    if any(r for _, r in es):
-        out += ["## VERF-Light's essential matrix, estimated several ways", "",
-                "Each test's observation is made once; VERF-Light then decides with each setting of the essential-matrix "
-                "estimate, and with the true E (the paper's study). Direction error: of the test render, on tests with an "
-                "error above half epsilon.", ""]
-        for name, r in es:
-            if not r:
-                continue
-            out += [f"**{name}**, {len(r['rows'])} tests: `{r['command']}`" + (f" ({r['note']})" if r.get("note") else ""), ""]
-            out += table(["setting", "accuracy", "coverage", "false accepts", "false rejects", "median direction error"],
-                         [[k, f"{100 * v['accuracy']:.1f} %", f"{100 * v['coverage']:.1f} %", v["fp"], v["fn"],
-                           "-" if v["dir_err_median_deg"] is None else f"{v['dir_err_median_deg']:.2f} deg"]
-                          for k, v in r["summary"].items()]) + [""]
     return out
 
 
