@@ -174,7 +174,10 @@ def _numbers(obj: object, what: str) -> np.ndarray:
             raise InvalidInputError(f"{what} must hold only numbers in a 4x4 list (no true/false, a few dozen values)")
         if isinstance(item, list):
             stack.extend(item)
-    return real_array(obj, f"{what} (only numbers in nested lists: no true/false, text, null or ragged rows)", finite=False)
+    try:
+        return real_array(obj, what, finite=False)
+    except InvalidInputError as e:
+        raise InvalidInputError(f"{e}: only numbers, in rows of equal length (no true/false, text or null)") from None
 
 
 def read_pose(path_or_text: str | os.PathLike) -> np.ndarray:
