@@ -23,7 +23,7 @@ import time
 from pathlib import Path
 
 SETTINGS = {
-    "base": "DIS medium for every flow (the earlier default)",
+    "base": "DIS medium for every flow (the default)",
     "s6g8-fast": "render <-> sensor: DIS medium with patch stride 6 and 8 descent iterations; render <-> render: DIS fast",
     "fast-fast": "DIS fast for every flow",
     "s4g16": "DIS medium with patch stride 4 and 16 descent iterations (the fast preset's) for every flow",
@@ -67,7 +67,7 @@ def run(setting: str, source_name: str, n_tests: int, out: Path) -> None:
     print(f"{setting} {source_name}: {time.time() - t0:.0f} s")
 
 
-def collect(folder: Path, out: Path) -> None:
+def collect(folder: Path, out: Path, note: str = "") -> None:
     from verf.evaluation.machine import machine_info
 
     runs = {}
@@ -98,7 +98,8 @@ def collect(folder: Path, out: Path) -> None:
                             flips.append({"setting": setting, "source": source, "variant": variant, "method": m,
                                           "test": int(r["test"]), "error_over_epsilon": float(r["error_over_epsilon"]),
                                           "now_right": ok_n})
-    result = {"command": f"python benchmarks/flow_settings_ab.py collect {folder}", "machine": machine_info(),
+    command = f"python benchmarks/flow_settings_ab.py collect {folder}" + (f" --note {note!r}" if note else "")
+    result = {"command": command, "note": note, "machine": machine_info(),
               "settings": SETTINGS, "table": table, "flips": flips, "pnp_offset_bias": pnp_offset_bias(runs),
               "pnp_offset_bias_definition": "(|estimated offset| - true error) / true error of VERF-PnP: median over "
                                             "the tests, and over those between 0.8 and 1.2 epsilon"}
@@ -142,11 +143,12 @@ def main() -> None:
     c = sub.add_parser("collect")
     c.add_argument("folder", type=Path)
     c.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "flow_settings_ab.json")
+    c.add_argument("--note", default="", help="where the run folders came from (kept in the results file)")
     args = ap.parse_args()
     if args.cmd == "run":
         run(args.setting, args.source, args.n_tests, args.out)
     else:
-        collect(args.folder, args.out)
+        collect(args.folder, args.out, args.note)
 
 
 if __name__ == "__main__":

@@ -310,7 +310,7 @@ def flow_settings_ab(ab: dict, name: str) -> list[str]:
     out: list[str] = []
     if ab:
         out += [f"## Flow settings A/B (paired tests): {name}", "",
-                f"Command: `{ab['command']}` (runs: `benchmarks/flow_settings_ab.py run ...`)", ""]
+                f"Command: `{ab['command']}`", "", ab.get("note") or "Runs: `benchmarks/flow_settings_ab.py run ...`.", ""]
         out += [f"- **{k}**: {v}" for k, v in ab["settings"].items()] + [""]
         settings = [k for k in ab["settings"] if any(k in ms for vs in ab["table"].values() for m in vs.values() for ms in m.values())]
         out += table(["source", "variant", "method", *settings],
