@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from verf.camera import Intrinsics
-from verf.errors import ImageFileError, InvalidInputError, MapLoadError, real_array
+from verf.errors import ImageFileError, InvalidInputError, real_array
 from verf.maps.base import SceneMap
 from verf.poses import check_pose
 
