@@ -98,8 +98,7 @@ def collect(folder: Path, out: Path, note: str = "") -> None:
                             flips.append({"setting": setting, "source": source, "variant": variant, "method": m,
                                           "test": int(r["test"]), "error_over_epsilon": float(r["error_over_epsilon"]),
                                           "now_right": ok_n})
-    command = f"python benchmarks/flow_settings_ab.py collect {folder}" + (f" --note {note!r}" if note else "")
-    result = {"command": command, "note": note, "machine": machine_info(),
+    result = {"command": f"python benchmarks/flow_settings_ab.py collect {folder}", "note": note, "machine": machine_info(),
               "settings": SETTINGS, "table": table, "flips": flips, "pnp_offset_bias": pnp_offset_bias(runs),
               "pnp_offset_bias_definition": "(|estimated offset| - true error) / true error of VERF-PnP: median over "
                                             "the tests, and over those between 0.8 and 1.2 epsilon"}

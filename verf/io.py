@@ -83,21 +83,21 @@ def image_to_rgb(raw: np.ndarray, source: str = "image") -> np.ndarray:
 _PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def _check_png(p: Path) -> None:
+def _check_png(data: bytes, p: Path) -> None:
     """A PNG's chunks and checksums, checked by Pillow before OpenCV decodes it: libpng, inside OpenCV, prints its own
     error for a corrupt file straight to the process's stderr (past OpenCV's log level), so the user would see
     "libpng error: ..." before our message."""
-    try:
-        with p.open("rb") as f:
-            if f.read(len(_PNG_SIGNATURE)) != _PNG_SIGNATURE:
-                return
-    except OSError as e:
-        raise ImageFileError(f"cannot read image {p}: {e.strerror or e}") from None
-    from PIL import Image
+    if not data.startswith(_PNG_SIGNATURE):
+        return
+    from io import BytesIO
+
+    from PIL import Image, UnidentifiedImageError
 
     try:
-        with Image.open(p) as im:
+        with Image.open(BytesIO(data)) as im:
             im.verify()
+    except UnidentifiedImageError:  # its message names the in-memory buffer, not the file
+        raise ImageFileError(f"cannot decode image {p}: a corrupt or truncated PNG (its header cannot be read)") from None
     except Exception as e:  # Pillow raises OSError, SyntaxError or ValueError for a broken file
         raise ImageFileError(f"cannot decode image {p}: a corrupt or truncated PNG ({type(e).__name__}: {e})") from None
 
@@ -109,11 +109,17 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     p = Path(path)
     if not is_file(p):
         raise ImageFileError(f"image file not found: {p}")
-    _check_png(p)
+    try:
+        data = p.read_bytes()  # read once: checked, then decoded from memory
+    except OSError as e:
+        raise ImageFileError(f"cannot read image {p}: {e.strerror or e}") from None
+    if not data:
+        raise ImageFileError(f"cannot decode image {p}: the file is empty")
+    _check_png(data, p)
     level = cv2.utils.logging.getLogLevel()
     cv2.utils.logging.setLogLevel(cv2.utils.logging.LOG_LEVEL_SILENT)  # a broken file gets our message, not libpng's
     try:
-        raw = cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+        raw = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     except cv2.error as e:
         raise ImageFileError(f"cannot decode image {p}: {str(e).strip().splitlines()[-1]}") from None
     finally:
