@@ -218,8 +218,9 @@ def test_bad_files_raise_map_load_error(tmp_path):
     with pytest.raises(MapLoadError, match="version"):
         load_mpi(tmp_path / "future.pt")
     torch.save(Intrinsics(1.0, 1.0, 0.0, 0.0, 8, 8), tmp_path / "code.pt")  # needs unpickling code
-    with pytest.raises(MapLoadError):
+    with pytest.raises(MapLoadError) as e:
         load_mpi(tmp_path / "code.pt")
+    assert "holds objects other than tensors" in str(e.value) and "weights_only=False" not in str(e.value)
 
 
 # --- issue 7: fuzz root causes 9 (meta-device tensors) and 11 (camera centre on a plane) ----------------------------

@@ -577,7 +577,10 @@ def load_mpi(path: str | Path, device: torch.device | str | None = None) -> MPIM
         raise _fail(path, "the file does not exist")
     try:
         payload = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, OSError, ValueError, pickle.UnpicklingError, zipfile.BadZipFile) as e:
+    except pickle.UnpicklingError:  # torch's text here advises weights_only=False, which verf never does
+        raise _fail(path, "the file is corrupt, or holds objects other than tensors and plain values (verf loads maps "
+                          "with torch.load(weights_only=True) and runs no code from them)") from None
+    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile) as e:
         raise _fail(path, f"the file is truncated, corrupt or not a torch file ({type(e).__name__}: {e})") from None
     except Exception as e:  # the unpickler of a hostile or foreign file can raise nearly anything
         raise _fail(path, f"the file is not a readable torch file ({type(e).__name__}: {e})") from None
