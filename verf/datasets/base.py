@@ -49,6 +49,15 @@ class PosedImages:
     """N file names (no folder), in the order of ``images``."""
     scale: float = 1.0
     """Factor applied to the source translations and bounds to get ``units``."""
+    depths: list[np.ndarray] | None = None
+    """N float32 depth images (H, W) in ``units`` along the optical axis (z), 0 where missing, registered to and
+    undistorted like ``images`` (RGB-D datasets); or None."""
+    points: np.ndarray | None = None
+    """(M, 3) float64 world points of the capture, same frame and units (e.g. COLMAP's sparse points); or None."""
+    point_colors: np.ndarray | None = None
+    """(M, 3) float32 RGB in [0, 1] of ``points``; or None."""
+    timestamps: np.ndarray | None = None
+    """(N,) float64 capture times in seconds (recordings); or None."""
 
     def __post_init__(self) -> None:
         n = len(self.images)
@@ -85,6 +94,29 @@ class PosedImages:
                 check_pose(self.world_from_cam[i], name=f"{self.name} pose {i}")
             except InvalidInputError as e:
                 raise DatasetError(str(e)) from None
+
+        self._check_extras()
+
+    def _check_extras(self) -> None:
+        """Shapes of the optional depths, points and timestamps."""
+        n = len(self.images)
+        if self.depths is not None:
+            if len(self.depths) != n:
+                raise DatasetError(f"{self.name}: {n} images but {len(self.depths)} depth images")
+            for i, d in enumerate(self.depths):
+                if d.dtype != np.float32 or d.shape != self.images[i].shape[:2]:
+                    raise DatasetError(f"{self.name}: depth {i} must be float32 {self.images[i].shape[:2]}, "
+                                       f"got {d.dtype} {d.shape}")
+        if self.points is not None:
+            self.points = np.asarray(self.points, dtype=np.float64).reshape(-1, 3)
+            if self.point_colors is not None:
+                self.point_colors = np.asarray(self.point_colors, dtype=np.float32).reshape(-1, 3)
+                if len(self.point_colors) != len(self.points):
+                    raise DatasetError(f"{self.name}: {len(self.points)} points but {len(self.point_colors)} colours")
+        if self.timestamps is not None:
+            self.timestamps = np.asarray(self.timestamps, dtype=np.float64)
+            if self.timestamps.shape != (n,):
+                raise DatasetError(f"{self.name}: {n} images but timestamps have shape {self.timestamps.shape}")
 
     def __len__(self) -> int:
         return len(self.images)

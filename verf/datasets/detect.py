@@ -12,9 +12,12 @@ from verf.errors import DatasetError
 
 
 def detect_format(path: str | Path, factor: int = 8) -> str:
-    """``"transforms_json"``, ``"llff"`` or ``"nex"`` for a dataset path; DatasetError if none fits.
+    """``"transforms_json"``, ``"inria_cameras"``, ``"llff"``, ``"nex"``, ``"colmap"`` or ``"tum_rgbd"`` for a
+    dataset path; DatasetError if none fits.
 
-    A scene with both the LLFF ``images_{factor}`` and ``images_nex`` is read as LLFF.
+    A scene with both the LLFF ``images_{factor}`` and ``images_nex`` is read as LLFF; an LLFF scene that keeps
+    its ``sparse/0`` is read as LLFF too. COLMAP: a model folder (cameras, images, points3D as .bin or .txt)
+    or a folder with one under ``sparse/0`` or ``sparse``. TUM RGB-D: a folder with rgb.txt and depth.txt.
     """
     p = Path(path)
     if p.is_file() and p.name == "cameras.json":
@@ -32,10 +35,18 @@ def detect_format(path: str | Path, factor: int = 8) -> str:
         return "llff"
     if (p / "nex_poses_bounds_in_llff_frame.npy").is_file() and (p / "images_nex").is_dir():
         return "nex"
+    from verf.datasets.colmap import is_model_dir
+    from verf.datasets.tum_rgbd import is_tum_rgbd_dir
+
+    if any(is_model_dir(q) for q in (p, p / "sparse" / "0", p / "sparse")):
+        return "colmap"
+    if is_tum_rgbd_dir(p):
+        return "tum_rgbd"
     found = sorted(q.name for q in p.iterdir())[:10]
     raise DatasetError(
         f"cannot tell the dataset format of {p} (found {found}); expected transforms.json, "
-        f"poses_bounds.npy with {llff_images.name}/, or nex_poses_bounds_in_llff_frame.npy with images_nex/"
+        f"poses_bounds.npy with {llff_images.name}/, nex_poses_bounds_in_llff_frame.npy with images_nex/, "
+        "a COLMAP model (cameras, images, points3D .bin/.txt, or sparse/0/), or rgb.txt with depth.txt (TUM RGB-D)"
     )
 
 
@@ -50,4 +61,15 @@ def load_dataset(path: str | Path, **kwargs: Any) -> PosedImages:
         return load_inria_cameras(path, **{k: v for k, v in kwargs.items() if k == "images_dir"})
     if fmt == "llff":
         return load_llff(path, **kwargs)
+    if fmt == "colmap":
+        from verf.datasets.colmap import load_colmap
+
+        return load_colmap(path, **{k: v for k, v in kwargs.items() if k == "images_dir"})
+    if fmt == "tum_rgbd":
+        from verf.datasets.tum_rgbd import load_tum_rgbd
+
+        return load_tum_rgbd(path, **{k: v for k, v in kwargs.items() if k in _TUM_RGBD_OPTIONS})
     return load_nex(path, **kwargs)
+
+
+_TUM_RGBD_OPTIONS = ("trajectory", "intrinsics", "depth_scale", "stride", "max_time_diff", "skip_unmatched")
