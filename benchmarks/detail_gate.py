@@ -67,9 +67,10 @@ def main() -> None:
         out[label] = {"tests": len(r), "min": float(r.min()), "p1": float(np.percentile(r, 1)),
                       "median": float(np.median(r)), "below_bound": int((r < bound).sum())}
         print(label, json.dumps(out[label]), flush=True)
-    args.out.write_text(json.dumps({"command": "python benchmarks/detail_gate.py " + " ".join(sys.argv[1:]),
-                                    "machine": machine_info(), "bound": bound, "wall_s": time.time() - t0,
-                                    "sources": out}, indent=1))
+    from verf.evaluation.provenance import EVALUATION, write_results
+    write_results(args.out, {"command": "python benchmarks/detail_gate.py " + " ".join(sys.argv[1:]),
+                             "machine": machine_info(), "bound": bound, "wall_s": time.time() - t0,
+                             "sources": out}, EVALUATION, script=__file__, indent=1)
     print("written", args.out)
 
 

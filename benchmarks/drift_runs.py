@@ -54,12 +54,16 @@ def main() -> int:
         print(f"{name}: delays {sc['detection_delay_frames']}, to clear {sc['frames_to_clear']}, false alarms "
               f"{sc['false_alarms']} ({sc['false_alarms_per_100_frames']:.1f}/100), missed {sc['missed_spans']}, "
               f"dropout blind {sc['dropout']['reported_blind']}, bar {s['bar']}, {results['runs'][name]['wall_s']:.0f} s")
+    from verf.evaluation.provenance import MONITORING, provenance, write_results
     out = ROOT / "benchmarks" / "results" / "drift_runs.json"
     prev = json.loads(out.read_text()) if out.exists() else {}
-    if prev.get("runs") and set(args.runs) != set(prev["runs"]):  # keep the other runs' latest results
+    same_code = (prev.get("provenance") or {}).get("source_sha256") == provenance(MONITORING, __file__)["source_sha256"]
+    if prev.get("runs") and set(args.runs) != set(prev["runs"]) and same_code:  # keep the other runs' latest results
         prev["runs"].update(results["runs"])
         results["runs"] = prev["runs"]
-    out.write_text(json.dumps(results, indent=2, allow_nan=False) + "\n")
+    elif prev.get("runs") and not same_code:
+        print(f"{out}: its other runs were measured on other code; dropped")
+    write_results(out, results, MONITORING, script=__file__)
     print(f"wrote {out}")
     return 0
 

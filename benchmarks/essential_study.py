@@ -14,7 +14,6 @@ rotation error of E, per estimator.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -136,8 +135,9 @@ def main() -> None:
                          "fn": int(sum((not r[name]["accepted"]) and r["label"] for r in rows))}
         print(name, summary[name])
     out = args.out if args.out else Path(__file__).parent / "results" / f"essential_study_{Path(args.dataset).name.replace('scene:', '')}.json"
-    out.write_text(json.dumps({"command": "python benchmarks/essential_study.py " + " ".join(sys.argv[1:]), "machine": machine_info(), "load": os.getloadavg(),
-        "wall_s": time.time() - t0, "summary": summary, "rows": rows}, indent=1))
+    from verf.evaluation.provenance import EVALUATION, write_results
+    write_results(out, {"command": "python benchmarks/essential_study.py " + " ".join(sys.argv[1:]), "machine": machine_info(), "load": os.getloadavg(),
+        "wall_s": time.time() - t0, "summary": summary, "rows": rows}, EVALUATION, script=__file__, indent=1)
 
 
 if __name__ == "__main__":

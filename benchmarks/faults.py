@@ -321,8 +321,8 @@ def main() -> None:
     res = {"command": "python " + " ".join(sys.argv), "machine": machine_info(), "n_tests_per_source": args.n_tests,
            "faults": list(FAULTS), "wall_seconds": time.time() - t0, "per_source": per_source,
            "bar_failures": failed, "fault_only_false_accepts": fault_only}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(res, indent=2))
+    from verf.evaluation.provenance import EVALUATION, write_results
+    res = write_results(args.out, res, EVALUATION, script=__file__)
     plot(res, args.figure)
     for src, v in per_source.items():
         print(f"\n## {src}\n\n{v['table_markdown']}\n\nbar failures: {failed[src] or 'none'}")

@@ -11,7 +11,6 @@ world; offsets of 0-2 epsilon. Plus time per 504x378 flow.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -65,8 +64,8 @@ def main() -> None:
     out = {"command": f"python benchmarks/flow_backends.py --pairs {args.pairs}", "machine": machine_info(),
            "setup": "map render at the estimate -> degraded sensor photo at the truth, offsets 0-2 eps, room + terrain",
            "results": summary}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=2))
+    from verf.evaluation.provenance import FLOW, SCENES, write_results
+    write_results(args.out, out, FLOW + SCENES, script=__file__)
     for k, s in summary.items():
         print(f"{k:<14} EPE median {s['epe_median_px']:.3f} px, p90 {s['epe_p90_px']:.3f} px, "
               f">3px {100 * s['outliers_over_3px']:.1f} %, {s['median_ms']:.1f} ms")

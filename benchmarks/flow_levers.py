@@ -10,7 +10,6 @@ timed on one thread and scored by its endpoint error at the good features the mo
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from pathlib import Path
@@ -124,10 +123,11 @@ def main() -> None:
               f"{table[name]['sensor_err_p90_px']:.3f}  render {table[name]['render_ms']:5.1f} ms err "
               f"{table[name]['render_err_median_px']:.3f}/{table[name]['render_err_p90_px']:.3f}")
     out = args.out or Path(__file__).parent / "results" / f"flow_levers_{args.scene}.json"
-    out.write_text(json.dumps({"command": f"python benchmarks/flow_levers.py --scene {args.scene} --n-tests {args.n_tests}",
-                               "machine": machine_info(), "load": os.getloadavg(), "settings": {k: [v[0], v[1]] for k, v in SETTINGS.items()},
-                               "sparse": {k: {kk: list(vv) if isinstance(vv, tuple) else vv for kk, vv in v.items()} for k, v in SPARSE.items()},
-                               "table": table}, indent=1))
+    from verf.evaluation.provenance import FLOW, SCENES, write_results
+    write_results(out, {"command": f"python benchmarks/flow_levers.py --scene {args.scene} --n-tests {args.n_tests}",
+                        "machine": machine_info(), "load": os.getloadavg(), "settings": {k: [v[0], v[1]] for k, v in SETTINGS.items()},
+                        "sparse": {k: {kk: list(vv) if isinstance(vv, tuple) else vv for kk, vv in v.items()} for k, v in SPARSE.items()},
+                        "table": table}, FLOW + SCENES + ("verf/evaluation/protocol.py",), script=__file__, indent=1)
 
 
 if __name__ == "__main__":

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import json
 import time
 from pathlib import Path
 
@@ -102,7 +101,10 @@ def collect(folder: Path, out: Path, note: str = "") -> None:
               "settings": SETTINGS, "table": table, "flips": flips, "pnp_offset_bias": pnp_offset_bias(runs),
               "pnp_offset_bias_definition": "(|estimated offset| - true error) / true error of VERF-PnP: median over "
                                             "the tests, and over those between 0.8 and 1.2 epsilon"}
-    out.write_text(json.dumps(result, indent=1))
+    from verf.evaluation.provenance import EVALUATION, write_results
+    from verf.evaluation.provenance import input_provenance
+    write_results(out, result, EVALUATION, script=__file__, indent=1,
+                  inputs=[input_provenance(d) for d in runs.values()])
     for source, vs in table.items():
         for variant, ms in vs.items():
             for m, s in ms.items():

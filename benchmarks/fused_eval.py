@@ -75,7 +75,10 @@ def main() -> None:
                 "precision_coverage_auc": precision_coverage(y, p)[2],
             }
     out["ceiling"] = ceiling(args.score, design, rows_of)
-    (RESULTS / "fused_eval.json").write_text(json.dumps(out, indent=2))
+    from verf.evaluation.provenance import EVALUATION, write_results
+    from verf.evaluation.provenance import input_provenance
+    write_results(RESULTS / "fused_eval.json", out, EVALUATION, script=__file__,
+                  inputs=[input_provenance(f) for f in [*args.fit, *args.score]])
     print(f"conformal threshold {cal.conformal_threshold:.4f} at alpha {args.alpha}")
     for name, r in out["folders"].items():
         print(f"{name:>20} ({r['role']}, {r['n']}): accuracy {100 * r['accuracy']:.1f} %, AUROC {r['auroc']:.3f}, "

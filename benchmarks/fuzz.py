@@ -80,7 +80,8 @@ def main() -> None:
         }
         args.out.parent.mkdir(parents=True, exist_ok=True)
         tmp = args.out.with_suffix(".tmp")
-        tmp.write_text(json.dumps(result, indent=2, default=str))
+        from verf.evaluation.provenance import ALL_CODE, write_results
+        write_results(tmp, result, ALL_CODE + ("tests/fuzz",), script=__file__)
         tmp.replace(args.out)
 
     outcomes: dict[str, dict[str, int]] = {}

@@ -344,7 +344,8 @@ def main() -> int:
     res["load_after"] = os.getloadavg()
     OUT.mkdir(parents=True, exist_ok=True)
     path = OUT / f"diagnose{'_' + a.tag if a.tag else ''}.json"
-    path.write_text(json.dumps(res, indent=1, default=float))
+    from verf.evaluation.provenance import MONITORS, SCENES, write_results
+    write_results(path, res, MONITORS + SCENES, script=__file__, indent=1)
     print(f"wrote {path}")
     return 0
 

@@ -151,8 +151,13 @@ def main() -> None:
            "load_average_at_start": load_before, "load_average_at_end": os.getloadavg(), "image": [K.width, K.height],
            "first_call_s": {"cold_cache_compile": first_cold, "warm_cache_load": first_warm},
            "renders": rows, "verf_light_check_300k": light, "real_files": real}
-    if args.merge and Path(args.out).is_file():
-        old = json.loads(Path(args.out).read_text())
+    from verf.evaluation.provenance import MONITORS, SCENES, provenance, write_results
+    deps = MONITORS + SCENES
+    old = json.loads(Path(args.out).read_text()) if args.merge and Path(args.out).is_file() else None
+    if old is not None and (old.get("provenance") or {}).get("source_sha256") != provenance(deps, __file__)["source_sha256"]:
+        print(f"{args.out} was measured on other code: not merged, overwritten")
+        old = None
+    if old is not None:
         new_keys = {(r["gaussians"], r["threads"]) for r in rows}
         merged = [r for r in old.get("renders", []) if (r["gaussians"], r["threads"]) not in new_keys] + rows
         merged.sort(key=lambda r: (r["gaussians"], r["threads"]))
@@ -165,7 +170,7 @@ def main() -> None:
             old["real_files"] = real
         res = old
         rows = merged
-    Path(args.out).write_text(json.dumps(res, indent=1))
+    write_results(args.out, res, deps, script=__file__, indent=1)
     try:
         import matplotlib
 

@@ -36,7 +36,9 @@ def main() -> int:
         d["collected_by"] = " ".join([Path(sys.executable).name] + sys.argv)
         d["load_when_collected"] = os.getloadavg()
         d["per_test_monitor_summary"] = monitor_view(run)
-        (OUT / f"{scene}_splat_results.json").write_text(json.dumps(d, indent=1))
+        from verf.evaluation.provenance import EVALUATION, write_results
+        write_results(OUT / f"{scene}_splat_results.json", d, EVALUATION + ("benchmarks/gaussians_diagnose.py",),
+                      script=__file__, indent=1, inputs=[d.pop("provenance", None)])
         for variant, v in d["variants"].items():
             print(f"{scene} {variant} ({d['source'].get('map')}):\n{v['table_text']}\n")
     return 0

@@ -11,7 +11,6 @@ Scenes like the monitor's: points 3-8 units deep, a camera offset of 0.05-0.2 un
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 
@@ -77,8 +76,8 @@ def main() -> None:
     out = {"command": f"python benchmarks/geometry_solvers.py --trials {args.trials}", "machine": machine_info(),
            "setup": "300 points, depth 3-8, offset 0.05-0.2, rotation <= 1 deg, 0.5 px noise, 25 % outliers",
            "results": summary}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(out, indent=2))
+    from verf.evaluation.provenance import GEOMETRY, write_results
+    write_results(args.out, out, GEOMETRY, script=__file__)
     for k, s in summary.items():
         print(f"{k:<18} median {s['median_err']:.4f}  p90 {s['p90_err']:.4f} ({s['unit']})  fail {s['failures']}  {s['median_ms']:.1f} ms")
 

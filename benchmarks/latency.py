@@ -11,7 +11,6 @@ between the render at the estimate and the photo, measured in the same run.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from pathlib import Path
@@ -95,8 +94,9 @@ def main() -> None:
                                        if "monitor" in st}
     result["own_work_cpu_in_dis_flows"] = {m: st["monitor_cpu"]["median_ms"] / one_flow_cpu
                                            for m, st in result["per_method"].items()}
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
+    from verf.evaluation.provenance import MONITORS, SCENES, write_results
+    write_results(args.out, result, MONITORS + SCENES + ("verf/evaluation/protocol.py", "verf/evaluation/metrics.py"),
+                  script=__file__)
     print(f"{'method':<30}{'stage':<13}{'median ms':>11}{'p95 ms':>9}")
     for m, st in result["per_method"].items():
         for k, s in st.items():

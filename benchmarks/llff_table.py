@@ -12,7 +12,6 @@ from the views it was fitted on, `held-out` from every 8th view it never saw).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import shutil
 import sys
@@ -40,7 +39,6 @@ def main() -> None:
     from verf.evaluation.protocol import generate_tests
     from verf.evaluation.report import plot_confidence, summarise_rows, table_markdown, table_text, write_csv
     from verf.evaluation.runner import MonitorSet, run_tests
-    from verf.monitors.base import strict_jsonable
 
     methods = ("disparity", "verf-pnp", "verf-light", "verf-light-true-e")
     for protocol in args.protocols:
@@ -73,7 +71,8 @@ def main() -> None:
                "scenes": args.scenes, "maps": str(args.maps), "wall_seconds": time.time() - t0,
                "variants": {"translation": {"summary": summary, "table_markdown": table_markdown(summary)}},
                "per_scene": {s: {m: {"accuracy": v["accuracy"], "n": v["n"]} for m, v in ps.items()} for s, ps in per_scene.items()}}
-        (RESULTS / f"llff_{protocol}.json").write_text(json.dumps(strict_jsonable(res), indent=2))
+        from verf.evaluation.provenance import EVALUATION, write_results
+        write_results(RESULTS / f"llff_{protocol}.json", res, EVALUATION, script=__file__)
         print(f"\nLLFF, {protocol} views:\n{table_text(summary)}")
         for s, ps in res["per_scene"].items():
             print(f"  {s}: " + ", ".join(f"{m} {100 * v['accuracy']:.1f} %" for m, v in ps.items()))

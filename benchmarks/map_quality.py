@@ -145,8 +145,8 @@ def main(argv: list[str] | None = None) -> int:
         print(json.dumps({name: res}, indent=1))
     ps = [r["heldout_psnr"] for r in results["scenes"].values()]
     results["mean_heldout_psnr"] = float(np.mean(ps))
-    args.results.parent.mkdir(parents=True, exist_ok=True)
-    args.results.write_text(json.dumps(results, indent=2))
+    from verf.evaluation.provenance import FLOW, MAPS, write_results
+    write_results(args.results, results, MAPS + FLOW + ("verf/datasets",), script=__file__)
     print(f"mean held-out PSNR {results['mean_heldout_psnr']:.2f} dB over {list(results['scenes'])}; wrote {args.results}")
     return 0
 

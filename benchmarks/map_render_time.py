@@ -6,7 +6,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import time
 from pathlib import Path
@@ -42,7 +41,8 @@ def main() -> None:
     res = {"command": f"python benchmarks/map_render_time.py --repeats {args.repeats}", "machine": machine_info(),
            "torch_threads": 1, "render": out}
     p = Path(__file__).parent / "results" / "map_render_time.json"
-    p.write_text(json.dumps(res, indent=2))
+    from verf.evaluation.provenance import MAPS, write_results
+    write_results(p, res, MAPS + ("verf/datasets",), script=__file__)
 
 
 if __name__ == "__main__":

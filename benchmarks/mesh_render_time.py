@@ -9,7 +9,6 @@ scene, loading the compiled shading loop) is reported apart.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -56,7 +55,8 @@ def main() -> None:
         print(f"{name}: render {s['render_median_ms']:.0f} ms = cast {s['cast_median_ms']:.0f} + shading "
               f"{s['shading_median_ms']:.0f} ({s['texture_layers']} layers, {s['texture_mb']:.0f} MB texture); "
               f"first call {first:.1f} s")
-    (RESULTS / "mesh_render_time.json").write_text(json.dumps(out, indent=2))
+    from verf.evaluation.provenance import SCENES, write_results
+    write_results(RESULTS / "mesh_render_time.json", out, SCENES, script=__file__)
 
 
 if __name__ == "__main__":

@@ -19,7 +19,6 @@ accept decisions are compared with the timed ones.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -158,8 +157,9 @@ def main() -> None:
         "per_method": per_method,
     }
     result["render_speedup"] = result["render_reference"]["median_ms"] / result["render"]["median_ms"]
-    args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(json.dumps(result, indent=2))
+    from verf.evaluation.provenance import MONITORS, write_results
+    write_results(args.out, result, MONITORS + ("verf/datasets", "verf/evaluation/protocol.py", "verf/evaluation/metrics.py"),
+                  script=__file__)
     print(f"load {load_before[0]:.2f} -> {result['loadavg_after'][0]:.2f}; {args.repeats} tests at {size[1]}x{size[0]}")
     for k in ("render", "render_reference", "bare_dis_medium_flow"):
         print(f"{k:<22} median {result[k]['median_ms']:7.1f} ms  p95 {result[k]['p95_ms']:7.1f} ms")

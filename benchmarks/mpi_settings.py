@@ -54,11 +54,13 @@ def main() -> None:
     ap.add_argument("--rescore", action="store_true", help="only re-decide from the fits stored in --out")
     ap.add_argument("--update", action="store_true", help="add these scenes to the ones stored in --out")
     args = ap.parse_args()
-    if args.rescore:
+    from verf.evaluation.provenance import MAPS, provenance, relative_paths, write_results
+    deps = MAPS + ("verf/datasets",)
+    if args.rescore:  # nothing measured anew: the stored provenance stays (stale if this script changed since)
         res = json.loads(args.out.read_text())
         choose(res, args.margin)
         res["rescored"] = f"chosen again with --margin {args.margin}"
-        args.out.write_text(json.dumps(res, indent=1))
+        args.out.write_text(json.dumps(relative_paths(res), indent=1))
         return
     torch.set_num_threads(args.threads)
     res = {"command": "python benchmarks/mpi_settings.py " + " ".join(sys.argv[1:]), "machine": machine_info(),
@@ -68,6 +70,8 @@ def main() -> None:
         before = json.loads(args.out.read_text())
         if before.get("steps") != args.steps:
             raise SystemExit(f"--update needs the same --steps as the stored run ({before.get('steps')})")
+        if (before.get("provenance") or {}).get("source_sha256") != provenance(deps, __file__)["source_sha256"]:
+            raise SystemExit(f"{args.out} was measured on other code: run every scene again, without --update")
         res["scenes"] = before["scenes"]
         res["command"] = before["command"] + "; then " + res["command"]
     for name in args.scenes:
@@ -88,9 +92,9 @@ def main() -> None:
             print(name, cand, f"{rows[cand]['validation_psnr']:.2f} dB", flush=True)
         res["scenes"][name] = {"train_views": train.tolist(), "validation_views": val.tolist(), "candidates": rows}
         choose(res, args.margin)
-        args.out.write_text(json.dumps(res, indent=1))  # each scene as it finishes
+        write_results(args.out, res, deps, script=__file__, indent=1)  # each scene as it finishes
     res["defaults"] = asdict(MPIFitConfig())
-    args.out.write_text(json.dumps(res, indent=1))
+    write_results(args.out, res, deps, script=__file__, indent=1)
     print("written", args.out)
 
 

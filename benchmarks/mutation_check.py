@@ -193,8 +193,13 @@ def main() -> None:
 
     from verf.evaluation.machine import machine_info
 
+    from verf.evaluation.provenance import ALL_CODE, TESTS, provenance, relative_paths
+
     work = Path(args.work)
     commit = export(args.ref, work)
+    # the code under test is the clean export of the ref, hashed before any mutation or test run touches it
+    prov = {**provenance(ALL_CODE + TESTS + ("benchmarks/mutation_check.py",), root=work),
+            "commit": commit, "commit_short": commit[:10], "dirty": False, "sources_dirty": False}
     probe = subprocess.run([sys.executable, "-c", "import verf; print(verf.__file__)"], cwd=work,
                            env=dict(os.environ, PYTHONPATH=str(work)), capture_output=True, text=True, check=True)
     if not Path(probe.stdout.strip()).resolve().is_relative_to(work.resolve()):
@@ -214,6 +219,8 @@ def main() -> None:
         return deselect[(suite, which)]
 
     previous = json.loads(Path(args.out).read_text()) if args.update and Path(args.out).exists() else None
+    if previous is not None:  # the rows kept from it are current only while its code is
+        prov["inputs"] = [previous.get("provenance")]
 
     def write(results: list[dict], done: bool) -> dict:
         if previous is not None:  # earlier rows first, in their order; the rows run now replace theirs
@@ -237,9 +244,10 @@ def main() -> None:
                                              **{f"{s}/{w}": v for (s, w), v in deselect.items()}},
             "summary": summary,
             "mutations": results,
+            "provenance": prov,
         }
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.out).write_text(json.dumps(out, indent=2) + "\n")  # after every mutation: a stopped run keeps its rows
+        Path(args.out).write_text(json.dumps(relative_paths(out), indent=2) + "\n")  # after every mutation: a stopped run keeps its rows
         return summary
 
     results: list[dict] = []

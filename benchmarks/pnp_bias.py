@@ -156,8 +156,10 @@ def main() -> None:
         out[variant]["parallax_slope_median"] = float(np.median(slopes)) if slopes else None
         print(variant, json.dumps(out[variant]), flush=True)
     path = args.out or Path(__file__).parent / "results" / f"pnp_bias_{Path(args.dataset).name}.json"
-    path.write_text(json.dumps({"command": "python benchmarks/pnp_bias.py " + " ".join(sys.argv[1:]),
-                                "machine": machine_info(), "stereo": repr(cfg.stereo), "flow": repr(cfg.flow), "sensor_views": args.sensor_views, "wall_s": time.time() - t0, "variants": out}, indent=1))
+    from verf.evaluation.provenance import EVALUATION, write_results
+    write_results(path, {"command": "python benchmarks/pnp_bias.py " + " ".join(sys.argv[1:]),
+                         "machine": machine_info(), "stereo": repr(cfg.stereo), "flow": repr(cfg.flow), "sensor_views": args.sensor_views, "wall_s": time.time() - t0, "variants": out},
+                  EVALUATION, script=__file__, indent=1)
     print("written", path)
 
 

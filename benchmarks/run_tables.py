@@ -40,7 +40,9 @@ def main() -> None:
                              for m, s in v["summary"].items()}})
     out = {"command": "verf evaluate RUN --scene S --n-tests N --variants V (each run's own command is in 'runs')",
            "note": args.note, "machine": machine, "runs": runs}
-    (RESULTS / "run_tables.json").write_text(json.dumps(out, indent=2))
+    from verf.evaluation.provenance import EVALUATION, input_provenance, write_results
+    write_results(RESULTS / "run_tables.json", out, EVALUATION, script=__file__,
+                  inputs=[input_provenance(f) for f in args.folders])
     print(f"wrote {RESULTS / 'run_tables.json'} ({len(runs)} tables)")
 
 

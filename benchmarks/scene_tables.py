@@ -8,7 +8,6 @@ methods, one parameter set. Writes each run folder under runs/bench/ and the sum
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 from pathlib import Path
@@ -28,7 +27,6 @@ def main() -> None:
     args = ap.parse_args()
 
     from verf.evaluation import EvaluateConfig, MonitorSet, SceneSource, evaluate
-    from verf.monitors.base import strict_jsonable
     from verf.scenes import build_scene
 
     for name in args.scenes:
@@ -41,8 +39,8 @@ def main() -> None:
         slim = {k: v for k, v in res.items() if k != "variants"}
         slim["variants"] = {var: {"summary": v["summary"], "table_markdown": v["table_markdown"]}
                             for var, v in res["variants"].items()}
-        RESULTS.mkdir(parents=True, exist_ok=True)
-        (RESULTS / f"scene_{name}.json").write_text(json.dumps(strict_jsonable(slim), indent=2))
+        from verf.evaluation.provenance import EVALUATION, write_results
+        write_results(RESULTS / f"scene_{name}.json", slim, EVALUATION, script=__file__)
         import shutil
 
         (RESULTS / "figures").mkdir(exist_ok=True)

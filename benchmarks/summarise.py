@@ -1,17 +1,29 @@
 """Build benchmarks/RESULTS.md from the JSON files in benchmarks/results/ (no number typed by hand).
 
-    .venv/bin/python benchmarks/summarise.py
+    .venv/bin/python benchmarks/summarise.py           # write RESULTS.md
+    .venv/bin/python benchmarks/summarise.py --check   # fail if a results file is stale or has no provenance
+
+Every results file records the code it was measured on (``provenance``: commit and a hash of the sources it depends
+on, verf/evaluation/provenance.py). ``--check`` recomputes the hash of each file's sources and exits 1, naming the
+file, when they changed since, or when a file has no provenance; it runs nothing heavy (CI runs it through
+tests/evaluation/test_results_fresh.py). Files in results/archive/ were measured on earlier code: they are shown only
+in the last section of RESULTS.md, never as current evidence, and --check ignores them.
 """
 
 from __future__ import annotations
 
+import argparse
 import json
+import subprocess
+import sys
 from pathlib import Path
 
+from verf.evaluation.provenance import REPO, check_results
 from verf.evaluation.report import markdown_table
 
 HERE = Path(__file__).parent
 RESULTS = HERE / "results"
+ARCHIVE = RESULTS / "archive"
 PAPER = {  # docs/protocol.md, the paper's accuracies (1000 tests, 0.5 cut-off)
     "room": "A1 quadruped room: Disparity 82 %, VERF-PnP 98 %, VERF-Light 96 %",
     "terrain": "rocket ascent 0.2-8 km: Disparity 78 %, VERF-PnP 97 %, VERF-Light 85 %",
@@ -208,7 +220,7 @@ def round_two() -> list[str]:
                      [[m, f"{lat['per_method'][m]['monitor']['median_ms']:.1f}", f"{ratio:.2f}"]
                       for m, ratio in lat["own_work_in_dis_flows"].items()])
         out.append("")
-    return out
+    return out if len(out) > 2 else []
 
 
 def mpi_check_time() -> list[str]:
@@ -398,10 +410,115 @@ def round_four() -> list[str]:
     return out
 
 
+ARCHIVE_NOTES = {  # file stem (prefix) -> what it measured, one line
+    "altitude": "altitude experiment on terrain: accept rate at a fixed 15 m error, by altitude",
+    "detail_gate": "the detail gate's statistic on the evaluation's clean frames",
+    "drift_runs": "built-in drift runs (room-drift, terrain-drift), one seed",
+    "essential_study": "VERF-Light's essential matrix estimated several ways",
+    "faults": "fault injection: false accepts on faulted frames against clean ones",
+    "flow_backends": "dense flow backends: accuracy and time",
+    "flow_levers": "DIS settings against the exact flow of the mesh map",
+    "flow_settings_ab": "paired A/B of flow settings (200-test evaluate folders)",
+    "fused_eval": "verf-fused fitted on the built-in scenes, scored on LLFF",
+    "fuzz": "fuzzing of the public boundary (monitors, readers, CLI)",
+    "gaussians/diagnose": "why converted splat maps checked worse than the mesh map (diagnosis)",
+    "gaussians/room_splat": "room scene tables with a Gaussian-splat map",
+    "gaussians/terrain_splat": "terrain scene tables with a Gaussian-splat map",
+    "gaussians_render": "Gaussian-splat render time against the number of Gaussians",
+    "geometry_solvers": "relative-pose and PnP solvers: accuracy and time",
+    "latency": "latency of one check, per stage",
+    "llff_": "LLFF evaluation tables with learned MPI maps",
+    "map_quality": "learned MPI maps on LLFF: held-out PSNR, fit and render time",
+    "map_render_time": "MPI map render time on a quiet machine",
+    "mesh_render_time": "mesh map render time",
+    "mpi_check_time": "full checks with the MPI map, one thread",
+    "mpi_settings": "MPI fit settings chosen on the validation split",
+    "mutation_check": "mutation check of the test suite",
+    "pnp_bias": "where VERF-PnP's offset bias comes from (LLFF fern)",
+    "run_tables": "scene tables with the round-6 monitors",
+    "scene_": "built-in scene tables (before the sensor gate)",
+}
+
+
+def _archive_note(rel: str) -> str:
+    best = max((k for k in ARCHIVE_NOTES if rel.startswith(k)), key=len, default=None)
+    return ARCHIVE_NOTES[best] if best else "archived result"
+
+
+def _last_written(rel: str) -> str | None:
+    """The commit that last wrote the file (before it was archived), from git history; None outside a checkout."""
+    try:
+        r = subprocess.run(["git", "-C", str(REPO), "log", "-1", "--diff-filter=AM", "--format=%h, %ad", "--date=short",
+                            "--", f"benchmarks/results/{rel}", f"benchmarks/results/archive/{rel}"],
+                           capture_output=True, text=True, timeout=30)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return r.stdout.strip() or None
+
+
+def archive_section() -> list[str]:
+    """Archived files, one line each: never current evidence."""
+    files = sorted(ARCHIVE.rglob("*.json")) if ARCHIVE.is_dir() else []
+    if not files:
+        return []
+    out = ["# Archive: results measured on earlier code (not current evidence)", "",
+           "These files predate the provenance record (or were measured on code that has changed since). They are "
+           "kept for their history, in `benchmarks/results/archive/`; their numbers are not evidence about the current "
+           "code and appear nowhere above.", ""]
+    rows = []
+    for p in files:
+        rel = p.relative_to(ARCHIVE).as_posix()
+        try:
+            d = json.loads(p.read_text())
+        except ValueError:
+            d = {}
+        recorded = (d.get("provenance") or {}).get("commit_short") or d.get("commit")
+        written = _last_written(rel)
+        rows.append([f"`{rel}`", f"`{str(recorded)[:10]}`" if recorded else "none",
+                     written or "-", _archive_note(rel)])
+    out += table(["file", "recorded commit", "last written (git)", "what it measured"], rows) + [""]
+    return out
+
+
+def provenance_section() -> list[str]:
+    """Which code each current results file was measured on, and whether its sources have changed since."""
+    files = sorted(p for p in RESULTS.rglob("*.json") if ARCHIVE not in p.parents)
+    if not files:
+        return ["No current results: every results file was measured on earlier code and is archived (last "
+                "section). Fresh files, stamped with the code they ran on, are written by the benchmarks.", ""]
+    stale = {pr.path: pr for pr in check_results(RESULTS)}
+    rows = []
+    for p in files:
+        rel = p.relative_to(REPO).as_posix() if REPO in p.parents else str(p)
+        prov = (json.loads(p.read_text()).get("provenance") or {})
+        state = stale[rel].kind if rel in stale else "current"
+        rows.append([f"`{p.relative_to(RESULTS).as_posix()}`", f"`{prov.get('commit_short')}`" if prov.get("commit_short") else "-",
+                     "yes" if prov.get("sources_dirty") else "no" if prov else "-", state])
+    return (["## The code behind each results file", "",
+             "'current': the sources the file depends on are unchanged since it was written "
+             "(`python benchmarks/summarise.py --check`).", ""]
+            + table(["file", "commit", "uncommitted sources", "state"], rows) + [""])
+
+
+def check(results: Path = RESULTS, root: Path = REPO) -> int:
+    """Print every stale results file and every one without provenance; 1 if any."""
+    problems = check_results(results, root)
+    for pr in problems:
+        print(pr)
+    n = len(list(p for p in results.rglob("*.json") if "archive" not in p.relative_to(results).parts[:-1]))
+    if problems:
+        print(f"{len(problems)} problem(s) in {n} results file(s) under {results}: regenerate them with the commands "
+              "they record, or move them to results/archive/", file=sys.stderr)
+        return 1
+    print(f"{n} results file(s) under {results}: all current")
+    return 0
+
+
 def main() -> None:
     out = ["# Benchmark results", "",
            "Generated by `benchmarks/summarise.py` from the JSON files beside it; each section names the command "
            "that produced its file and the machine it ran on.", ""]
+    out += provenance_section()
     for scene in ("room", "room-far", "terrain"):
         r = load(f"scene_{scene}.json")
         if r is None:
@@ -469,9 +586,17 @@ def main() -> None:
     out += round_three()
     out += round_four()
     out += mpi_check_time()
+    out += archive_section()
     (HERE / "RESULTS.md").write_text("\n".join(out))
     print(f"wrote {HERE / 'RESULTS.md'}")
 
 
 if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--check", action="store_true", help="check that every results file is current; write nothing")
+    ap.add_argument("--results", type=Path, default=RESULTS, help="with --check: the results folder")
+    ap.add_argument("--root", type=Path, default=REPO, help="with --check: the repository the sources are read from")
+    a = ap.parse_args()
+    if a.check:
+        sys.exit(check(a.results, a.root))
     main()

@@ -41,14 +41,16 @@ class EvaluateConfig:
 def evaluate(source: EvalSource, config: EvaluateConfig, out: str | Path, command: str = "", overwrite: bool = False,
              progress: bool = True, view_indices: list[int] | None = None) -> dict:
     """Run the protocol on a source and write the run folder ``out``. Returns what results.json holds: the
-    summary per variant, with its rows (``TestResult.to_jsonable``)."""
+    summary per variant, with its rows (``TestResult.to_jsonable``), and the code it ran on (``provenance``,
+    verf/evaluation/provenance.py); paths inside the repository are written relative to it."""
+    from verf.evaluation.provenance import EVALUATION, provenance, relative_paths
     from verf.evaluation.report import (
         plot_confidence, plot_correction, plot_precision_coverage, run_folder, short_units, summarise_rows, table_markdown,
         table_text, write_csv, write_json,
     )
 
     results: dict = {"command": command, "source": source.describe(), "machine": machine_info(),
-                     "config": asdict(config), "variants": {}}
+                     "config": asdict(config), "variants": {}, "provenance": provenance(EVALUATION)}
     t0 = time.time()
     with run_folder(out, overwrite=overwrite) as tmp:
         (tmp / "figures").mkdir()
@@ -68,6 +70,7 @@ def evaluate(source: EvalSource, config: EvaluateConfig, out: str | Path, comman
                                             "table_text": table_text(summary), "methods": list(config.monitors.methods),
                                             "rows": [r.to_jsonable() for r in rows], "has_correction_figure": has_corr}
         results["wall_seconds"] = time.time() - t0
+        results = relative_paths(results)
         write_json(results, tmp / "results.json")
         (tmp / "report.md").write_text(report_markdown(results))
     return results
