@@ -18,9 +18,10 @@ How the gradient is taken (the reference way, INRIA's ``diff-gaussian-rasterizat
    conic, colour, opacity) per Gaussian. The tiles are dealt round-robin to ``chunks``
    workers, each with its own gradient buffer, summed at the end (deterministic: the
    same gradients for any thread count with the same ``chunks``).
-3. The projection (means, log-scales, quaternions, opacity logits, SH -> 2-D mean, conic,
-   colour, opacity) is written in torch (float64) and differentiated by autograd; the
-   numba ``preprocess`` decides culling, boxes and depth order (piecewise constant).
+3. ``project_backward`` (numba, parallel over Gaussians) is the chain rule of
+   ``preprocess``: 2-D mean, conic, colour and opacity back to the means, quaternions,
+   log-scales, opacity logits and SH coefficients (culling, boxes and the depth order are
+   piecewise constant and carry no gradient).
 
 :func:`render` is the differentiable render: torch leaf tensors in, an (H, W, 3) image
 tensor out, ``loss.backward()`` fills their ``.grad``. Gradients where a clamp is active
@@ -268,7 +269,233 @@ def rasterise_backward(offsets, ids, xy, conic, opacities, rgb, box, width, heig
     return out
 
 
-# --------------------------------------------------------------------------- torch: the projection and the Function
+# --------------------------------------------------------------------------- the projection's backward
+
+
+@njit(cache=True, parallel=True)
+def project_backward(means, quats, scales, opacities, sh, degree, cam_from_world, fx, fy, cx, cy, width, height,
+                     eps2d, n_tiles, g2d, out_means, out_quats, out_log_scales, out_logits, out_sh):
+    """Chain rule of ``_splat_kernel.preprocess``: dL/d(u, v, conic, rgb, opacity) (N, 9) -> dL/d(means, quats
+    (as given, any norm), log-scales, opacity logits, sh). Gaussians with n_tiles == 0 get zeros."""
+    n = means.shape[0]
+    R00, R01, R02, t0 = cam_from_world[0, 0], cam_from_world[0, 1], cam_from_world[0, 2], cam_from_world[0, 3]
+    R10, R11, R12, t1 = cam_from_world[1, 0], cam_from_world[1, 1], cam_from_world[1, 2], cam_from_world[1, 3]
+    R20, R21, R22, t2 = cam_from_world[2, 0], cam_from_world[2, 1], cam_from_world[2, 2], cam_from_world[2, 3]
+    ccx = -(R00 * t0 + R10 * t1 + R20 * t2)
+    ccy = -(R01 * t0 + R11 * t1 + R21 * t2)
+    ccz = -(R02 * t0 + R12 * t1 + R22 * t2)
+    tan_x, tan_y = 0.5 * width / fx, 0.5 * height / fy
+    lim_xp = (width - 0.5 - cx) / fx + 0.3 * tan_x
+    lim_xn = (cx + 0.5) / fx + 0.3 * tan_x
+    lim_yp = (height - 0.5 - cy) / fy + 0.3 * tan_y
+    lim_yn = (cy + 0.5) / fy + 0.3 * tan_y
+    K = sh.shape[1]
+    for g in prange(n):
+        for c in range(3):
+            out_means[g, c] = 0.0
+            out_log_scales[g, c] = 0.0
+        for c in range(4):
+            out_quats[g, c] = 0.0
+        out_logits[g] = 0.0
+        for k in range(K):
+            for c in range(3):
+                out_sh[g, k, c] = 0.0
+        if n_tiles[g] == 0:
+            continue
+        gu, gv = g2d[g, 0], g2d[g, 1]
+        ga, gb, gc = g2d[g, 2], g2d[g, 3], g2d[g, 4]
+        mx, my, mz = means[g, 0], means[g, 1], means[g, 2]
+        x = R00 * mx + R01 * my + R02 * mz + t0
+        y = R10 * mx + R11 * my + R12 * mz + t1
+        z = R20 * mx + R21 * my + R22 * mz + t2
+        qw0, qx0, qy0, qz0 = quats[g, 0], quats[g, 1], quats[g, 2], quats[g, 3]
+        qn = math.sqrt(qw0 * qw0 + qx0 * qx0 + qy0 * qy0 + qz0 * qz0)
+        qw, qx, qy, qz = qw0 / qn, qx0 / qn, qy0 / qn, qz0 / qn
+        s = (scales[g, 0], scales[g, 1], scales[g, 2])
+        Rq = np.empty((3, 3))
+        Rq[0, 0] = 1.0 - 2.0 * (qy * qy + qz * qz)
+        Rq[0, 1] = 2.0 * (qx * qy - qw * qz)
+        Rq[0, 2] = 2.0 * (qx * qz + qw * qy)
+        Rq[1, 0] = 2.0 * (qx * qy + qw * qz)
+        Rq[1, 1] = 1.0 - 2.0 * (qx * qx + qz * qz)
+        Rq[1, 2] = 2.0 * (qy * qz - qw * qx)
+        Rq[2, 0] = 2.0 * (qx * qz - qw * qy)
+        Rq[2, 1] = 2.0 * (qy * qz + qw * qx)
+        Rq[2, 2] = 1.0 - 2.0 * (qx * qx + qy * qy)
+        Rc = np.empty((3, 3))
+        Rc[0, 0], Rc[0, 1], Rc[0, 2] = R00, R01, R02
+        Rc[1, 0], Rc[1, 1], Rc[1, 2] = R10, R11, R12
+        Rc[2, 0], Rc[2, 1], Rc[2, 2] = R20, R21, R22
+        # A = Rc Rq S
+        A = np.empty((3, 3))
+        for i in range(3):
+            for k in range(3):
+                A[i, k] = (Rc[i, 0] * Rq[0, k] + Rc[i, 1] * Rq[1, k] + Rc[i, 2] * Rq[2, k]) * s[k]
+        rxz, ryz = x / z, y / z
+        txz = min(max(rxz, -lim_xn), lim_xp)
+        tyz = min(max(ryz, -lim_yn), lim_yp)
+        free_x = 1.0 if (rxz > -lim_xn and rxz < lim_xp) else 0.0
+        free_y = 1.0 if (ryz > -lim_yn and ryz < lim_yp) else 0.0
+        j00, j02 = fx / z, -fx * txz / z
+        j11, j12 = fy / z, -fy * tyz / z
+        B0 = np.empty(3)
+        B1 = np.empty(3)
+        for k in range(3):
+            B0[k] = j00 * A[0, k] + j02 * A[2, k]
+            B1[k] = j11 * A[1, k] + j12 * A[2, k]
+        c00 = B0[0] * B0[0] + B0[1] * B0[1] + B0[2] * B0[2] + eps2d
+        c01 = B0[0] * B1[0] + B0[1] * B1[1] + B0[2] * B1[2]
+        c11 = B1[0] * B1[0] + B1[1] * B1[1] + B1[2] * B1[2] + eps2d
+        det = c00 * c11 - c01 * c01
+        id2 = 1.0 / (det * det)
+        # conic (a, b, c) = (c11, -c01, c00) / det
+        g00 = (-ga * c11 * c11 + gb * c01 * c11 + gc * (det - c00 * c11)) * id2
+        g11 = (ga * (det - c11 * c00) + gb * c01 * c00 - gc * c00 * c00) * id2
+        g01 = (2.0 * ga * c11 * c01 + gb * (-det - 2.0 * c01 * c01) + 2.0 * gc * c00 * c01) * id2
+        gB0 = np.empty(3)
+        gB1 = np.empty(3)
+        for k in range(3):
+            gB0[k] = 2.0 * g00 * B0[k] + g01 * B1[k]
+            gB1[k] = 2.0 * g11 * B1[k] + g01 * B0[k]
+        gj00 = gB0[0] * A[0, 0] + gB0[1] * A[0, 1] + gB0[2] * A[0, 2]
+        gj02 = gB0[0] * A[2, 0] + gB0[1] * A[2, 1] + gB0[2] * A[2, 2]
+        gj11 = gB1[0] * A[1, 0] + gB1[1] * A[1, 1] + gB1[2] * A[1, 2]
+        gj12 = gB1[0] * A[2, 0] + gB1[1] * A[2, 1] + gB1[2] * A[2, 2]
+        # dL/dA, then dL/dM = Rc^T dL/dA, M = Rq S
+        gA = np.empty((3, 3))
+        for k in range(3):
+            gA[0, k] = j00 * gB0[k]
+            gA[1, k] = j11 * gB1[k]
+            gA[2, k] = j02 * gB0[k] + j12 * gB1[k]
+        gR = np.empty((3, 3))
+        for i in range(3):
+            for k in range(3):
+                gm = Rc[0, i] * gA[0, k] + Rc[1, i] * gA[1, k] + Rc[2, i] * gA[2, k]
+                gR[i, k] = gm * s[k]
+                out_log_scales[g, k] += gm * Rq[i, k] * s[k]
+        # Rq(qn) -> qn -> q
+        gw = 2.0 * (-qz * gR[0, 1] + qy * gR[0, 2] + qz * gR[1, 0] - qx * gR[1, 2] - qy * gR[2, 0] + qx * gR[2, 1])
+        gx = 2.0 * (qy * gR[0, 1] + qz * gR[0, 2] + qy * gR[1, 0] - 2.0 * qx * gR[1, 1] - qw * gR[1, 2]
+                    + qz * gR[2, 0] + qw * gR[2, 1] - 2.0 * qx * gR[2, 2])
+        gy = 2.0 * (-2.0 * qy * gR[0, 0] + qx * gR[0, 1] + qw * gR[0, 2] + qx * gR[1, 0] + qz * gR[1, 2]
+                    - qw * gR[2, 0] + qz * gR[2, 1] - 2.0 * qy * gR[2, 2])
+        gz = 2.0 * (-2.0 * qz * gR[0, 0] - qw * gR[0, 1] + qx * gR[0, 2] + qw * gR[1, 0] - 2.0 * qz * gR[1, 1]
+                    + qy * gR[1, 2] + qx * gR[2, 0] + qy * gR[2, 1])
+        dot = qw * gw + qx * gx + qy * gy + qz * gz
+        out_quats[g, 0] = (gw - qw * dot) / qn
+        out_quats[g, 1] = (gx - qx * dot) / qn
+        out_quats[g, 2] = (gy - qy * dot) / qn
+        out_quats[g, 3] = (gz - qz * dot) / qn
+        # camera-frame mean: u, v and the Jacobian
+        iz = 1.0 / z
+        gpx = gu * fx * iz
+        gpy = gv * fy * iz
+        gpz = -gu * fx * x * iz * iz - gv * fy * y * iz * iz
+        gpz += -gj00 * fx * iz * iz - gj11 * fy * iz * iz
+        # j02 = -fx txz / z
+        gpz += gj02 * fx * txz * iz * iz
+        gtx = -gj02 * fx * iz * free_x
+        gpx += gtx * iz
+        gpz += -gtx * x * iz * iz
+        gpz += gj12 * fy * tyz * iz * iz
+        gty = -gj12 * fy * iz * free_y
+        gpy += gty * iz
+        gpz += -gty * y * iz * iz
+        gmx = R00 * gpx + R10 * gpy + R20 * gpz
+        gmy = R01 * gpx + R11 * gpy + R21 * gpz
+        gmz = R02 * gpx + R12 * gpy + R22 * gpz
+        # colour: SH of the unit direction, + 0.5, clamped at 0
+        dx, dy, dz = mx - ccx, my - ccy, mz - ccz
+        dn = math.sqrt(dx * dx + dy * dy + dz * dz)
+        if dn > 0.0:
+            dx, dy, dz = dx / dn, dy / dn, dz / dn
+        gdx, gdy, gdz = _sh_backward(sh, g, degree, dx, dy, dz, g2d[g, 5:8], out_sh[g])
+        if dn > 0.0:
+            dd = dx * gdx + dy * gdy + dz * gdz
+            gmx += (gdx - dx * dd) / dn
+            gmy += (gdy - dy * dd) / dn
+            gmz += (gdz - dz * dd) / dn
+        out_means[g, 0] = gmx
+        out_means[g, 1] = gmy
+        out_means[g, 2] = gmz
+        op = opacities[g]
+        out_logits[g] = g2d[g, 8] * op * (1.0 - op)
+
+
+@njit(cache=True)
+def _sh_backward(sh, g, degree, x, y, z, grgb, out):
+    """dL/dsh into out (K, 3) and dL/d(direction) returned, for the colour ``max(0, SH(d) + 0.5)``."""
+    C1 = SH_C1_
+    gdx = 0.0
+    gdy = 0.0
+    gdz = 0.0
+    xx, yy, zz = x * x, y * y, z * z
+    xy, yz, xz = x * y, y * z, x * z
+    for c in range(3):
+        r = SH_C0_ * sh[g, 0, c]
+        if degree > 0:
+            r += -C1 * y * sh[g, 1, c] + C1 * z * sh[g, 2, c] - C1 * x * sh[g, 3, c]
+            if degree > 1:
+                r += (SH_C2_[0] * xy * sh[g, 4, c] + SH_C2_[1] * yz * sh[g, 5, c]
+                      + SH_C2_[2] * (2.0 * zz - xx - yy) * sh[g, 6, c]
+                      + SH_C2_[3] * xz * sh[g, 7, c] + SH_C2_[4] * (xx - yy) * sh[g, 8, c])
+                if degree > 2:
+                    r += (SH_C3_[0] * y * (3.0 * xx - yy) * sh[g, 9, c]
+                          + SH_C3_[1] * xy * z * sh[g, 10, c]
+                          + SH_C3_[2] * y * (4.0 * zz - xx - yy) * sh[g, 11, c]
+                          + SH_C3_[3] * z * (2.0 * zz - 3.0 * xx - 3.0 * yy) * sh[g, 12, c]
+                          + SH_C3_[4] * x * (4.0 * zz - xx - yy) * sh[g, 13, c]
+                          + SH_C3_[5] * z * (xx - yy) * sh[g, 14, c]
+                          + SH_C3_[6] * x * (xx - 3.0 * yy) * sh[g, 15, c])
+        if not r + 0.5 > 0.0:
+            continue  # clamped at 0
+        gr = grgb[c]
+        out[0, c] = SH_C0_ * gr
+        if degree > 0:
+            out[1, c] = -C1 * y * gr
+            out[2, c] = C1 * z * gr
+            out[3, c] = -C1 * x * gr
+            gdx += -C1 * sh[g, 3, c] * gr
+            gdy += -C1 * sh[g, 1, c] * gr
+            gdz += C1 * sh[g, 2, c] * gr
+            if degree > 1:
+                s4, s5, s6, s7, s8 = sh[g, 4, c], sh[g, 5, c], sh[g, 6, c], sh[g, 7, c], sh[g, 8, c]
+                out[4, c] = SH_C2_[0] * xy * gr
+                out[5, c] = SH_C2_[1] * yz * gr
+                out[6, c] = SH_C2_[2] * (2.0 * zz - xx - yy) * gr
+                out[7, c] = SH_C2_[3] * xz * gr
+                out[8, c] = SH_C2_[4] * (xx - yy) * gr
+                gdx += gr * (SH_C2_[0] * y * s4 - 2.0 * SH_C2_[2] * x * s6 + SH_C2_[3] * z * s7
+                             + 2.0 * SH_C2_[4] * x * s8)
+                gdy += gr * (SH_C2_[0] * x * s4 + SH_C2_[1] * z * s5 - 2.0 * SH_C2_[2] * y * s6
+                             - 2.0 * SH_C2_[4] * y * s8)
+                gdz += gr * (SH_C2_[1] * y * s5 + 4.0 * SH_C2_[2] * z * s6 + SH_C2_[3] * x * s7)
+                if degree > 2:
+                    s9, s10, s11, s12 = sh[g, 9, c], sh[g, 10, c], sh[g, 11, c], sh[g, 12, c]
+                    s13, s14, s15 = sh[g, 13, c], sh[g, 14, c], sh[g, 15, c]
+                    out[9, c] = SH_C3_[0] * y * (3.0 * xx - yy) * gr
+                    out[10, c] = SH_C3_[1] * xy * z * gr
+                    out[11, c] = SH_C3_[2] * y * (4.0 * zz - xx - yy) * gr
+                    out[12, c] = SH_C3_[3] * z * (2.0 * zz - 3.0 * xx - 3.0 * yy) * gr
+                    out[13, c] = SH_C3_[4] * x * (4.0 * zz - xx - yy) * gr
+                    out[14, c] = SH_C3_[5] * z * (xx - yy) * gr
+                    out[15, c] = SH_C3_[6] * x * (xx - 3.0 * yy) * gr
+                    gdx += gr * (SH_C3_[0] * 6.0 * xy * s9 + SH_C3_[1] * yz * s10 - SH_C3_[2] * 2.0 * xy * s11
+                                 - SH_C3_[3] * 6.0 * xz * s12 + SH_C3_[4] * (4.0 * zz - 3.0 * xx - yy) * s13
+                                 + SH_C3_[5] * 2.0 * xz * s14 + SH_C3_[6] * 3.0 * (xx - yy) * s15)
+                    gdy += gr * (SH_C3_[0] * 3.0 * (xx - yy) * s9 + SH_C3_[1] * xz * s10
+                                 + SH_C3_[2] * (4.0 * zz - xx - 3.0 * yy) * s11 - SH_C3_[3] * 6.0 * yz * s12
+                                 - SH_C3_[4] * 2.0 * xy * s13 - SH_C3_[5] * 2.0 * yz * s14 - SH_C3_[6] * 6.0 * xy * s15)
+                    gdz += gr * (SH_C3_[1] * xy * s10 + SH_C3_[2] * 8.0 * yz * s11
+                                 + SH_C3_[3] * (6.0 * zz - 3.0 * xx - 3.0 * yy) * s12 + SH_C3_[4] * 8.0 * xz * s13
+                                 + SH_C3_[5] * (xx - yy) * s14)
+    return gdx, gdy, gdz
+
+
+SH_C0_, SH_C1_, SH_C2_, SH_C3_ = kern.SH_C0, kern.SH_C1, kern.SH_C2, kern.SH_C3
+
+
+# --------------------------------------------------------------------------- the differentiable render
 
 
 @dataclass
@@ -291,146 +518,82 @@ class Camera:
                    np.ascontiguousarray(invert(np.asarray(world_from_cam, np.float64)), dtype=np.float64))
 
 
-SH_C0, SH_C1, SH_C2, SH_C3 = kern.SH_C0, kern.SH_C1, kern.SH_C2, kern.SH_C3
+@dataclass
+class RenderOut:
+    """A differentiable render.
+
+    ``image`` (H, W, 3) tensor. After ``backward()``: ``xy_grad`` (N, 2) dL/d(2-D mean) in pixels (zero for
+    Gaussians out of view; for densification). ``visible`` (N,) bool, ``radii`` (N,) 3-sigma radius in pixels
+    (0 out of view), ``alpha`` (H, W) = 1 - final transmittance.
+    """
+
+    image: torch.Tensor
+    visible: np.ndarray
+    radii: np.ndarray
+    alpha: np.ndarray
+    xy_grad: np.ndarray | None = None
 
 
-def sh_to_rgb(sh: torch.Tensor, dirs: torch.Tensor, degree: int) -> torch.Tensor:
-    """INRIA's ``computeColorFromSH`` (``+ 0.5``, clamped at 0) for unit dirs (N, 3) and sh (N, >= (d+1)^2, 3)."""
-    r = SH_C0 * sh[:, 0]
-    if degree > 0:
-        x, y, z = dirs[:, 0:1], dirs[:, 1:2], dirs[:, 2:3]
-        r = r - SH_C1 * y * sh[:, 1] + SH_C1 * z * sh[:, 2] - SH_C1 * x * sh[:, 3]
-        if degree > 1:
-            xx, yy, zz = x * x, y * y, z * z
-            xy, yz, xz = x * y, y * z, x * z
-            r = (r + SH_C2[0] * xy * sh[:, 4] + SH_C2[1] * yz * sh[:, 5] + SH_C2[2] * (2.0 * zz - xx - yy) * sh[:, 6]
-                 + SH_C2[3] * xz * sh[:, 7] + SH_C2[4] * (xx - yy) * sh[:, 8])
-            if degree > 2:
-                r = (r + SH_C3[0] * y * (3.0 * xx - yy) * sh[:, 9] + SH_C3[1] * xy * z * sh[:, 10]
-                     + SH_C3[2] * y * (4.0 * zz - xx - yy) * sh[:, 11]
-                     + SH_C3[3] * z * (2.0 * zz - 3.0 * xx - 3.0 * yy) * sh[:, 12]
-                     + SH_C3[4] * x * (4.0 * zz - xx - yy) * sh[:, 13] + SH_C3[5] * z * (xx - yy) * sh[:, 14]
-                     + SH_C3[6] * x * (xx - 3.0 * yy) * sh[:, 15])
-    return torch.clamp_min(r + 0.5, 0.0)
-
-
-def project(means, quats, log_scales, sh, degree: int, cam: Camera, eps2d: float = 0.3):
-    """2-D means (N, 2), conics (N, 3) and colours (N, 3) in torch, as ``_splat_kernel.preprocess`` computes them."""
-    Rcw = torch.as_tensor(cam.cam_from_world[:3, :3], dtype=means.dtype)
-    tcw = torch.as_tensor(cam.cam_from_world[:3, 3], dtype=means.dtype)
-    p = means @ Rcw.T + tcw
-    x, y, z = p[:, 0], p[:, 1], p[:, 2]
-    q = quats / torch.linalg.norm(quats, dim=1, keepdim=True)
-    w, qx, qy, qz = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
-    rot = torch.stack([
-        1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - w * qz), 2 * (qx * qz + w * qy),
-        2 * (qx * qy + w * qz), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - w * qx),
-        2 * (qx * qz - w * qy), 2 * (qy * qz + w * qx), 1 - 2 * (qx * qx + qy * qy),
-    ], dim=1).reshape(-1, 3, 3)
-    M = rot * torch.exp(log_scales)[:, None, :]
-    A = torch.matmul(Rcw, M)  # (N, 3, 3)
-    tan_x, tan_y = 0.5 * cam.width / cam.fx, 0.5 * cam.height / cam.fy
-    lim_xp = (cam.width - 0.5 - cam.cx) / cam.fx + 0.3 * tan_x
-    lim_xn = (cam.cx + 0.5) / cam.fx + 0.3 * tan_x
-    lim_yp = (cam.height - 0.5 - cam.cy) / cam.fy + 0.3 * tan_y
-    lim_yn = (cam.cy + 0.5) / cam.fy + 0.3 * tan_y
-    txz = torch.clamp(x / z, -lim_xn, lim_xp)
-    tyz = torch.clamp(y / z, -lim_yn, lim_yp)
-    j00, j02 = cam.fx / z, -cam.fx * txz / z
-    j11, j12 = cam.fy / z, -cam.fy * tyz / z
-    b0 = j00[:, None] * A[:, 0] + j02[:, None] * A[:, 2]
-    b1 = j11[:, None] * A[:, 1] + j12[:, None] * A[:, 2]
-    c00 = (b0 * b0).sum(1) + eps2d
-    c01 = (b0 * b1).sum(1)
-    c11 = (b1 * b1).sum(1) + eps2d
-    det = c00 * c11 - c01 * c01
-    conic = torch.stack([c11 / det, -c01 / det, c00 / det], dim=1)
-    xy = torch.stack([cam.fx * x / z + cam.cx, cam.fy * y / z + cam.cy], dim=1)
-    centre = torch.as_tensor(-cam.cam_from_world[:3, :3].T @ cam.cam_from_world[:3, 3], dtype=means.dtype)
-    d = means - centre
-    d = d / torch.linalg.norm(d, dim=1, keepdim=True).clamp_min(1e-30)
-    rgb = sh_to_rgb(sh, d, degree)
-    return xy, conic, rgb
-
-
-class _Rasterise(torch.autograd.Function):
-    """(xy, conic, rgb, opacity) of the visible Gaussians -> image, with the numba forward and backward."""
-
+class _Render(torch.autograd.Function):
     @staticmethod
-    def forward(ctx, xy, conic, rgb, opac, plan):
-        a = [np.ascontiguousarray(t.detach().numpy(), dtype=np.float64) for t in (xy, conic, rgb, opac)]
-        H, W = plan["height"], plan["width"]
+    def forward(ctx, means, quats, log_scales, logits, sh, job):
+        f64 = lambda t: np.ascontiguousarray(t.detach().numpy(), dtype=np.float64)  # noqa: E731
+        m, q, ls, lg, s = f64(means), f64(quats), f64(log_scales), f64(logits), f64(sh)
+        scales = np.exp(ls)
+        op = 0.5 * (1.0 + np.tanh(0.5 * lg))
+        cam, out = job["cam"], job["out"]
+        W, H, n = int(cam.width), int(cam.height), m.shape[0]
+        xy, depth, conic, rgb = np.empty((n, 2)), np.empty(n), np.empty((n, 3)), np.empty((n, 3))
+        box, n_tiles = np.empty((n, 4), np.int64), np.empty(n, np.int64)
+        cw = np.ascontiguousarray(cam.cam_from_world, dtype=np.float64)
+        kern.preprocess(m, q, scales, op, s, job["degree"], cw, cam.fx, cam.fy, cam.cx, cam.cy, W, H,
+                        job["near"], job["far"], job["eps2d"], xy, depth, conic, rgb, box, n_tiles)
+        vis = np.flatnonzero(n_tiles)
+        order = vis[np.argsort(depth[vis], kind="stable")]
+        offsets, ids = kern.bin_tiles(order, box, n_tiles, W, H)
         img = np.empty((H, W, 3))
         fT = np.empty((H, W))
         last = np.empty((H, W), np.int64)
-        rasterise_forward(plan["offsets"], plan["ids"], a[0], a[1], a[3], a[2], plan["box"], W, H, plan["background"],
-                          16, img, fT, last)
-        ctx.plan, ctx.arrays, ctx.fT, ctx.last = plan, a, fT, last
-        ctx.dtype = xy.dtype
-        plan["final_T"] = fT
-        return torch.from_numpy(img).to(xy.dtype)
+        rasterise_forward(offsets, ids, xy, conic, op, rgb, box, W, H, job["background"], 16, img, fT, last)
+        ctx.saved = (m, q, scales, op, s, cw, xy, conic, rgb, box, n_tiles, offsets, ids, fT, last)
+        ctx.job, ctx.dtypes = job, tuple(t.dtype for t in (means, quats, log_scales, logits, sh))
+        visible = n_tiles > 0
+        radii = np.zeros(n)
+        ca, cb, cc = conic[vis, 0], conic[vis, 1], conic[vis, 2]
+        radii[vis] = 3.0 * np.sqrt(np.maximum(ca, cc) / np.maximum(ca * cc - cb * cb, 1e-30))
+        out.visible, out.radii, out.alpha = visible, radii, 1.0 - fT
+        return torch.from_numpy(img).to(means.dtype)
 
     @staticmethod
     def backward(ctx, grad_img):
-        plan, a = ctx.plan, ctx.arrays
+        m, q, scales, op, s, cw, xy, conic, rgb, box, n_tiles, offsets, ids, fT, last = ctx.saved
+        job, cam = ctx.job, ctx.job["cam"]
+        W, H, n = int(cam.width), int(cam.height), m.shape[0]
         g = np.ascontiguousarray(grad_img.detach().numpy(), dtype=np.float64)
-        out = rasterise_backward(plan["offsets"], plan["ids"], a[0], a[1], a[3], a[2], plan["box"], plan["width"],
-                                 plan["height"], plan["background"], ctx.fT, ctx.last, g, plan["chunks"])
-        out = torch.from_numpy(out).to(ctx.dtype)
-        return out[:, 0:2], out[:, 2:5], out[:, 5:8], out[:, 8], None
-
-
-@dataclass
-class RenderOut:
-    """A differentiable render: ``image`` (H, W, 3) tensor; ``xy`` the visible Gaussians' 2-D means (a non-leaf
-    tensor that keeps its .grad, for densification); ``visible`` their indices; ``alpha`` 1 - final T (numpy)."""
-
-    image: torch.Tensor
-    xy: torch.Tensor | None
-    visible: np.ndarray
-    alpha: np.ndarray
-    radii: np.ndarray
-    """(n_visible,) max 3-sigma radius in pixels of the visible Gaussians."""
+        g2d = rasterise_backward(offsets, ids, xy, conic, op, rgb, box, W, H, job["background"], fT, last, g,
+                                 job["chunks"])
+        gm, gq, gl = np.empty((n, 3)), np.empty((n, 4)), np.empty((n, 3))
+        go, gs = np.empty(n), np.empty(s.shape)
+        project_backward(m, q, scales, op, s, job["degree"], cw, cam.fx, cam.fy, cam.cx, cam.cy, W, H, job["eps2d"],
+                         n_tiles, g2d, gm, gq, gl, go, gs)
+        job["out"].xy_grad = g2d[:, :2]
+        t = [torch.from_numpy(a).to(d) for a, d in zip((gm, gq, gl, go, gs), ctx.dtypes)]
+        return t[0], t[1], t[2], t[3], t[4], None
 
 
 def render(means, quats, log_scales, opacity_logits, sh, degree: int, cam: Camera, background=(0.0, 0.0, 0.0),
-           near: float = 0.01, far: float = 1e10, eps2d: float = 0.3, chunks: int = 2,
-           keep_xy_grad: bool = False) -> RenderOut:
-    """Render torch tensors (means (N, 3), quats (N, 4) wxyz any norm, log-scales (N, 3), opacity logits (N,),
-    sh (N, K, 3) with K >= (degree + 1)^2) through the numba rasteriser; the image is differentiable in all of them."""
+           near: float = 0.01, far: float = 1e10, eps2d: float = 0.3, chunks: int = 2) -> RenderOut:
+    """Render torch tensors through the numba kernels; the image is differentiable in all of them.
+
+    means (N, 3), quats (N, 4) wxyz of any norm, log-scales (N, 3), opacity logits (N,), sh (N, K, 3) with
+    K >= (degree + 1)^2 (coefficients above ``degree`` are ignored and get zero gradient). Computes in float64.
+    ``chunks``: gradient buffers of the tile-parallel backward (its result does not depend on the threads).
+    """
     bg = np.ascontiguousarray(background, dtype=np.float64)
-    W, H = int(cam.width), int(cam.height)
-    n = means.shape[0]
-    with torch.no_grad():
-        m_np = means.detach().numpy().astype(np.float64, copy=False)
-        q_np = quats.detach().numpy().astype(np.float64, copy=False)
-        s_np = np.exp(log_scales.detach().numpy().astype(np.float64, copy=False))
-        o_np = torch.sigmoid(opacity_logits.detach()).numpy().astype(np.float64, copy=False)
-        k = (degree + 1) ** 2
-        sh_np = np.ascontiguousarray(sh.detach()[:, :k].numpy(), dtype=np.float64)
-    xy0, depth, conic0, rgb0 = np.empty((n, 2)), np.empty(n), np.empty((n, 3)), np.empty((n, 3))
-    box, n_tiles = np.empty((n, 4), np.int64), np.empty(n, np.int64)
-    kern.preprocess(np.ascontiguousarray(m_np), np.ascontiguousarray(q_np), np.ascontiguousarray(s_np),
-                    np.ascontiguousarray(o_np), sh_np, degree, np.ascontiguousarray(cam.cam_from_world, np.float64),
-                    cam.fx, cam.fy, cam.cx, cam.cy, W, H, float(near), float(far), float(eps2d),
-                    xy0, depth, conic0, rgb0, box, n_tiles)
-    vis = np.flatnonzero(n_tiles)
-    if vis.size == 0:
-        img = torch.zeros((H, W, 3), dtype=means.dtype) + torch.as_tensor(bg, dtype=means.dtype)
-        # keep the graph connected so backward() works
-        img = img + 0.0 * (means.sum() + quats.sum() + log_scales.sum() + opacity_logits.sum() + sh.sum())
-        return RenderOut(img, None, vis, np.zeros((H, W)), np.zeros(0))
-    order = np.argsort(depth[vis], kind="stable").astype(np.int64)
-    bsub = np.ascontiguousarray(box[vis])
-    offsets, ids = kern.bin_tiles(order, bsub, n_tiles[vis], W, H)
-    vt = torch.from_numpy(vis)
-    xy, conic, rgb = project(means[vt], quats[vt], log_scales[vt], sh[vt, :k], degree, cam, eps2d)
-    if keep_xy_grad and xy.requires_grad:
-        xy.retain_grad()
-    opac = torch.sigmoid(opacity_logits[vt])
-    plan = dict(offsets=offsets, ids=ids, box=bsub, width=W, height=H, background=bg, chunks=int(chunks))
-    img = _Rasterise.apply(xy, conic, rgb, opac, plan)
-    ca, cb, cc = conic0[vis, 0], conic0[vis, 1], conic0[vis, 2]
-    detc = np.maximum(ca * cc - cb * cb, 1e-30)
-    radii = 3.0 * np.sqrt(np.maximum(cc, ca) / detc)  # 3 sigma along the larger axis of the covariance diagonal
-    return RenderOut(img, xy, vis, 1.0 - plan["final_T"], radii)
+    if sh.shape[1] < (degree + 1) ** 2:
+        raise ValueError(f"sh holds {sh.shape[1]} coefficients, degree {degree} needs {(degree + 1) ** 2}")
+    out = RenderOut(None, None, None, None)
+    job = dict(cam=cam, degree=int(degree), background=bg, near=float(near), far=float(far), eps2d=float(eps2d),
+               chunks=int(chunks), out=out)
+    out.image = _Render.apply(means, quats, log_scales, opacity_logits, sh, job)
+    return out
