@@ -24,9 +24,15 @@ def test_check_text_and_json(exported, capsys):
     rc = main(["check", str(d / "sensor_0.png"), str(d / "pose_far_0.json"), str(d / "intrinsics.json"), "0.05",
                str(d / "map.npz"), "--json"])
     verdicts = json.loads(capsys.readouterr().out)
-    assert {v["method"] for v in verdicts} == {"verf-light", "verf-pnp", "disparity"}
+    # the default decision: verf-fused-safe, after the two verdicts it fuses
+    assert [v["method"] for v in verdicts] == ["verf-light", "verf-pnp", "verf-fused-safe"]
     for v in verdicts:
         assert 0.0 <= v["confidence"] <= 1.0 and "times" in v
+    assert not verdicts[-1]["accepted"] and rc == 2  # a 3-epsilon error is not accepted
+    rc = main(["check", str(d / "sensor_0.png"), str(d / "pose_far_0.json"), str(d / "intrinsics.json"), "0.05",
+               str(d / "map.npz"), "--json", "--method", "all"])
+    verdicts = json.loads(capsys.readouterr().out)
+    assert {v["method"] for v in verdicts} == {"verf-light", "verf-pnp", "disparity"}
     assert rc == 2  # a 3-epsilon error is not accepted by every monitor
 
 

@@ -18,7 +18,7 @@ from verf.evaluation import EvaluateConfig
 from verf.evaluation.runner import METHODS, MonitorSet
 from verf.monitors import DisparityConfig, LightConfig, PnPMonitorConfig
 
-CheckMethod = Literal["verf-light", "verf-pnp", "disparity", "verf-fused", "all"]
+CheckMethod = Literal["verf-fused-safe", "verf-light", "verf-pnp", "disparity", "verf-fused", "all"]
 
 
 def check(
@@ -28,7 +28,7 @@ def check(
     epsilon: Annotated[float, tyro.conf.arg(metavar="EPSILON")],
     map: Annotated[str, tyro.conf.arg(metavar="MAP")],
     /,
-    method: CheckMethod = "all",
+    method: CheckMethod = "verf-fused-safe",
     light: LightConfig = LightConfig(),
     pnp: PnPMonitorConfig = PnPMonitorConfig(),
     disparity: DisparityConfig = DisparityConfig(),
@@ -45,7 +45,7 @@ def check(
         intrinsics: A JSON file {fx, fy, cx, cy, width, height} or "fx,fy,cx,cy,width,height" (pixels, OpenCV centres).
         epsilon: Position tolerance, in the map's units.
         map: The scene map: a .npz mesh map (from `verf scene-export`), a .pt learned map (from `verf map-fit`), a 3D Gaussian Splatting .ply (INRIA format) or .splat, or builtin:NAME.
-        method: Which monitor(s) to run: all is verf-light, verf-pnp and disparity; verf-fused combines verf-light and verf-pnp.
+        method: Which monitor(s) decide: verf-fused-safe (the default) runs verf-light and verf-pnp and accepts only when both verified and are confident the error is below epsilon (a call too close to make is a reject, and says so); verf-fused combines the two at the paper's 0.5 cut-off; all is verf-light, verf-pnp and disparity, each deciding.
         light: VERF-Light.
         pnp: VERF-PnP.
         disparity: Disparity Check.
@@ -54,7 +54,8 @@ def check(
     from verf.io import load_map, read_image, read_intrinsics, read_pose
     from verf.monitors.base import strict_jsonable
 
-    methods = {"all": METHODS, "verf-fused": ("verf-light", "verf-pnp", "verf-fused")}.get(method, (method,))
+    methods = {"all": METHODS, "verf-fused": ("verf-light", "verf-pnp", "verf-fused"),
+               "verf-fused-safe": ("verf-light", "verf-pnp", "verf-fused-safe")}.get(method, (method,))
     monitors = MonitorSet(light=light, pnp=pnp, disparity=disparity, methods=methods).build()
     intr = read_intrinsics(intrinsics)
     img = read_image(image)
@@ -66,7 +67,8 @@ def check(
     else:
         for v in verdicts:
             print(v.summary())
-    return 0 if all(v.accepted for v in verdicts) else 2
+    deciding = verdicts[-1:] if method in ("verf-fused", "verf-fused-safe") else verdicts
+    return 0 if all(v.accepted for v in deciding) else 2
 
 
 def evaluate(
@@ -91,7 +93,7 @@ def evaluate(
         out: Run folder to create (refused if it exists and is not empty, unless --overwrite).
         scene: A built-in scene: room, room-far, terrain or tiny. Ignored when --dataset is given.
         dataset: A photo dataset (LLFF scene folder, NeX scene folder or transforms.json) to evaluate instead of a built-in scene.
-        map: The learned map of the dataset (from `verf map-fit`); required with --dataset. With a built-in scene: a map file to check against instead of the scene's mesh map, or `gaussians` for the scene's mesh converted to a Gaussian-splat map.
+        map: The learned map of the dataset (from `verf map-fit`); required with --dataset. With a built-in scene: a map file to check against instead of the scene's mesh map, `gaussians` for the scene's mesh converted to a Gaussian-splat map, or a bad map to test the map-reliability check on: `mesh-degraded` (vertices jittered by epsilon, texture blurred), `mpi` (an MPI fitted to renders at every view), `mpi-arc` (an MPI fitted to one 45-degree arc, checked on it).
         sensor_views: With --dataset: draw sensor images from the views the map was trained on (train) or from the held-out views (every 8th).
         epsilon: With --dataset: position tolerance in the dataset's units (0.05 is the paper's 5 cm in LLFF's NeRF units). Built-in scenes use their own.
         config: The tests, how they run, and the monitors.
@@ -113,7 +115,12 @@ def evaluate(
         print(f"building scene {scene} ...", file=sys.stderr)
         built = build_scene(scene)
         scene_map = None
-        if map is not None and str(map) == "gaussians":
+        from verf.evaluation.bad_maps import BAD_MAPS, bad_map
+
+        if map is not None and str(map) in BAD_MAPS:
+            print(f"making the bad map {map} of {built.name} (cached after the first time) ...", file=sys.stderr)
+            built, scene_map = bad_map(built, str(map))
+        elif map is not None and str(map) == "gaussians":
             from verf.maps.gaussians_from_mesh import cached_scene_splat_map
 
             print(f"converting the {built.name} mesh map to Gaussians (cached after the first time) ...", file=sys.stderr)
@@ -181,20 +188,37 @@ def altitude(out: Path = Path("runs/altitude"), error_m: float = 15.0, seed: int
     return 0
 
 
-def scene_export(name: Annotated[str, tyro.conf.arg(metavar="NAME")], out: Annotated[Path, tyro.conf.arg(metavar="OUT")], /, n_images: int = 3, seed: int = 0) -> int:
-    """Export a built-in scene for `verf check`: its map (.npz), a few sensor images with their true poses, intrinsics, and a wrong pose.
+def scene_export(name: Annotated[str, tyro.conf.arg(metavar="NAME")], out: Annotated[Path, tyro.conf.arg(metavar="OUT")], /, n_images: int = 3, seed: int = 0,
+                 format: Literal["check", "tum-rgbd", "colmap"] = "check", frames: int | None = None) -> int:
+    """Export a built-in scene: for `verf check` (its map (.npz), a few sensor images with their true poses, intrinsics, and a wrong pose), as a TUM RGB-D folder, or as a COLMAP model.
 
     Args:
         name: room, room-far, terrain or tiny.
         out: Folder to write.
-        n_images: How many sensor images.
+        n_images: How many sensor images (format check).
         seed: Seed of the sensor noise and of the wrong pose.
+        format: check (files for `verf check`); tum-rgbd (rgb/, depth/ with a Kinect-like depth model, rgb.txt, depth.txt, groundtruth.txt, intrinsics.json, map.npz); colmap (sparse/0 with a PINHOLE camera, exact poses and 3D points, images/, map.npz). Both are read back by `--dataset OUT`.
+        frames: tum-rgbd and colmap: how many of the scene's views, in order (default: all).
     """
     from verf.io import write_image
     from verf.maps.mesh import save_mesh
     from verf.scenes import build_scene
 
     scene = build_scene(name)
+    if format != "check":
+        from verf.scenes.export import export_colmap, export_tum_rgbd
+
+        if frames is not None and frames < 1:
+            raise VerfError(f"--frames must be at least 1, got {frames}")
+        if format == "tum-rgbd":
+            export_tum_rgbd(scene, out, n_frames=frames, seed=seed)
+            what = "rgb/, depth/, rgb.txt, depth.txt, groundtruth.txt, intrinsics.json"
+        else:
+            export_colmap(scene, out, n_images=frames, seed=seed)
+            what = "sparse/0 (COLMAP model), images/"
+        print(f"wrote {out}: {what}, map.npz, export.json (epsilon {scene.epsilon} {scene.units})")
+        print(f"try: verf evaluate runs/{scene.name}-{format} --dataset {out} --map {out}/map.npz --epsilon {scene.epsilon}")
+        return 0
     out.mkdir(parents=True, exist_ok=True)
     save_mesh(scene.map.mesh, out / "map.npz")
     (out / "intrinsics.json").write_text(json.dumps(scene.intrinsics.to_dict(), indent=2))

@@ -5,7 +5,11 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 
 import numpy as np
-from scipy.stats import rankdata
+from scipy.stats import binomtest, norm, rankdata
+
+BANDS = ((1.0, 1.1), (1.1, 1.25), (1.25, float("inf")))
+"""Over-epsilon tests by how far off they are (error / epsilon): a false accept at 1.05 epsilon is a boundary call,
+one at 1.3 epsilon a failure."""
 
 
 @dataclass
@@ -67,6 +71,7 @@ def latency_stats(seconds: np.ndarray) -> dict:
 def summarise(labels: np.ndarray, confidences: np.ndarray, accepted: np.ndarray) -> dict:
     c = confusion(labels, accepted)
     return {
+        "accuracy_ci": wilson(c.tp + c.tn, c.n), "false_accept_rate_ci": wilson(c.fp, c.fp + c.tn),
         **asdict(c), "n": c.n, "positives": int(np.sum(labels)), "accuracy": c.accuracy,
         "auroc": auroc(labels, confidences), "ece": expected_calibration_error(labels, confidences),
         "brier": brier(labels, confidences),
@@ -91,3 +96,35 @@ def precision_coverage(labels: np.ndarray, scores: np.ndarray) -> tuple[np.ndarr
     k = np.arange(1, labels.size + 1)
     coverage, precision = k / labels.size, hits / k
     return coverage, precision, float(np.mean(precision))
+
+
+def wilson(k: int, n: int, level: float = 0.95) -> tuple[float, float]:
+    """Wilson score interval of a proportion k / n (NaN, NaN for n = 0): unlike the normal one it stays in [0, 1]
+    and holds at 0 or n successes, which false-accept counts often are."""
+    if n <= 0:
+        return float("nan"), float("nan")
+    z = float(norm.ppf(0.5 + level / 2))
+    p = k / n
+    centre = (p + z * z / (2 * n)) / (1 + z * z / n)
+    half = z * np.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
+    return float(max(0.0, centre - half)), float(min(1.0, centre + half))
+
+
+def mcnemar(correct_a: np.ndarray, correct_b: np.ndarray) -> dict:
+    """McNemar's exact test of two methods on the same tests, paired test for test: the two-sided binomial p-value
+    of the discordant pairs (a right and b wrong, against a wrong and b right)."""
+    a, b = np.asarray(correct_a, bool), np.asarray(correct_b, bool)
+    only_a, only_b = int(np.sum(a & ~b)), int(np.sum(~a & b))
+    p = 1.0 if only_a + only_b == 0 else float(binomtest(only_a, only_a + only_b, 0.5).pvalue)
+    return {"only_a_right": only_a, "only_b_right": only_b, "p_value": p}
+
+
+def false_accepts_by_band(error_over_epsilon: np.ndarray, accepted: np.ndarray) -> dict:
+    """Over-epsilon tests per band of BANDS with how many were accepted, and the largest error ever accepted."""
+    e, a = np.asarray(error_over_epsilon, float), np.asarray(accepted, bool)
+    bands = {}
+    for lo, hi in BANDS:
+        m = (e >= lo) & (e < hi)
+        bands[f"{lo:g}-{hi:g}" if np.isfinite(hi) else f">={lo:g}"] = {"tests": int(m.sum()), "accepted": int((m & a).sum())}
+    over = (e >= 1.0) & a
+    return {"bands": bands, "worst_accepted": float(e[over].max()) if over.any() else None}

@@ -17,14 +17,16 @@ from typing import Iterable, Iterator, Sequence
 import numpy as np
 
 from verf.errors import InvalidInputError
-from verf.evaluation.metrics import latency_stats, precision_coverage, summarise
+from verf.evaluation.metrics import false_accepts_by_band, latency_stats, precision_coverage, summarise, wilson
 from verf.evaluation.runner import TestResult
 from verf.monitors.base import strict_jsonable
 
 PRETTY = {"disparity": "Disparity Check", "verf-pnp": "VERF-PnP", "verf-light": "VERF-Light",
-          "verf-light-true-e": "VERF-Light, true E", "verf-light-paper": "VERF-Light (paper)", "verf-fused": "verf-fused"}
+          "verf-light-true-e": "VERF-Light, true E", "verf-light-paper": "VERF-Light (paper)", "verf-fused": "verf-fused",
+          "verf-fused-safe": "verf-fused-safe"}
 COLOURS = {"disparity": "tab:gray", "verf-pnp": "tab:blue", "verf-light": "tab:orange", "verf-light-true-e": "tab:green",
-           "verf-light-paper": "tab:brown", "verf-fused": "tab:purple"}
+           "verf-light-paper": "tab:brown", "verf-fused": "tab:purple",
+           "verf-fused-safe": "tab:pink"}
 
 
 def methods_in(results: Sequence[TestResult]) -> list[str]:
@@ -44,6 +46,11 @@ def summarise_rows(results: Sequence[TestResult]) -> dict:
         s = summarise(labels, conf, acc)
         s["unverified"] = int(sum(not x.verified for x in rs))
         s["coverage"] = 1.0 - s["unverified"] / max(len(rs), 1)
+        ver = np.array([x.verified for x in rs], bool)
+        k_ver = int(np.sum(ver & (acc == labels)))
+        s["verified_accuracy"] = k_ver / ver.sum() if ver.any() else float("nan")
+        s["verified_accuracy_ci"] = wilson(k_ver, int(ver.sum()))
+        s.update(false_accepts_by_band(np.array([r.error_over_epsilon for r in results], float), acc))
         s["precision_coverage_auc"] = precision_coverage(labels, conf)[2]
         lat = {st: latency_stats([getattr(x, "t_" + st) for x in rs]) for st in ("render", "flow", "geometry", "total")}
         lat["monitor"] = latency_stats([x.t_total - x.t_render for x in rs])
@@ -81,13 +88,38 @@ def table_markdown(summary: dict) -> str:
             for label, k in (("True Positives (%d)" % pos, "tp"), ("True Negatives (%d)" % neg, "tn"),
                              ("False Positives", "fp"), ("False Negatives", "fn"))]
     rows.append(["**Accuracy**", *(f"**{100 * summary[m]['accuracy']:.1f} %**" for m in methods)])
+    rows.append(["accuracy, 95 % interval", *(interval_text(summary[m].get("accuracy_ci")) for m in methods)])
     for label, k, fmt in (("AUROC", "auroc", "{:.3f}"), ("ECE (10 bins)", "ece", "{:.3f}"), ("Brier", "brier", "{:.3f}"),
                           ("false-accept rate", "false_accept_rate", "{:.1%}"),
                           ("false-reject rate", "false_reject_rate", "{:.1%}"), ("cannot verify", "unverified", "{}"),
                           ("coverage", "coverage", "{:.1%}"),
                           ("precision-coverage area", "precision_coverage_auc", "{:.3f}")):
         rows.append([label, *(fmt.format(summary[m][k]) for m in methods)])
+        if k == "false_accept_rate":
+            rows.append(["false-accept rate, 95 % interval",
+                         *(interval_text(summary[m].get("false_accept_rate_ci")) for m in methods)])
+    rows.append(["accuracy where verified", *(f"{100 * summary[m].get('verified_accuracy', float('nan')):.1f} %"
+                                              for m in methods)])
+    for band in next(iter(summary.values())).get("bands", {}):
+        rows.append([f"accepted at {band} epsilon", *(band_text(summary[m]["bands"][band]) for m in methods)])
+    rows.append(["largest error accepted (epsilon)", *(worst_text(summary[m]) for m in methods)])
     return "\n".join(markdown_table(["", *(PRETTY.get(m, m) for m in methods)], rows))
+
+
+def interval_text(ci) -> str:
+    """A Wilson interval as "[lo, hi] %"; "n/a" where there were no tests to bound."""
+    if not ci or ci[0] is None or not np.isfinite(ci[0]):
+        return "n/a"
+    return f"[{100 * ci[0]:.1f}, {100 * ci[1]:.1f}] %"
+
+
+def band_text(band: dict) -> str:
+    return f"{band['accepted']} of {band['tests']}"
+
+
+def worst_text(s: dict) -> str:
+    w = s.get("worst_accepted")
+    return "none" if w is None else f"{w:.2f}"
 
 
 def table_text(summary: dict) -> str:

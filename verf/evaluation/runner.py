@@ -13,16 +13,19 @@ from dataclasses import dataclass, field, fields
 from typing import Iterator, Literal, Protocol, Sequence, runtime_checkable
 
 import numpy as np
-from tqdm import tqdm
 
+from verf.config_checks import check_types
 from verf.evaluation.protocol import TestCase
 from verf.evaluation.sources import EvalSource
 from verf.monitors import DisparityCheck, DisparityConfig, LightConfig, PnPMonitorConfig, VerfLight, VerfPnP, check_frame
 from verf.monitors.base import Verdict, strict_jsonable
+from verf.progress import progress_bar
 
-Method = Literal["disparity", "verf-pnp", "verf-light", "verf-light-paper", "verf-light-true-e", "verf-fused"]
+Method = Literal["disparity", "verf-pnp", "verf-light", "verf-light-paper", "verf-light-true-e", "verf-fused",
+                 "verf-fused-safe"]
 METHODS: tuple[Method, ...] = ("disparity", "verf-pnp", "verf-light")
-ALL_METHODS: tuple[Method, ...] = METHODS + ("verf-light-paper", "verf-light-true-e", "verf-fused")
+ALL_METHODS: tuple[Method, ...] = METHODS + ("verf-light-paper", "verf-light-true-e", "verf-fused", "verf-fused-safe")
+FUSED = ("verf-fused", "verf-fused-safe")
 Executor = Literal["process", "ray"]
 
 
@@ -79,6 +82,9 @@ class MonitorSet:
     compensation (the paper's); verf-light-true-e is given each test's true relative pose (a study of the
     evaluation, not a monitor); verf-fused combines verf-light and verf-pnp (list both)."""
 
+    def __post_init__(self) -> None:
+        check_types(self)
+
     def build(self) -> "Monitors":
         """The monitors, one flow backend per distinct flow config (set up once, shared)."""
         from dataclasses import replace
@@ -86,8 +92,9 @@ class MonitorSet:
         from verf.errors import InvalidInputError
         from verf.monitors.fused import FusedConfig, VerfFused
 
-        if "verf-fused" in self.methods and not {"verf-light", "verf-pnp"} <= set(self.methods):
-            raise InvalidInputError("verf-fused combines verf-light and verf-pnp: list both among the methods")
+        if set(FUSED) & set(self.methods) and not {"verf-light", "verf-pnp"} <= set(self.methods):
+            raise InvalidInputError("verf-fused and verf-fused-safe combine verf-light and verf-pnp: list both among "
+                                    "the methods")
         if len(set(self.methods)) != len(self.methods) or not self.methods:
             raise InvalidInputError(f"list each method once (at least one), got {self.methods}")
         backends: dict = {}
@@ -109,10 +116,11 @@ class MonitorSet:
                 frame[m] = VerfLight(replace(self.light, compensate_rotation=False), flow=flow(self.light))
             elif m == "verf-light-true-e":
                 frame[m] = TrueEssentialStudy(self.light, flow(self.light))
-            elif m != "verf-fused":
+            elif m not in FUSED:
                 raise InvalidInputError(f"unknown method {m!r}; choose from {', '.join(ALL_METHODS)}")
-        fused = (VerfFused(FusedConfig(light=self.light, pnp=self.pnp), flow=flow(self.light))
-                 if "verf-fused" in self.methods else None)
+        fused = {m: VerfFused(FusedConfig(operating_point="safe" if m == "verf-fused-safe" else "calibrated",
+                                          light=self.light, pnp=self.pnp), flow=flow(self.light))
+                 for m in self.methods if m in FUSED}
         return Monitors(self.methods, frame, fused)
 
 
@@ -123,8 +131,9 @@ class Monitors:
         self.methods = tuple(methods)
         self.frame = frame
         """The monitors that look at the frame, by method (a PerTestMonitor is built for each test)."""
-        self.fused = fused
-        """verf-fused, which combines the verdicts of verf-light and verf-pnp, or None."""
+        self.fused = fused or {}
+        """verf-fused and verf-fused-safe by method (those asked for), which combine verf-light's and verf-pnp's
+        verdicts."""
 
     def verdicts(self, image: np.ndarray, world_from_est: np.ndarray, intrinsics, epsilon: float, scene_map,
                  test: TestCase | None = None) -> dict[str, Verdict]:
@@ -142,10 +151,10 @@ class Monitors:
         observations: dict = {}
         out = dict(zip(self.frame, check_frame(monitors, image, world_from_est, intrinsics, epsilon, scene_map,
                                                observations)))
-        if self.fused is not None:
+        for name, fused in self.fused.items():
             light, pnp = self.frame["verf-light"], self.frame["verf-pnp"]
             shared = observations.get(light.observation_key) if light.observation_key == pnp.observation_key else None
-            out["verf-fused"] = self.fused.combine(out["verf-light"], out["verf-pnp"], shared=shared)
+            out[name] = fused.combine(out["verf-light"], out["verf-pnp"], shared=shared)
         return {m: out[m] for m in self.methods}
 
 
@@ -191,6 +200,16 @@ class MethodResult:
     median_flow_test_px: float
     offset_std: float
     n_flow_consistent: float
+    map_ncc: float
+    """Map reliability (verf.monitors.reliability): median patch ZNCC of the render and the photo at the matches."""
+    map_support: float
+    """Fraction of the render's features that match the photo in flow and appearance."""
+    map_spread: float
+    """Fraction of the textured grid cells holding an agreeing match."""
+    map_pnp_support: float
+    """Fraction of the render's features that are inliers of the map-depth pose."""
+    map_score: float
+    """The map's own reliability score at the estimate (its ``reliability`` hook), NaN without one."""
     t_render: float
     t_flow: float
     t_geometry: float
@@ -200,6 +219,8 @@ class MethodResult:
     def from_verdict(cls, v: Verdict, test: TestCase) -> "MethodResult":
         x_gt, x_est = test.world_from_gt[:3, 3], test.world_from_est[:3, 3]
         corrected = float("nan")
+        rel = dict(v.extras.get("reliability") or {})
+        rel["ncc"] = rel.get("ncc_median")
         if v.corrected_world_from_cam is not None:
             corrected = float(np.linalg.norm(np.asarray(v.corrected_world_from_cam)[:3, 3] - x_gt))
         return cls(
@@ -208,6 +229,8 @@ class MethodResult:
             est_rotation_deg=_num(v.rotation_error_deg), offset_norm=_num(v.offset_norm), corrected_error=corrected,
             median_flow_test_px=_num(v.extras.get("median_flow_test_px")), offset_std=_num(v.extras.get("offset_std")),
             n_flow_consistent=_num(v.extras.get("n_flow_consistent")),
+            **{f"map_{k}": _num(rel.get(k)) for k in ("ncc", "support", "spread", "pnp_support")},
+            map_score=_num(rel.get("map_score")),
             t_render=v.times.render, t_flow=v.times.flow, t_geometry=v.times.geometry, t_total=v.times.total,
         )
 
@@ -256,7 +279,7 @@ class TestResult:
 
         ms = {}
         for m in methods:
-            vals = {k: row[f"{m}.{k}"] for k in _METHOD_FIELDS}
+            vals = {k: row.get(f"{m}.{k}") for k in _METHOD_FIELDS}  # a field newer than the row: NaN
             for k in ("accepted", "verified"):
                 vals[k] = flag(vals[k])
             for k in ("n", "n1", "n2"):
@@ -404,7 +427,7 @@ def run_tests(source: EvalSource, tests: Sequence[TestCase], monitors: MonitorSe
     """
     worker = Worker(source, monitors, seed)
     worker.monitors  # fail here, not in every worker, on a bad monitor set or flow backend
-    bar = tqdm(total=len(tests), desc=desc, disable=not progress, unit="test", dynamic_ncols=True)
+    bar = progress_bar(total=len(tests), desc=desc, disable=not progress, unit="test", dynamic_ncols=True)
     if executor == "ray":
         results_iter = _run_ray(worker, tests, workers, ray_address)
     elif executor == "process":

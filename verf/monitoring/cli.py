@@ -47,7 +47,7 @@ def monitor(
     cam_from_body: str | None = None,
     tolerance: float = 0.02,
     methods: tuple[Literal["verf-light", "verf-pnp", "disparity"], ...] = ("verf-light", "verf-pnp"),
-    decide_by: Literal["any", "all", "verf-light", "verf-pnp", "disparity"] = "any",
+    decide_by: Literal["safe", "any", "all", "verf-light", "verf-pnp", "disparity"] = "safe",
     k: int = 2,
     n: int = 3,
     m: int = 2,
@@ -85,7 +85,7 @@ def monitor(
         cam_from_body: Optional 4x4 (a file, or 16 numbers row-major) when the estimate and truth are body poses: world_from_cam = world_from_body @ inv(cam_from_body).
         tolerance: Most seconds between an image and the pose paired with it; an image without one is reported as 'no-estimate'.
         methods: Monitors run on every frame.
-        decide_by: Frame decision: any (reject if any verified monitor rejects), all (reject if all do), or one monitor. Cannot-verify when none verified.
+        decide_by: Frame decision: safe (default: verf-fused's safe operating point, which accepts only when VERF-Light and VERF-PnP both verified and are confident the error is under epsilon; a call too close to make is a reject), any (reject if any verified monitor rejects), all (reject if all do), or one monitor. Cannot-verify when none verified.
         k: Raise the alert when k of the last n verified frames are rejected.
         n: The alert window, in verified frames.
         m: Clear the alert after m consecutive accepted frames.

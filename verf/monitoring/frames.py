@@ -12,6 +12,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
+from verf.config_checks import check_types
 from verf.camera import Intrinsics
 from verf.errors import InvalidInputError
 from verf.monitors.base import strict_jsonable
@@ -21,10 +22,9 @@ MONITOR_NAMES = ("verf-light", "verf-pnp", "disparity")
 
 FuseFn = Callable[[Mapping[str, object]], object]
 """The fused-verdict hook: takes {method: Verdict} of one frame and returns one Verdict-like object
-(with .verified, .accepted, .confidence, .reason), or None when it has no opinion. A fused verdict
-does not exist in verf yet; when it does, pass it as ``MonitoringConfig(fuse=...)`` (a module-level
-function, so that worker processes can receive it) and the alert rule follows it instead of
-``decide_by``."""
+(with .verified, .accepted, .confidence, .reason), or None when it has no opinion. The default decision
+(decide_by 'safe') is ``verf.monitors.fused.fuse_safe``; another, passed as ``MonitoringConfig(fuse=...)``
+(a module-level function, so that worker processes can receive it), replaces it."""
 
 
 @dataclass(frozen=True)
@@ -33,10 +33,11 @@ class MonitoringConfig:
 
     methods: tuple[str, ...] = ("verf-light", "verf-pnp")
     """Monitors run on every frame, of verf-light, verf-pnp and disparity."""
-    decide_by: str = "any"
-    """How verdicts become a frame's decision: 'any' (reject when any verified monitor rejects), 'all'
-    (reject only when every verified monitor rejects) or one monitor's name. Cannot-verify when no
-    monitor verified. Ignored when ``fuse`` is set."""
+    decide_by: str = "safe"
+    """How verdicts become a frame's decision: 'safe' (the default: verf-fused at its safe operating point, which
+    accepts only when VERF-Light and VERF-PnP both verified and are confident the error is below epsilon; needs both
+    monitors, and acts as 'any' with fewer), 'any' (reject when any verified monitor rejects), 'all' (reject only when every verified monitor
+    rejects) or one monitor's name. Cannot-verify when no monitor verified. Ignored when ``fuse`` is set."""
     alert: AlertConfig = field(default_factory=AlertConfig)
     flow: str = "dis"
     """Dense flow backend of every monitor."""
@@ -44,6 +45,7 @@ class MonitoringConfig:
     """Hook for a fused verdict (see FuseFn). None: use decide_by."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         if not self.methods:
             raise InvalidInputError("choose at least one monitor (methods)")
         bad = [m for m in self.methods if m not in MONITOR_NAMES]
@@ -51,9 +53,12 @@ class MonitoringConfig:
             raise InvalidInputError(f"unknown monitor(s) {bad}; choose from {MONITOR_NAMES}")
         if len(set(self.methods)) != len(self.methods):
             raise InvalidInputError(f"methods lists a monitor twice: {self.methods}")
-        if self.decide_by not in ("any", "all") and self.decide_by not in self.methods:
+        if self.decide_by == "safe":
+            pass  # with fewer than both of verf-light and verf-pnp there is nothing to fuse: it acts as 'any'
+        elif self.decide_by not in ("any", "all") and self.decide_by not in self.methods:
             raise InvalidInputError(
-                f"decide_by must be 'any', 'all' or one of the chosen monitors {self.methods}, got {self.decide_by!r}")
+                f"decide_by must be 'safe', 'any', 'all' or one of the chosen monitors {self.methods}, got "
+                f"{self.decide_by!r}")
 
 
 def verdict_record(v) -> dict:
@@ -77,7 +82,7 @@ def decide(verdicts: Mapping[str, dict], decide_by: str, fused: dict | None = No
         if not fused["verified"]:
             return "cannot-verify"
         return "accept" if fused["accepted"] else "reject"
-    if decide_by in ("any", "all"):
+    if decide_by in ("any", "all", "safe"):  # safe without both monitors to fuse: as any
         votes = [v["accepted"] for v in verdicts.values() if v["verified"]]
         if not votes:
             return "cannot-verify"
@@ -104,7 +109,7 @@ class FrameResult:
     verdicts: dict = field(default_factory=dict)
     """{method: verdict record} of each monitor (see verdict_record)."""
     fused: dict | None = None
-    """The fused verdict, when MonitoringConfig.fuse is set (verf has none yet)."""
+    """The fused verdict that decided the frame (decide_by 'safe', or MonitoringConfig.fuse), or None."""
     alert: bool = False
     """The alert state after this frame (k-of-n rule)."""
     blind: bool = False
@@ -172,8 +177,11 @@ class FrameChecker:
                                self.scene_map)
         raw = dict(zip(self.monitors, verdicts))
         fused = None
-        if self.config.fuse is not None:
-            fv = self.config.fuse(raw)
+        fuse = self.config.fuse
+        if fuse is None and self.config.decide_by == "safe":
+            from verf.monitors.fused import fuse_safe as fuse
+        if fuse is not None:
+            fv = fuse(raw)
             fused = verdict_record(fv) if fv is not None else None
         return {m: verdict_record(v) for m, v in raw.items()}, fused, None
 

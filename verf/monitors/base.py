@@ -127,6 +127,8 @@ class Verdict:
         lines = [f"{self.method}: {status}  confidence {self.confidence:.3f} (epsilon {self.epsilon:g})"]
         if not self.verified:
             lines.append(f"  {self.reason}")
+        elif "too_close_to_call" in self.extras:
+            lines.append(f"  {self.extras['too_close_to_call']}")
         lines.append(f"  points n={self.n_features} n'={self.n_inliers} n''={self.n_final}")
         if self.rotation_error_deg is not None:
             lines.append(f"  estimated rotation error {self.rotation_error_deg:.3f} deg")

@@ -17,10 +17,12 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 
+from verf.config_checks import check_types
 from verf.camera import Intrinsics
 from verf.flow import DISConfig, FeatureConfig, FlowBackend, FlowConfig, good_features, sample_flow
 from verf.flow.classical import to_gray_u8
 from verf.monitors.base import StageTimes, Stopwatch, Verdict, render_checked, unverified
+from verf.monitors.reliability import appearance_signals, map_hook_signals
 
 
 @dataclass(frozen=True)
@@ -41,6 +43,9 @@ class FlowSettings:
     min_consistent_fraction: float = 0.2
     """Fewer forward-backward-consistent points than this fraction of the features: cannot verify
     (the image does not show what the map shows at the estimate)."""
+
+    def __post_init__(self) -> None:
+        check_types(self)
 
     def setup(self) -> FlowBackend:
         """The dense flow backend between the render and the sensor image."""
@@ -84,6 +89,9 @@ class SensorGateConfig:
     defocus), and flow on it is unreliable. Clean frames gave at least 0.61 (terrain), 0.77 (room) and 1.26 (LLFF
     fern) over the evaluation's tests (benchmarks/detail_gate.py); 40 px of motion blur 0.19-0.56, 15 px 0.32-0.86,
     so the gate catches heavy blur, not all of it. None: no check (for a map much sharper than its camera)."""
+
+    def __post_init__(self) -> None:
+        check_types(self)
 
 
 _NOISE_KERNEL = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
@@ -168,6 +176,8 @@ class Observation:
     failure: str | None = None
     """Why no verdict can be given on this frame, or None."""
     extras: dict = field(default_factory=dict)
+    point_ncc: np.ndarray | None = None
+    """(N,) ZNCC of the render's and the photo's patches at each consistent point (``reliability.patch_ncc``)."""
     shared: dict = field(default_factory=dict)
     """Later per-frame work that monitors sharing this observation reuse (``shared_work``), by key."""
 
@@ -259,6 +269,12 @@ def observe(scene_map, sensor_image: np.ndarray, world_from_est: np.ndarray, int
                 obs.failure = (f"cannot verify: the sensor image does not match the map at the estimate (only {k} of "
                                f"{n} points have consistent flow); a wrong place, an occluded or faulty camera, or an "
                                "estimate far off")
+            else:
+                with sw.stage("geometry"):
+                    signals, obs.point_ncc = appearance_signals(obs.render, gray, pts, obs.points, obs.points_sensor,
+                                                                intrinsics.width, intrinsics.height)
+                    signals.update(map_hook_signals(scene_map, intrinsics, world_from_est))
+                obs.extras["reliability"] = signals
     sw.finish()
     return obs
 

@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from verf.config_checks import check_types
 from verf.errors import InvalidInputError
 from verf.monitors.base import StageTimes, Verdict, unverified
 from verf.monitors.common import check_frame
@@ -90,30 +91,41 @@ class FusedConfig:
     """verf-fused: the two monitors it combines and how it decides."""
 
     operating_point: str = "calibrated"
-    """calibrated: accept when the fused probability >= 0.5; conformal: accept only above the conformal threshold
-    (false-accept rate at most alpha on frames like the calibration scenes)."""
+    """calibrated: accept when the fused probability >= 0.5 (the paper's cut-off); conformal: accept only above the
+    conformal threshold (false-accept rate at most alpha on frames like the calibration scenes); safe: accept only
+    when the monitors are confident the error is below epsilon (see ``safe_pnp_confidence``): a call too close to
+    make is a reject, and the verdict says so. ``verf check`` and ``verf monitor`` default to safe."""
+    safe_pnp_confidence: float = 0.8
+    """With operating_point=safe, accept only when the fused probability is above the conformal threshold, both
+    monitors verified and accepted, and VERF-PnP's P(|offset| < epsilon) is at least this (its one-sided bound: with
+    its sigma of 0.1 epsilon, 0.8 asks for an offset of at most 0.92 epsilon). Chosen on the development sources,
+    good and bad maps (benchmarks/map_reliability.py)."""
     calibration: str | None = None
     """A calibration file from `python -m verf.evaluation.fit_fusion` (None: the one shipped with verf)."""
     light: LightConfig = field(default_factory=LightConfig)
     pnp: PnPMonitorConfig = field(default_factory=PnPMonitorConfig)
 
+    def __post_init__(self) -> None:
+        check_types(self)
+
 
 class VerfFused:
     """Runs VERF-Light and VERF-PnP on a frame (sharing their first step) and fuses their verdicts."""
 
-    name = "verf-fused"
-
     def __init__(self, config: FusedConfig = FusedConfig(), flow=None):
-        if config.operating_point not in ("calibrated", "conformal"):
-            raise InvalidInputError(f"operating_point must be calibrated or conformal, got {config.operating_point!r}")
+        if config.operating_point not in ("calibrated", "conformal", "safe"):
+            raise InvalidInputError(f"operating_point must be calibrated, conformal or safe, got {config.operating_point!r}")
+        if not 0.0 <= config.safe_pnp_confidence <= 1.0:
+            raise InvalidInputError(f"safe_pnp_confidence must lie in [0, 1], got {config.safe_pnp_confidence!r}")
         self.config = config
+        self.name = "verf-fused-safe" if config.operating_point == "safe" else "verf-fused"
         self.calibration = FusionCalibration.load(config.calibration)
         self.light = VerfLight(config.light, flow=flow)
         self.pnp = VerfPnP(config.pnp, flow=flow if flow is not None else self.light.flow)
 
     @property
     def cutoff(self) -> float:
-        return self.calibration.conformal_threshold if self.config.operating_point == "conformal" else 0.5
+        return self.calibration.conformal_threshold if self.config.operating_point in ("conformal", "safe") else 0.5
 
     def check(self, sensor_image, world_from_est, intrinsics, epsilon, scene_map) -> Verdict:
         observations: dict = {}
@@ -140,7 +152,13 @@ class VerfFused:
         p = self.calibration.probability(features(light, pnp))
         src = pnp if pnp.verified else light
         # The conformal bound counts scores above the threshold, so it accepts strictly above it.
-        accepted = p > self.cutoff if self.config.operating_point == "conformal" else p >= self.cutoff
+        accepted = p > self.cutoff if self.config.operating_point in ("conformal", "safe") else p >= self.cutoff
+        extras = {}
+        if self.config.operating_point == "safe":
+            why = self._too_close(light, pnp, p)
+            if why is not None:
+                accepted = False
+                extras["too_close_to_call"] = why
         return Verdict(
             method=self.name, confidence=p, accepted=accepted, epsilon=light.epsilon, n_features=src.n_features, n_inliers=src.n_inliers,
             n_final=src.n_final, direction_world=src.direction_world, offset_world=pnp.offset_world,
@@ -148,5 +166,35 @@ class VerfFused:
             corrected_world_from_cam=pnp.corrected_world_from_cam, times=times,
             extras={"verf-light": light.confidence if light.verified else None,
                     "verf-pnp": pnp.confidence if pnp.verified else None, "operating_point": self.config.operating_point,
-                    "threshold": self.cutoff},
+                    "threshold": self.cutoff, **extras},
         )
+
+    def _too_close(self, light: Verdict, pnp: Verdict, p: float) -> str | None:
+        """Why the safe operating point will not accept this frame, or None when it may."""
+        c = self.config
+        if not pnp.verified:
+            return ("too close to call: verf-pnp could not verify, and verf-light alone measures no offset to bound "
+                    "the error with")
+        if light.verified and light.accepted != pnp.accepted:
+            return (f"too close to call: the monitors disagree (verf-light {light.confidence:.2f}, verf-pnp "
+                    f"{pnp.confidence:.2f})")
+        if pnp.confidence < c.safe_pnp_confidence:
+            return (f"too close to call: the measured offset is {pnp.offset_norm / pnp.epsilon:.2f} epsilon; "
+                    f"P(error < epsilon) = {pnp.confidence:.2f} < {c.safe_pnp_confidence:g}")
+        if not p > self.cutoff:
+            return f"too close to call: the fused probability {p:.3f} is not above the conformal threshold {self.cutoff:.3f}"
+        return None
+
+
+_SAFE: "VerfFused | None" = None
+
+
+def fuse_safe(verdicts) -> Verdict | None:
+    """verf-fused at its safe operating point from {method: Verdict} of one frame (VERF-Light's and VERF-PnP's), or
+    None without both: the default decision of ``verf monitor`` and ``verf check``."""
+    global _SAFE
+    if "verf-light" not in verdicts or "verf-pnp" not in verdicts:
+        return None
+    if _SAFE is None:
+        _SAFE = VerfFused(FusedConfig(operating_point="safe"))
+    return _SAFE.combine(verdicts["verf-light"], verdicts["verf-pnp"])

@@ -27,6 +27,7 @@ from typing import Callable, Literal
 import numpy as np
 from scipy.special import ndtr
 
+from verf.config_checks import check_types
 from verf.camera import Intrinsics
 from verf.flow import FlowBackend
 from verf.geometry import (
@@ -37,6 +38,7 @@ from verf.geometry import (
 from verf.errors import InvalidInputError
 from verf.monitors.base import Stopwatch, Verdict, check_config, decided, render_checked, unverified
 from verf.monitors.common import FlowSettings, ObservingMonitor, Observation, SensorGateConfig, track
+from verf.monitors.reliability import ReliabilityConfig, assess
 from verf.monitors.stereo import StereoPnPConfig, essential_pose, map_depth_pose
 from verf.poses import invert, make_pose, rotation_angle_deg
 
@@ -90,8 +92,11 @@ class LightConfig:
     flow: FlowSettings = field(default_factory=FlowSettings)
     gate: SensorGateConfig = field(default_factory=SensorGateConfig)
     essential: EssentialConfig = field(default_factory=EssentialConfig)
+    reliability: ReliabilityConfig = field(default_factory=ReliabilityConfig)
+    """When the map cannot support a verdict at the estimate (verf.monitors.reliability)."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         check_config(self, positive=("sigma_px",), fractions=("cutoff", "min_inlier_fraction", "min_final_fraction"),
                      counts=("min_features", "min_inliers"), nonnegative=("min_epsilon_shift_sigma",))
         if self.rotation_from not in ("map-depth", "essential"):
@@ -162,6 +167,19 @@ class VerfLight(ObservingMonitor):
             return self._rotation_test(rel, obs.points, obs.points_sensor, obs.intrinsics), "essential"
 
     def decide(self, obs: Observation, scene_map, sw: Stopwatch) -> Verdict:
+        cfg = self.config
+        depth = None
+        if cfg.compensate_rotation and cfg.rotation_from == "map-depth" and self.given_relative_pose is None:
+            depth = map_depth_pose(obs, scene_map, self.render_flow, cfg.stereo, sw)  # shared: solved once per frame
+        signals, why = assess(obs, depth, cfg.reliability)
+        if why is not None:
+            verdict = unverified(self.name, obs.epsilon, why, cfg.cutoff, n_features=obs.n_features, times=sw.finish())
+        else:
+            verdict = self._decide(obs, scene_map, sw)
+        verdict.extras["reliability"] = signals
+        return verdict
+
+    def _decide(self, obs: Observation, scene_map, sw: Stopwatch) -> Verdict:
         cfg, eps = self.config, obs.epsilon
         rel, rotation_from = self.relative_pose(obs, scene_map, sw)
         if rel is None:

@@ -19,10 +19,12 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.special import ndtr
 
+from verf.config_checks import check_types
 from verf.flow import FlowBackend
 from verf.geometry import centre_covariance
 from verf.monitors.base import Stopwatch, Verdict, check_config, decided, unverified
 from verf.monitors.common import FlowSettings, ObservingMonitor, Observation, SensorGateConfig
+from verf.monitors.reliability import ReliabilityConfig, assess
 from verf.monitors.stereo import StereoPnPConfig, map_depth_pose
 from verf.poses import invert, make_pose, rotation_angle_deg
 
@@ -49,8 +51,11 @@ class PnPMonitorConfig:
     gate: SensorGateConfig = field(default_factory=SensorGateConfig)
     stereo: StereoPnPConfig = field(default_factory=StereoPnPConfig)
     """The rendered stereo pair, triangulation and PnP solve (shared with VERF-Light's rotation)."""
+    reliability: ReliabilityConfig = field(default_factory=ReliabilityConfig)
+    """When the map cannot support a verdict at the estimate (verf.monitors.reliability)."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         check_config(self, positive=("sigma_rel", "max_offset_std_rel"), fractions=("cutoff", "min_inlier_fraction"),
                      counts=("min_features",))
 
@@ -66,8 +71,18 @@ class VerfPnP(ObservingMonitor):
         self.config: PnPMonitorConfig = config
 
     def decide(self, obs: Observation, scene_map, sw: Stopwatch) -> Verdict:
+        depth = map_depth_pose(obs, scene_map, self.render_flow, self.config.stereo, sw)
+        signals, why = assess(obs, depth, self.config.reliability)
+        if why is not None and depth.n_valid >= self.config.stereo.min_points:
+            verdict = unverified(self.name, obs.epsilon, why, self.config.cutoff, n_features=obs.n_features,
+                                 n_inliers=depth.n_valid, times=sw.finish())
+        else:
+            verdict = self._decide(obs, scene_map, depth, sw)
+        verdict.extras["reliability"] = signals
+        return verdict
+
+    def _decide(self, obs: Observation, scene_map, depth, sw: Stopwatch) -> Verdict:
         cfg, eps = self.config, obs.epsilon
-        depth = map_depth_pose(obs, scene_map, self.render_flow, cfg.stereo, sw)
         n1 = depth.n_valid
         min_points = cfg.stereo.min_points
         if n1 < min_points:

@@ -1,0 +1,182 @@
+"""Map reliability: measure its signals on good and bad maps with known truth, and choose the gate's bounds.
+
+    # 1. evaluate development sources with the gate off (signals recorded, nothing refused)
+    .venv/bin/python benchmarks/map_reliability.py run SOURCE... [--n-tests 200] [--variants translation rotation]
+    # 2. choose the bounds on those runs and write results/map_reliability.json
+    .venv/bin/python benchmarks/map_reliability.py choose [--runs runs/reliability]
+
+A SOURCE is ``room`` (a built-in scene and its mesh map), ``room:BAD`` (a bad map of
+``verf.evaluation.bad_maps``), or ``llff:NAME:MAP.pt[:LABEL]`` (an LLFF scene's held-out views with a map
+fitted by ``verf map-fit``). Only development sources belong here (docs/protocol.md): the built-in scenes,
+their bad maps, LLFF fern and fortress. ``choose`` simulates the gate on the recorded signals, which is exact:
+the gate only turns both monitors' verdicts into "cannot verify" together, and verf-fused follows them.
+
+The rule it applies: among bounds on a grid, keep those under which no bad-map source has an accepted estimate
+at 1.25 epsilon or more (VERF-PnP, VERF-Light), then take the one that loses the fewest verified tests on
+the good maps.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+RESULTS = Path(__file__).parent / "results"
+KEYS = ("ncc", "support", "spread", "pnp_support")
+GRID = {"ncc": [None, 0.3, 0.4, 0.5, 0.6, 0.7], "support": [None, 0.1, 0.15, 0.2, 0.3, 0.4],
+        "spread": [None, 0.3, 0.5], "pnp_support": [None, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4]}
+GATED = ("verf-pnp", "verf-light", "verf-fused")
+
+
+def _source(spec: str):
+    from verf.evaluation import SceneSource
+    from verf.scenes import build_scene
+
+    parts = spec.split(":")
+    if parts[0] == "llff":
+        from verf.datasets.evaluation import photo_source
+
+        shared = Path(__file__).resolve().parents[2] / "shared" / "data" / "llff"
+        src, views = photo_source(shared / parts[1], parts[2], "held-out", 0.05)
+        src.name = parts[3] if len(parts) > 3 else parts[1]
+        return src, views, "good" if len(parts) <= 3 else "bad"
+    scene = build_scene(parts[0])
+    if len(parts) == 1:
+        return SceneSource(scene), None, "good"
+    from verf.evaluation.bad_maps import bad_map
+
+    scene, m = bad_map(scene, parts[1])
+    scene.name = f"{parts[0]}-{parts[1]}"
+    return SceneSource(scene, scene_map=m), None, "bad"
+
+
+def run(args) -> None:
+    from dataclasses import replace
+
+    from verf.evaluation import EvaluateConfig, MonitorSet, evaluate
+    from verf.monitors import LightConfig, PnPMonitorConfig
+    from verf.monitors.reliability import ReliabilityConfig
+
+    off = ReliabilityConfig(gate=False)
+    monitors = MonitorSet(light=replace(LightConfig(), reliability=off), pnp=replace(PnPMonitorConfig(), reliability=off),
+                          methods=("disparity", "verf-pnp", "verf-light", "verf-fused"))
+    for spec in args.sources:
+        src, views, kind = _source(spec)
+        # seed 1: the tables that report the bars run with seed 0, so the bounds are not chosen on the tests they score
+        cfg = EvaluateConfig(n_tests=args.n_tests, seed=1, variants=tuple(args.variants), monitors=monitors)
+        out = args.runs / src.name
+        evaluate(src, cfg, out, command="python " + " ".join(sys.argv), overwrite=True, view_indices=views)
+        (out / "kind.txt").write_text(kind)
+        print(f"{spec}: {out}")
+
+
+def _load(runs: Path) -> dict:
+    from verf.evaluation.runner import TestResult
+
+    out = {}
+    for folder in sorted(p for p in runs.iterdir() if (p / "results.json").is_file()):
+        r = json.loads((folder / "results.json").read_text())
+        kind = (folder / "kind.txt").read_text().strip()
+        for variant, v in r["variants"].items():
+            rows = [TestResult.from_row(row, v["methods"]) for row in v["rows"]]
+            out[(folder.name, variant)] = (kind, rows)
+    return out
+
+
+def _signals(rows, method="verf-pnp") -> dict:
+    return {k: np.array([getattr(r.methods[method], f"map_{k}") for r in rows], float) for k in KEYS}
+
+
+def _refused(sig: dict, bounds: dict) -> np.ndarray:
+    """Which tests the gate with these bounds refuses (a missing signal never refuses)."""
+    n = len(next(iter(sig.values())))
+    out = np.zeros(n, bool)
+    for k, b in bounds.items():
+        if b is not None:
+            out |= np.nan_to_num(sig[k], nan=np.inf) < b
+    return out
+
+
+def choose(args) -> None:
+    from verf.evaluation.metrics import wilson
+
+    data = _load(args.runs)
+    best = None
+    for combo in itertools.product(*GRID.values()):
+        bounds = dict(zip(GRID, combo))
+        ok, lost, total = True, 0, 0
+        for (name, variant), (kind, rows) in data.items():
+            refused = _refused(_signals(rows), bounds)
+            err = np.array([r.error_over_epsilon for r in rows])
+            if kind == "bad":
+                for m in ("verf-pnp", "verf-light"):
+                    acc = np.array([r.methods[m].accepted for r in rows]) & ~refused
+                    if np.any(acc & (err >= 1.25)):
+                        ok = False
+            else:
+                ver = np.array([r.methods["verf-fused"].verified for r in rows])
+                lost += int(np.sum(ver & refused))
+                total += int(ver.sum())
+        if ok and (best is None or lost < best[1]):
+            best = (bounds, lost, total)
+    table = []
+    bounds = best[0] if best else {k: None for k in GRID}
+    for (name, variant), (kind, rows) in sorted(data.items()):
+        refused = _refused(_signals(rows), bounds)
+        err = np.array([r.error_over_epsilon for r in rows])
+        lab = np.array([r.label for r in rows])
+        row = {"source": name, "variant": variant, "kind": kind, "tests": len(rows),
+               "refused_by_gate": int(refused.sum()),
+               "signals_median": {k: float(np.nanmedian(v)) for k, v in _signals(rows).items()}}
+        for m in GATED:
+            acc = np.array([r.methods[m].accepted for r in rows])
+            ver = np.array([r.methods[m].verified for r in rows])
+            for tag, a, v in (("before", acc, ver), ("after", acc & ~refused, ver & ~refused)):
+                neg = ~lab
+                fp = int(np.sum(a & neg))
+                row[f"{m}.{tag}"] = {"accuracy": float(np.mean(a == lab)), "coverage": float(np.mean(v)),
+                                     "false_accept_rate": fp / max(int(neg.sum()), 1),
+                                     "false_accept_rate_ci": wilson(fp, int(neg.sum())),
+                                     "accepted_at_1.25": int(np.sum(a & (err >= 1.25))),
+                                     "worst_accepted": float(err[a & neg].max()) if np.any(a & neg) else None}
+        table.append(row)
+    out = {"command": "python " + " ".join(sys.argv), "grid": GRID, "chosen_bounds": bounds,
+           "good_map_verified_tests_lost": None if best is None else best[1],
+           "good_map_verified_tests": None if best is None else best[2], "sources": table}
+    try:
+        from verf.evaluation.provenance import stamp  # the results' provenance, where this version has it
+
+        out = stamp(out, ["verf/monitors", "verf/evaluation", "verf/maps", "verf/flow", "verf/geometry",
+                          "verf/scenes", "benchmarks/map_reliability.py"])
+    except ImportError:
+        pass
+    (RESULTS / "map_reliability.json").write_text(json.dumps(out, indent=2))
+    print(json.dumps({"chosen": bounds, "lost": out["good_map_verified_tests_lost"],
+                      "of": out["good_map_verified_tests"]}))
+    for row in table:
+        print(row["source"], row["variant"], row["kind"], "refused", row["refused_by_gate"], row["signals_median"],
+              {m: (row[f"{m}.before"]["accepted_at_1.25"], row[f"{m}.after"]["accepted_at_1.25"],
+                   round(row[f"{m}.before"]["accuracy"], 3), round(row[f"{m}.after"]["accuracy"], 3)) for m in GATED})
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    r = sub.add_parser("run")
+    r.add_argument("sources", nargs="+")
+    r.add_argument("--n-tests", type=int, default=100)
+    r.add_argument("--variants", nargs="+", default=["translation", "rotation"])
+    r.add_argument("--runs", type=Path, default=Path("runs/reliability"))
+    c = sub.add_parser("choose")
+    c.add_argument("--runs", type=Path, default=Path("runs/reliability"))
+    args = ap.parse_args()
+    run(args) if args.cmd == "run" else choose(args)
+
+
+if __name__ == "__main__":
+    main()
