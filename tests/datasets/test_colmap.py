@@ -200,7 +200,8 @@ def test_each_camera_model_undistorts_onto_its_own_K(tmp_path, model, image_scal
     w, h = W * image_scale, H * image_scale
     s = image_scale
     assert (K.width, K.height) == (w, h)
-    assert K.cx == pytest.approx(cam.principal_point_x * s - 0.5) and K.cy == pytest.approx(cam.principal_point_y * s - 0.5)
+    assert K.cx == pytest.approx(cam.principal_point_x * s - 0.5)
+    assert K.cy == pytest.approx(cam.principal_point_y * s - 0.5)
     assert K.fx == pytest.approx(cam.focal_length_x * s) and K.fy == pytest.approx(cam.focal_length_y * s)
     # where COLMAP's own camera model says the ray of each output pixel meets the photo
     u, v = np.meshgrid(np.arange(w, dtype=float), np.arange(h, dtype=float))
@@ -260,3 +261,42 @@ def test_fern_scene_layout_through_load_dataset(tmp_path):
     raw = cv2.cvtColor(cv2.imread(str(images / "image000.png")), cv2.COLOR_BGR2RGB).astype(np.float32) / 255
     diff = np.abs(ds.images[0] - raw).mean(axis=2)
     assert diff[:40, :40].mean() > diff[170:210, 230:270].mean()
+
+
+# --------------------------------------------------------------------------- a built-in scene exported as a COLMAP model
+
+
+def test_exported_scene_reads_back_with_exact_truth(tmp_path):
+    from verf.cli import main
+    from verf.scenes import build_scene
+
+    out = tmp_path / "tiny_colmap"
+    assert main(["scene-export", "tiny", str(out), "--format", "colmap", "--frames", "6"]) == 0
+    assert detect_format(out) == "colmap"
+    ds = load_dataset(out)
+    scene = build_scene("tiny")
+    assert len(ds) == 6 and ds.image_names == [f"view_{i:04d}.png" for i in range(6)]
+    assert np.abs(ds.world_from_cam - scene.views[:6]).max() < 1e-12
+    assert ds.intrinsics[0] == scene.intrinsics  # off-centre principal point (124.9, 94.8) kept through COLMAP's +0.5
+    assert scene.intrinsics.cx != (scene.intrinsics.width - 1) / 2
+    # the 3D points lie on the world's surface, and each track's keypoints are its projections
+    rec = pycolmap.Reconstruction(str(out / "sparse" / "0"))
+    assert rec.num_points3D() > 1000 and rec.compute_mean_track_length() > 1.5
+    assert rec.compute_mean_reprojection_error() < 1e-6
+    K = scene.intrinsics
+    on_surface = np.zeros(len(ds.points), bool)
+    for T in ds.world_from_cam:
+        z_true = scene.world.render_depth(K, T)
+        Xc = (ds.points - T[:3, 3]) @ T[:3, :3]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = np.round(K.fx * Xc[:, 0] / Xc[:, 2] + K.cx)
+            v = np.round(K.fy * Xc[:, 1] / Xc[:, 2] + K.cy)
+        inside = (Xc[:, 2] > 0) & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
+        i = np.nonzero(inside)[0]
+        on_surface[i] |= np.abs(z_true[v[i].astype(int), u[i].astype(int)] - Xc[i, 2]) < 0.01 * Xc[i, 2]
+    assert on_surface.mean() > 0.99  # each point is seen, on the surface, by some view
+    # a text copy of the export reads the same
+    txt = tmp_path / "txt"
+    txt.mkdir()
+    rec.write_text(str(txt))
+    assert np.allclose(load_colmap(txt, images_dir=out / "images").world_from_cam, ds.world_from_cam, atol=1e-12)

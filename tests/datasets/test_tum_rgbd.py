@@ -125,7 +125,8 @@ def test_distortion_is_removed_from_colour_and_depth_alike(tmp_path):
     Kmat = np.array([[K["fx"], 0, K["cx"]], [0, K["fy"], K["cy"]], [0, 0, 1]])
     u, v = np.meshgrid(np.arange(W, dtype=float), np.arange(H, dtype=float))
     rays = np.stack([(u - K["cx"]) / K["fx"], (v - K["cy"]) / K["fy"], np.ones_like(u)], -1).reshape(-1, 3)
-    src, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), Kmat, np.array([dist[k] for k in ("k1", "k2", "p1", "p2", "k3")]))
+    coeffs = np.array([dist[k] for k in ("k1", "k2", "p1", "p2", "k3")])
+    src, _ = cv2.projectPoints(rays, np.zeros(3), np.zeros(3), Kmat, coeffs)
     src = src.reshape(H, W, 2)
     inside = np.all((src >= 1) & (src <= [W - 2, H - 2]), axis=2)
     assert inside.mean() > 0.7 and np.abs(src - np.stack([u, v], -1))[inside].max() > 1.0
@@ -186,7 +187,8 @@ def test_frames_with_no_depth_within_tolerance_are_counted(tmp_path):
         load_tum_rgbd(tmp_path)
     with pytest.warns(UserWarning, match="dropped 2 of 10"):
         ds = load_tum_rgbd(tmp_path, skip_unmatched=True)
-    assert [round(ds.depths[k][10, 10] * 5000) for k in range(len(ds))] == [5050 + 50 * k for k in (0, 1, 2, 5, 6, 7, 8, 9)]
+    kept = (0, 1, 2, 5, 6, 7, 8, 9)
+    assert [round(ds.depths[k][10, 10] * 5000) for k in range(len(ds))] == [5050 + 50 * k for k in kept]
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         assert len(load_tum_rgbd(tmp_path, max_time_diff=0.04)) == 10  # a looser tolerance pairs the neighbours
@@ -219,3 +221,66 @@ def test_missing_and_malformed_files(tmp_path):
     (tmp_path / "rgb.txt").write_text("# nothing\n")
     with pytest.raises(DatasetError, match="lists no colour images"):
         load_tum_rgbd(tmp_path)
+
+
+# --------------------------------------------------------------------------- a built-in scene exported as a TUM RGB-D run
+
+
+def test_exported_room_run_reads_back_with_exact_truth_and_sensor_like_depth(tmp_path):
+    from verf.cli import main
+    from verf.scenes import build_scene
+
+    out = tmp_path / "tiny_rgbd"
+    assert main(["scene-export", "tiny", str(out), "--format", "tum-rgbd", "--frames", "9"]) == 0
+    assert detect_format(out) == "tum_rgbd"
+    ds = load_dataset(out)
+    scene = build_scene("tiny")
+    assert len(ds) == 9 and ds.intrinsics[0] == scene.intrinsics
+    assert np.abs(ds.world_from_cam - scene.views[:9]).max() < 1e-8  # TUM files carry 9 decimals
+    depth_t = np.array([float(line.split()[0]) for line in (out / "depth.txt").read_text().splitlines()
+                        if not line.startswith("#")])
+    assert np.allclose(depth_t - ds.timestamps, 0.004, atol=2e-6)  # depth stamped 4 ms after colour
+    errs, missing = [], []
+    for k in (0, 4, 8):
+        true = scene.world.render_depth(scene.intrinsics, scene.views[k]).astype(np.float64)
+        d = ds.depths[k]
+        ok = d > 0
+        missing.append(1 - ok.mean())
+        err = np.abs(d[ok] - true[ok])
+        near, far = ok & (true < 2.0), ok & (true > 4.0)
+        errs.append((np.median(err), np.median(np.abs(d - true)[near]), np.median(np.abs(d - true)[far])))
+        # missing at depth edges: pixels next to a jump of > 10 % have (almost) no depth
+        jump = np.zeros_like(ok)
+        jump[:, 1:] |= np.abs(np.diff(true, axis=1)) > 0.1 * true[:, 1:]
+        assert jump.sum() > 20 and ok[jump].mean() < 0.05
+        assert np.allclose(np.round(d[ok] * 5000), d[ok] * 5000, atol=1e-3)  # quantised to the PNG's 1/5000 m
+    med, near, far = np.array(errs).mean(axis=0)
+    assert 0.002 < med < 0.05  # noisy, but depth
+    assert far > 3 * near  # noise grows with depth (squared: 2x the distance, more than 3x the error)
+    assert 0.05 < np.mean(missing) < 0.5
+    assert (out / "map.npz").is_file() and json.loads((out / "export.json").read_text())["epsilon"] == 0.05
+
+
+def test_depth_sensor_model_on_a_step():
+    """Two fronto-parallel planes, 1 m (left) and 3 m (right): the step loses its depth, noise and steps grow with z^2."""
+    from verf.camera import Intrinsics
+    from verf.scenes.export import DepthSensorModel
+
+    Kc = Intrinsics(200.0, 200.0, 99.5, 74.5, 200, 150)
+    true = np.where(np.arange(200)[None, :] < 100, 1.0, 3.0).repeat(150, 0).astype(np.float32)
+    colour = np.full((150, 200, 3), 0.5, np.float32)
+    colour[:20, :20] = 0.02  # a dark patch
+    model = DepthSensorModel(random_drop=0.0)
+    d = model.apply(true, colour, Kc, np.random.default_rng(1))
+    assert np.all(d[:, 99:101] == 0)  # both sides of the step
+    assert (d[20:, 2:98] > 0).mean() > 0.99 and (d[:, 102:198] > 0).mean() > 0.99
+    assert 0.3 < (d[:20, :20] == 0).mean() < 0.9  # dark: often missing
+    e1, e3 = d[20:, 2:98] - 1.0, d[:, 102:198] - 3.0
+    assert abs(np.median(e1)) < 0.002 and abs(np.median(e3)) < 0.02
+    assert 5 < np.std(e3[e3 != -3]) / np.std(e1[e1 != -1]) < 15  # ~ (3 - 0.4)^2 / (1 - 0.4)^2 with the base term
+    levels3 = np.unique(np.round(d[:, 102:198], 4))
+    assert np.min(np.diff(levels3[levels3 > 0])) > 0.015  # disparity quantisation: ~26 mm steps at 3 m
+    d_hole = DepthSensorModel(max_depth_m=2.0).apply(true, colour, Kc, np.random.default_rng(1))
+    assert np.all(d_hole[:, 100:] == 0)  # beyond the range
+    d_inf = model.apply(np.full_like(true, np.inf), colour, Kc, np.random.default_rng(1))
+    assert np.all(d_inf == 0)  # nothing hit: no depth

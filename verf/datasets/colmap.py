@@ -225,7 +225,9 @@ def load_colmap(path: str | Path, images_dir: str | Path | None = None) -> Posed
     for name, cam in zip(names, cams):
         f = img_dir / name
         if not f.is_file():
-            raise DatasetError(f"image {name} of the COLMAP model in {model_dir} is not in {img_dir} ({f} does not exist)")
+            raise DatasetError(
+                f"image {name} of the COLMAP model in {model_dir} is not in {img_dir} ({f} does not exist)"
+            )
         img = read_image(f)
         h, w = img.shape[:2]
         K = cam.intrinsics
@@ -252,3 +254,65 @@ def load_colmap(path: str | Path, images_dir: str | Path | None = None) -> Posed
         points=xyz,
         point_colors=rgb,
     )
+
+
+def write_colmap(
+    model_dir: str | Path,
+    image_names: list[str],
+    world_from_cam: np.ndarray,
+    intrinsics: list[Intrinsics],
+    points: np.ndarray | None = None,
+    point_colors: np.ndarray | None = None,
+    observations: list[list[tuple[int, float, float]]] | None = None,
+    text: bool = False,
+) -> Path:
+    """Write a COLMAP model with pycolmap (binary, or text with ``text``): one PINHOLE camera per distinct
+    intrinsics, a trivial rig and frame per image, and optional 3D points.
+
+    ``intrinsics`` are verf's (OpenCV pixel centres) and become COLMAP's with +0.5; ``observations[j]`` lists
+    (image index, u, v) in OpenCV pixels where point j is seen (its track); ``point_colors`` are RGB in [0, 1].
+    """
+    import pycolmap
+
+    out = Path(model_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    poses = np.asarray(world_from_cam, dtype=np.float64)
+    n = len(image_names)
+    if poses.shape != (n, 4, 4) or len(intrinsics) != n:
+        raise InvalidInputError(f"write_colmap needs one pose and one camera per image: {n} names, poses "
+                                f"{poses.shape}, {len(intrinsics)} intrinsics")
+    rec = pycolmap.Reconstruction()
+    cam_ids: dict[Intrinsics, int] = {}
+    for K in intrinsics:
+        if K not in cam_ids:
+            cam_ids[K] = len(cam_ids) + 1
+            params = [K.fx, K.fy, K.cx - COLMAP_TO_OPENCV_PIXEL, K.cy - COLMAP_TO_OPENCV_PIXEL]
+            rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=K.width, height=K.height,
+                                                            params=params, camera_id=cam_ids[K]))
+    keypoints: list[list[tuple[float, float]]] = [[] for _ in range(n)]
+    tracks: list[list[tuple[int, int]]] = []
+    if points is not None and observations is not None:
+        for obs in observations:
+            track = []
+            for i, u, v in obs:
+                track.append((int(i) + 1, len(keypoints[i])))
+                keypoints[i].append((u - COLMAP_TO_OPENCV_PIXEL, v - COLMAP_TO_OPENCV_PIXEL))
+            tracks.append(track)
+    for i, (name, T, K) in enumerate(zip(image_names, poses, intrinsics)):
+        kp = np.array(keypoints[i], dtype=np.float64).reshape(-1, 2)
+        image = pycolmap.Image(name=name, keypoints=kp, camera_id=cam_ids[K], image_id=i + 1)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(np.linalg.inv(T)[:3, :]))
+    if points is not None:
+        xyz = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        rgb = np.zeros_like(xyz) if point_colors is None else np.asarray(point_colors, dtype=np.float64).reshape(-1, 3)
+        rgb8 = np.clip(np.round(rgb * 255), 0, 255).astype(np.uint8)
+        for j, x in enumerate(xyz):
+            track = pycolmap.Track()
+            for image_id, idx in (tracks[j] if tracks else []):
+                track.add_element(image_id, idx)
+            rec.add_point3D(x, track, rgb8[j])
+    if text:
+        rec.write_text(str(out))
+    else:
+        rec.write_binary(str(out))
+    return out
