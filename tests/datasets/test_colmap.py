@@ -300,3 +300,22 @@ def test_exported_scene_reads_back_with_exact_truth(tmp_path):
     txt.mkdir()
     rec.write_text(str(txt))
     assert np.allclose(load_colmap(txt, images_dir=out / "images").world_from_cam, ds.world_from_cam, atol=1e-12)
+
+
+@pytest.mark.slow  # about 10 s, most of it importing torch
+def test_exported_model_reaches_map_fit_and_evaluate(tmp_path):
+    """The path `verf map-fit` and `verf evaluate --dataset` take: load_dataset, a map fitted on the training views
+    (near/far from the model's points), then the held-out views as sensor images."""
+    from verf.datasets.evaluation import photo_source
+    from verf.maps.mpi_fit import MPIFitConfig, fit_mpi
+    from verf.scenes import build_scene
+    from verf.scenes.export import export_colmap
+
+    out = export_colmap(build_scene("tiny"), tmp_path / "tiny_colmap", n_images=9, n_points=900)
+    ds = load_dataset(out)
+    assert ds.near_far is not None and np.all(ds.near_far[:, 0] > 0.3)
+    cfg = MPIFitConfig(planes=4, color_groups=2, steps=2, minutes=None, batch_rays=256, upsample_at=(), device="cpu",
+                       texture_scale=0.1, max_texture_factor=1.0, checkpoint_every_s=1e9)
+    fit_mpi(ds, cfg, tmp_path / "map.pt", train_indices=ds.train_indices(), progress=False)
+    src, views = photo_source(out, tmp_path / "map.pt", "held-out", epsilon=0.05)
+    assert views == [0, 8] and len(src.images) == 9 and src.units.startswith("COLMAP")
