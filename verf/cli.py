@@ -33,6 +33,7 @@ def check(
     pnp: PnPMonitorConfig = PnPMonitorConfig(),
     disparity: DisparityConfig = DisparityConfig(),
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
+    rerun: Path | None = None,
 ) -> int:
     """Check one pose estimate: is the camera that took IMAGE within EPSILON of POSE?
 
@@ -50,24 +51,36 @@ def check(
         pnp: VERF-PnP.
         disparity: Disparity Check.
         json_output: Print the verdicts as JSON instead of text.
+        rerun: Also write a Rerun recording (.rrd) of the check: the photo, the render at the estimate, the consistent matches, the verdicts, and the estimate and VERF-PnP's corrected pose beside the map as a point cloud. Open it with `rerun FILE.rrd`.
     """
     from verf.io import load_map, read_image, read_intrinsics, read_pose
     from verf.monitors.base import strict_jsonable
 
     methods = {"all": METHODS, "verf-fused": ("verf-light", "verf-pnp", "verf-fused"),
                "verf-fused-safe": ("verf-light", "verf-pnp", "verf-fused-safe")}.get(method, (method,))
+    if rerun is not None:
+        from verf.monitoring.rerun_log import require_rerun
+
+        require_rerun()  # before the work: rerun-sdk is an optional import
     monitors = MonitorSet(light=light, pnp=pnp, disparity=disparity, methods=methods).build()
     intr = read_intrinsics(intrinsics)
     img = read_image(image)
     T = read_pose(str(pose))
     scene_map = load_map(map)
-    verdicts = list(monitors.verdicts(img, T, intr, epsilon, scene_map).values())
+    by_method = monitors.verdicts(img, T, intr, epsilon, scene_map)
+    verdicts = list(by_method.values())
     if json_output:
         print(json.dumps(strict_jsonable([v.to_dict() for v in verdicts]), indent=2))
     else:
         for v in verdicts:
             print(v.summary())
     deciding = verdicts[-1:] if method in ("verf-fused", "verf-fused-safe") else verdicts
+    if rerun is not None:
+        from verf.monitoring.rerun_log import log_check
+
+        observer = next((m for m in monitors.frame.values() if callable(getattr(m, "observe", None))), None)
+        log_check(rerun, img, T, intr, epsilon, scene_map, by_method, observer, deciding)
+        print(f"rerun recording: {rerun} (open it with `rerun {rerun}`)", file=sys.stderr)
     return 0 if all(v.accepted for v in deciding) else 2
 
 

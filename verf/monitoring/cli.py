@@ -61,6 +61,7 @@ def monitor(
     frames: int | None = None,
     seed: int = 0,
     overwrite: bool = False,
+    rerun: Path | None = None,
 ) -> int:
     """Monitor a whole run: a verdict per frame, alerts when the estimate has left epsilon, a timeline plot.
 
@@ -99,6 +100,7 @@ def monitor(
         frames: With --scene: number of frames (default 100 for room-drift, 80 for terrain-drift).
         seed: With --scene: seed of the drift and the sensor noise.
         overwrite: Replace an existing run folder.
+        rerun: Also write a Rerun recording (.rrd, e.g. OUT/run.rrd) of the run: per frame the photo, the render at the estimate, the consistent matches and the verdict; over time the confidences, alerts and blind spans; in 3D the estimate, VERF-PnP's corrected pose and the truth beside the map as a point cloud. Open it with `rerun FILE.rrd`.
     """
     from verf.cli import _command_line
     from verf.monitoring.alerts import AlertConfig
@@ -108,6 +110,10 @@ def monitor(
     sources = [x for x in (scene, images, bag) if x is not None]
     if len(sources) != 1:
         raise InvalidInputError("give exactly one of --scene, --images (with --trajectory) or --bag")
+    if rerun is not None:
+        from verf.monitoring.rerun_log import require_rerun
+
+        require_rerun()  # before the run: rerun-sdk is an optional import
     config = MonitoringConfig(methods=tuple(methods), decide_by=decide_by,
                               alert=AlertConfig(k=k, n=n, m=m, blind_after=blind_after), flow=flow)
     body = _read_matrix(cam_from_body) if cam_from_body else None
@@ -136,7 +142,7 @@ def monitor(
             run = bag_run(bag, intr, eps, map, tolerance, ground_truth, body, image_topic, pose_topic, camera_info_topic)
     summary = monitor_to_folder(run, config, out, workers=workers, command=_command_line(), overwrite=overwrite,
                                 realtime_budget_s=budget_ms / 1000.0 if realtime else None, max_queue=max_queue,
-                                speed=speed)
+                                speed=speed, rerun=rerun)
     print(f"{summary['frames']} frames: {summary['frames_checked']} checked, {summary['frames_skipped']} skipped, "
           f"{summary['frames_without_estimate']} without an estimate")
     if summary["alert_spans"]:
@@ -150,4 +156,6 @@ def monitor(
     if summary.get("bar"):
         print("bar: " + ", ".join(f"{k_}={'yes' if v else 'NO'}" for k_, v in summary["bar"].items()))
     print(f"report: {out / 'report.md'}\ntimeline: {out / 'timeline.png'}")
+    if rerun is not None:
+        print(f"rerun recording: {rerun} (open it with `rerun {rerun}`)")
     return 2 if summary["alert_raised"] else 0

@@ -36,28 +36,37 @@ def _resolve_map(spec):
     return spec
 
 
-def _init(map_spec, intrinsics, epsilon, config, images) -> None:
+def _init(map_spec, intrinsics, epsilon, config, images, capture: bool = False) -> None:
     import cv2
 
     cv2.setNumThreads(1)
     torch = sys.modules.get("torch")  # only if a backend already loaded it: importing torch costs seconds
     if torch is not None:
         torch.set_num_threads(1)
-    _W.update(checker=FrameChecker(_resolve_map(map_spec), intrinsics, epsilon, config), images=images)
+    _W.update(checker=FrameChecker(_resolve_map(map_spec), intrinsics, epsilon, config), images=images, capture=None)
+    if capture:  # --rerun: the checker runs as it is; its monitors leave what the recording shows
+        from verf.monitoring.rerun_log import ViewCapture
+
+        _W["capture"] = ViewCapture(_W["checker"])
 
 
 def _check(task):
     i, T = task
     t0 = time.perf_counter()
     image = _W["images"].load(i)
-    verdicts, fused, gate = _W["checker"].check(image, T)
-    return i, verdicts, fused, gate, time.perf_counter() - t0
+    view = None
+    if _W["capture"] is not None:  # the same check, and the render, consistent matches and corrected pose
+        (verdicts, fused, gate), view = _W["capture"].check(image, T)
+    else:
+        verdicts, fused, gate = _W["checker"].check(image, T)
+    return i, verdicts, fused, gate, time.perf_counter() - t0, view
 
 
-def _ordered(run: RecordedRun, config: MonitoringConfig, workers: int):
-    """Yield (index, verdicts, fused, gate, seconds) in frame order, for frames with an estimate."""
+def _ordered(run: RecordedRun, config: MonitoringConfig, workers: int, capture: bool = False):
+    """Yield (index, verdicts, fused, gate, seconds, view) in frame order, for frames with an estimate; view (a
+    rerun_log.FrameView) only with ``capture``."""
     tasks = [(i, T) for i, T in enumerate(run.world_from_est) if T is not None]
-    args = (run.map_spec, run.intrinsics, run.epsilon, config, run.images)
+    args = (run.map_spec, run.intrinsics, run.epsilon, config, run.images, capture)
     if workers == 1 or len(tasks) < 4:
         _init(*args)
         try:
@@ -83,25 +92,31 @@ def _ordered(run: RecordedRun, config: MonitoringConfig, workers: int):
 
 
 def monitor_run(run: RecordedRun, config: MonitoringConfig = MonitoringConfig(), workers: int = 0,
-                progress: bool = True) -> list[FrameResult]:
-    """Check every frame of a recorded run; results in frame order, with the truth filled in when known."""
+                progress: bool = True, on_frame=None) -> list[FrameResult]:
+    """Check every frame of a recorded run; results in frame order, with the truth filled in when known.
+
+    ``on_frame(result, view)``, when given, is called on each frame in order as it is decided (before the truth is
+    filled in), with its rerun_log.FrameView (None for a frame without an estimate), e.g. ``RunLog.frame``."""
     workers = workers or os.cpu_count() or 1
     rec = RunRecorder(config)
     results: list[FrameResult] = []
     bar = tqdm(total=len(run), desc=f"monitor {run.name}", unit="frame", disable=not progress, dynamic_ncols=True)
     try:
         nxt = 0
-        for i, verdicts, fused, gate, secs in _ordered(run, config, workers):
-            while nxt < i:  # frames without an estimate before this one
-                results.append(_missing(rec, run, nxt))
-                bar.update()
-                nxt += 1
-            results.append(rec.record(float(run.timestamps[i]), verdicts, fused, gate, run.world_from_est[i], latency_s=secs, index=i))
+        def add(result, view=None):
+            results.append(result)
+            if on_frame is not None:
+                on_frame(result, view)
             bar.update()
+
+        for i, verdicts, fused, gate, secs, view in _ordered(run, config, workers, capture=on_frame is not None):
+            while nxt < i:  # frames without an estimate before this one
+                add(_missing(rec, run, nxt))
+                nxt += 1
+            add(rec.record(float(run.timestamps[i]), verdicts, fused, gate, run.world_from_est[i], latency_s=secs, index=i), view)
             nxt = i + 1
         while nxt < len(run):
-            results.append(_missing(rec, run, nxt))
-            bar.update()
+            add(_missing(rec, run, nxt))
             nxt += 1
     finally:
         bar.close()
@@ -171,10 +186,12 @@ def add_truth(run: RecordedRun, results: list[FrameResult]) -> None:
 
 def monitor_to_folder(run: RecordedRun, config: MonitoringConfig, out, workers: int = 0, command: str = "",
                       overwrite: bool = False, realtime_budget_s: float | None = None, max_queue: int = 1,
-                      speed: float = 1.0, progress: bool = True) -> dict:
+                      speed: float = 1.0, progress: bool = True, rerun=None) -> dict:
     """Monitor a run and write its folder (frames.jsonl, frames.csv, summary.json, timeline.png, report.md).
 
-    -> the summary (also in summary.json), with 'score' and 'bar' when the run has ground truth.
+    ``rerun``: also write a Rerun recording of the run to this .rrd path (verf.monitoring.rerun_log; a path inside
+    ``out`` is written with the folder). -> the summary (also in summary.json), with 'score' and 'bar' when the run
+    has ground truth.
     """
     from dataclasses import asdict
 
@@ -185,11 +202,14 @@ def monitor_to_folder(run: RecordedRun, config: MonitoringConfig, out, workers: 
 
     t0 = time.perf_counter()
     rt_stats = None
-    with run_folder(out, overwrite=overwrite) as tmp:
+    with run_folder(out, overwrite=overwrite) as tmp, _rerun_log(rerun, run, config, out, tmp) as log:
         if realtime_budget_s is not None:
             results, rt_stats = replay_realtime(run, config, realtime_budget_s, max_queue, speed, progress)
+            if log is not None:  # after the replay, so as not to slow it: photo and render, no matches
+                for r in results:
+                    log.frame(r, log.view_without_matches(r.index))
         else:
-            results = monitor_run(run, config, workers, progress)
+            results = monitor_run(run, config, workers, progress, on_frame=None if log is None else log.frame)
         summary = run_summary(results, run.epsilon, run.events)
         cfg = asdict(config)
         cfg.pop("fuse", None)
@@ -208,5 +228,18 @@ def monitor_to_folder(run: RecordedRun, config: MonitoringConfig, out, workers: 
                           f"verf monitor: {run.name} ({len(results)} frames, epsilon {run.epsilon:g} {run.units})".strip(),
                           run.events)
         (tmp / "report.md").write_text(rep.report_markdown(summary, score, bar, command, summary["machine"]))
+        if log is not None:
+            log.finish(summary)
     summary["results"] = results
     return summary
+
+
+def _rerun_log(path, run: RecordedRun, config: MonitoringConfig, out, tmp):
+    """A context: the run's RunLog at ``path`` (closed on leaving), or None when ``path`` is None."""
+    from contextlib import nullcontext
+
+    if path is None:
+        return nullcontext(None)
+    from verf.monitoring.rerun_log import open_run_log
+
+    return open_run_log(path, run, _resolve_map(run.map_spec), config.methods, out, tmp)

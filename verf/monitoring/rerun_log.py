@@ -1,0 +1,461 @@
+"""A Rerun recording (.rrd) of a monitored run or of one check, to open with ``rerun FILE.rrd``.
+
+What it holds, with the timelines ``frame`` (the frame's index) and ``time`` (seconds since the run's first frame):
+
+- ``camera/photo`` the sensor image, ``camera/render`` the map rendered at the estimate, each with its
+  ``.../matches`` (Points2D): the forward-backward-consistent points the monitors decided on, on the render and
+  where they went in the photo, and ``camera/photo/flow`` (LineStrips2D) from one to the other;
+- ``confidence/METHOD`` (Scalars) each monitor's confidence; ``state/alert``, ``state/blind`` and ``state/decision``
+  (1 accept, 0 reject, -1 cannot verify, absent when not checked), ``error/true_over_epsilon`` with ground truth,
+  ``error/pnp_offset_over_epsilon`` VERF-PnP's estimated offset; ``verdict`` (TextLog) the decision and reason of
+  each frame, ``events`` (TextLog) alerts and blind states raised and cleared;
+- ``world/estimate``, ``world/corrected`` (VERF-PnP's ``corrected_world_from_cam``, cleared on frames without one)
+  and ``world/truth`` (when known): Transform3D world_from_cam, each with a ``cam`` child holding the Pinhole
+  (camera_xyz RDF: verf's OpenCV camera frame) that Rerun draws as a frustum; ``world/map`` (static Points3D)
+  the map as a point cloud and ``world/path/*`` (static LineStrips3D) the whole trajectories.
+
+rerun-sdk is imported only here, and only when a recording is asked for. Nothing is spawned or served: the
+stream goes to a file, so it works headless.
+"""
+
+from __future__ import annotations
+
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Iterator, Mapping, Sequence
+
+import numpy as np
+
+from verf.errors import BackendUnavailableError, InvalidInputError
+
+MAX_MAP_POINTS = 200_000
+"""Most points of the map's point cloud."""
+CLOUD_VIEWS = 8
+"""Views whose depth is back-projected for a map that renders depth (a mesh map)."""
+CLOUD_STRIDE = 4
+"""Pixel stride of that back-projection."""
+JPEG_QUALITY = 90
+"""The photos and renders are stored as JPEG of this quality (a tenth of the raw size); None: raw RGB."""
+DECISION_VALUE = {"accept": 1.0, "reject": 0.0, "cannot-verify": -1.0}
+
+
+def require_rerun():
+    try:
+        import rerun as rr
+    except ImportError as e:
+        raise BackendUnavailableError(
+            f"--rerun needs rerun-sdk ({e}); install it with `pip install rerun-sdk`") from None
+    return rr
+
+
+@dataclass
+class FrameView:
+    """What a recording shows of one checked frame beyond its FrameResult; made where the frame was checked."""
+
+    photo: np.ndarray | None = None
+    """uint8 RGB (H, W, 3): the sensor image."""
+    render: np.ndarray | None = None
+    """uint8 RGB (H, W, 3): the map rendered at the estimate; None when the sensor gate stopped before rendering."""
+    points: np.ndarray | None = None
+    """(N, 2) forward-backward-consistent points on the render (the points the monitors decided on)."""
+    points_sensor: np.ndarray | None = None
+    """(N, 2) where they are in the photo."""
+    corrected_world_from_cam: np.ndarray | None = None
+    """VERF-PnP's corrected pose (4, 4), when it gave one."""
+
+
+def _u8(image) -> np.ndarray | None:
+    if image is None:
+        return None
+    a = np.asarray(image)
+    if a.size == 0 or a.ndim != 3:
+        return None
+    if a.dtype == np.uint8:
+        return a
+    return (np.clip(a, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+
+
+def view_of(image, observations: Mapping, raw_verdicts: Mapping) -> FrameView:
+    """A FrameView from a frame's image, the observations ``check_frame`` made and the raw Verdicts."""
+    obs = next(iter(observations.values()), None)
+    corrected = None
+    for v in raw_verdicts.values():
+        c = getattr(v, "corrected_world_from_cam", None)
+        if c is not None:
+            corrected = np.asarray(c, float)
+            break
+    return FrameView(photo=_u8(image), render=None if obs is None else _u8(obs.render),
+                     points=None if obs is None else np.asarray(obs.points, np.float32),
+                     points_sensor=None if obs is None else np.asarray(obs.points_sensor, np.float32),
+                     corrected_world_from_cam=corrected)
+
+
+class _Tap:
+    """A monitor as it is, that leaves its observation and verdict of each frame with a ViewCapture."""
+
+    def __init__(self, monitor, name: str, capture: "ViewCapture"):
+        self._monitor, self._name, self._capture = monitor, name, capture
+
+    def __getattr__(self, attr):
+        return getattr(self._monitor, attr)
+
+    def observe(self, *args, **kwargs):
+        obs = self._monitor.observe(*args, **kwargs)
+        self._capture.observations[len(self._capture.observations)] = obs
+        return obs
+
+    def assess(self, observation, scene_map):
+        verdict = self._monitor.assess(observation, scene_map)
+        self._capture.verdicts[self._name] = verdict
+        return verdict
+
+
+class ViewCapture:
+    """Taps a FrameChecker's monitors, so that ``check`` gives what ``FrameChecker.check`` gives (the checker runs
+    unchanged) and the frame's view: the observation the monitors shared (render, consistent points) and VERF-PnP's
+    corrected pose."""
+
+    def __init__(self, checker):
+        self.checker = checker
+        self.observations: dict = {}
+        self.verdicts: dict = {}
+        checker.monitors = {n: _Tap(m, n, self) for n, m in checker.monitors.items()}
+
+    def check(self, image: np.ndarray, world_from_est: np.ndarray) -> tuple[tuple, FrameView]:
+        """-> (FrameChecker.check's result, the FrameView)."""
+        self.observations, self.verdicts = {}, {}
+        out = self.checker.check(image, world_from_est)
+        return out, view_of(image, self.observations, self.verdicts)
+
+
+# --------------------------------------------------------------------------------------------------
+# The map as a point cloud
+# --------------------------------------------------------------------------------------------------
+
+
+def map_cloud(scene_map, intrinsics, poses: Sequence[np.ndarray], max_points: int = MAX_MAP_POINTS,
+              seed: int = 0) -> tuple[np.ndarray, np.ndarray, str] | None:
+    """(points (N, 3) float32, colours (N, 3) uint8, how) of a map, N <= max_points; None when the map has neither
+    Gaussians nor depth.
+
+    A Gaussian map gives its splat means and base colours; a map with ``render_depth`` (a mesh map) gives its depth
+    back-projected at up to CLOUD_VIEWS of ``poses``, every CLOUD_STRIDE-th pixel, coloured by its render.
+    """
+    rng = np.random.default_rng(seed)
+    splats = getattr(scene_map, "splats", None)
+    if splats is not None and hasattr(splats, "means"):
+        pts = np.asarray(splats.means, np.float32)
+        col = (np.asarray(splats.rgb_dc) * 255.0 + 0.5).astype(np.uint8)
+        how = f"the {len(pts)} Gaussians' means"
+    elif callable(getattr(scene_map, "render_depth", None)) and len(poses):
+        picks = np.unique(np.linspace(0, len(poses) - 1, min(CLOUD_VIEWS, len(poses))).round().astype(int))
+        v, u = np.mgrid[0:intrinsics.height:CLOUD_STRIDE, 0:intrinsics.width:CLOUD_STRIDE]
+        u, v = u.ravel(), v.ravel()
+        rays = np.stack([(u - intrinsics.cx) / intrinsics.fx, (v - intrinsics.cy) / intrinsics.fy, np.ones(u.size)], 1)
+        all_p, all_c = [], []
+        for k in picks:
+            T = np.asarray(poses[k], float)
+            depth = np.asarray(scene_map.render_depth(intrinsics, T), float)[v, u]
+            rgb = _u8(scene_map.render(intrinsics, T))[v, u]
+            ok = np.isfinite(depth) & (depth > 0)
+            p_cam = rays[ok] * depth[ok, None]  # z-depth
+            all_p.append((p_cam @ T[:3, :3].T + T[:3, 3]).astype(np.float32))
+            all_c.append(rgb[ok])
+        pts, col = np.concatenate(all_p), np.concatenate(all_c)
+        how = f"the map's depth back-projected at {len(picks)} view{"s" if len(picks) > 1 else ""}, every {CLOUD_STRIDE}th pixel"
+    else:
+        return None
+    if len(pts) > max_points:
+        keep = np.sort(rng.choice(len(pts), max_points, replace=False))
+        pts, col = pts[keep], col[keep]
+        how += f", {max_points} drawn at random"
+    return pts, col, how
+
+
+# --------------------------------------------------------------------------------------------------
+# The recording
+# --------------------------------------------------------------------------------------------------
+
+
+class RerunLog:
+    """A recording stream saved to ``path``; log frames in order with :meth:`frame`, then :meth:`close`."""
+
+    def __init__(self, path, intrinsics, epsilon: float, name: str = "verf", methods: Sequence[str] = (),
+                 jpeg_quality: int | None = JPEG_QUALITY):
+        rr = require_rerun()
+        self.jpeg_quality = jpeg_quality
+        self.rr = rr
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.intrinsics = intrinsics
+        self.epsilon = float(epsilon)
+        self.methods = tuple(methods)
+        self.rec = rr.RecordingStream("verf", recording_id=f"verf-{name}")
+        self.rec.save(str(self.path), default_blueprint=self._blueprint())
+        self.rec.set_log_time_enabled(False)  # only the frame and time timelines: the same file for the same run
+        self.rec.send_recording_name(name)
+        self.t0: float | None = None
+        self.closed = False
+
+    def _blueprint(self):
+        try:
+            import rerun.blueprint as rrb
+
+            return rrb.Blueprint(rrb.Horizontal(
+                rrb.Spatial3DView(origin="world", name="3D: estimate, corrected, truth, map"),
+                rrb.Vertical(rrb.Spatial2DView(origin="camera/photo", name="photo + matches"),
+                             rrb.Spatial2DView(origin="camera/render", name="render at the estimate")),
+                rrb.Vertical(rrb.TimeSeriesView(origin="confidence", name="confidence"),
+                             rrb.TimeSeriesView(origin="state", name="decision, alert, blind"),
+                             rrb.TimeSeriesView(origin="error", name="error / epsilon"),
+                             rrb.TextLogView(origin="/", name="verdicts and events")),
+            ), collapse_panels=False)
+        except Exception:  # noqa: BLE001 - a blueprint is a convenience; the data is the recording
+            return None
+
+    def log(self, path: str, what, static: bool = False) -> None:
+        self.rec.log(path, what, static=static)
+
+    # static ------------------------------------------------------------------------------------------
+    def map_points(self, scene_map, poses: Sequence[np.ndarray]) -> str:
+        """Log the map's point cloud at world/map; -> how it was made (or why there is none)."""
+        rr = self.rr
+        cloud = map_cloud(scene_map, self.intrinsics, [p for p in poses if p is not None])
+        if cloud is None:
+            how = f"no point cloud: the map ({type(scene_map).__name__}) has neither Gaussians nor render_depth"
+        else:
+            pts, col, how = cloud
+            self.log("world/map", rr.Points3D(pts, colors=col, radii=rr.Radius.ui_points(1.5)), static=True)
+        self.log("world/map/about", rr.TextDocument(how), static=True)
+        return how
+
+    def paths(self, named: Mapping[str, Sequence]) -> None:
+        """Static LineStrips3D of whole trajectories (poses or None) at world/path/NAME."""
+        rr = self.rr
+        colours = {"estimate": (255, 160, 0), "truth": (0, 200, 0), "corrected": (0, 160, 255)}
+        for name, poses in named.items():
+            c = np.array([np.asarray(T, float)[:3, 3] for T in poses if T is not None])
+            if len(c) >= 2:
+                self.log(f"world/path/{name}", rr.LineStrips3D([c], colors=[colours.get(name, (200, 200, 200))]),
+                         static=True)
+
+    # per frame ---------------------------------------------------------------------------------------
+    def _time(self, index: int, timestamp: float) -> None:
+        if self.t0 is None:
+            self.t0 = float(timestamp)
+        self.rec.set_time("frame", sequence=int(index))
+        self.rec.set_time("time", duration=float(timestamp) - self.t0)
+
+    def camera(self, entity: str, world_from_cam, colour) -> None:
+        """Transform3D (world_from_cam) at ``entity`` and its frustum (Pinhole, RDF) at ``entity/cam``; cleared when
+        ``world_from_cam`` is None."""
+        rr = self.rr
+        if world_from_cam is None:
+            self.log(entity, rr.Clear(recursive=True))
+            return
+        T = np.asarray(world_from_cam, float)
+        K = self.intrinsics
+        self.log(entity, rr.Transform3D(translation=T[:3, 3], mat3x3=T[:3, :3]))
+        self.log(f"{entity}/cam", rr.Pinhole(focal_length=[K.fx, K.fy], principal_point=[K.cx, K.cy],
+                                             resolution=[K.width, K.height], camera_xyz=rr.ViewCoordinates.RDF,
+                                             image_plane_distance=self._plane, color=colour))
+
+    @property
+    def _plane(self) -> float:
+        return 2.0 * self.epsilon
+
+    def _image(self, rgb: np.ndarray):
+        img = self.rr.Image(rgb)
+        return img.compress(jpeg_quality=self.jpeg_quality) if self.jpeg_quality else img
+
+    def images(self, view: FrameView | None) -> None:
+        rr = self.rr
+        if view is None:
+            self.log("camera", rr.Clear(recursive=True))
+            return
+        if view.photo is not None:
+            self.log("camera/photo", self._image(view.photo))
+        else:
+            self.log("camera/photo", rr.Clear(recursive=True))
+        if view.render is not None:
+            self.log("camera/render", self._image(view.render))
+        else:
+            self.log("camera/render", rr.Clear(recursive=True))
+        if view.points is not None and len(view.points):
+            self.log("camera/render/matches", rr.Points2D(view.points, colors=[(255, 60, 60)], radii=2.0))
+            self.log("camera/photo/matches", rr.Points2D(view.points_sensor, colors=[(60, 255, 60)], radii=2.0))
+            self.log("camera/photo/flow", rr.LineStrips2D(np.stack([view.points, view.points_sensor], 1),
+                                                          colors=[(255, 255, 0)], radii=0.5))
+        else:
+            for e in ("camera/render/matches", "camera/photo/matches", "camera/photo/flow"):
+                self.log(e, rr.Clear(recursive=False))
+
+    def frame(self, result, view: FrameView | None = None, world_from_est=None, world_from_gt=None) -> None:
+        """Log one frame: its FrameResult (verdicts, decision, alert and blind state), its view and poses."""
+        rr = self.rr
+        self._time(result.index, result.timestamp)
+        self.images(view)
+        for m, v in result.verdicts.items():
+            self.log(f"confidence/{m}", rr.Scalars(float(v["confidence"])))
+            if m == "verf-pnp" and v.get("offset_norm") is not None:
+                self.log("error/pnp_offset_over_epsilon", rr.Scalars(float(v["offset_norm"]) / self.epsilon))
+        if result.decision is not None:
+            self.log("state/decision", rr.Scalars(DECISION_VALUE.get(result.decision, -1.0)))
+        self.log("state/alert", rr.Scalars(float(result.alert)))
+        self.log("state/blind", rr.Scalars(float(result.blind)))
+        if result.true_error_over_epsilon is not None:
+            self.log("error/true_over_epsilon", rr.Scalars(float(result.true_error_over_epsilon)))
+        self.log("verdict", rr.TextLog(self._verdict_text(result), level=self._level(result)))
+        for e in result.events:
+            self.log("events", rr.TextLog(f"frame {result.index}: {e}",
+                                          level="WARN" if e.endswith("raised") else "INFO"))
+        self.camera("world/estimate", world_from_est, (255, 160, 0))
+        self.camera("world/corrected", None if view is None else view.corrected_world_from_cam, (0, 160, 255))
+        if world_from_gt is not None:
+            self.camera("world/truth", world_from_gt, (0, 200, 0))
+
+    @staticmethod
+    def _level(result) -> str:
+        if result.alert or result.decision == "reject":
+            return "ERROR" if result.alert else "WARN"
+        return "INFO" if result.decision == "accept" else "DEBUG"
+
+    @staticmethod
+    def _verdict_text(result) -> str:
+        what = {"accept": "ACCEPT", "reject": "REJECT", "cannot-verify": "CANNOT VERIFY"}.get(result.decision or "",
+                                                                                            result.status.upper())
+        conf = ", ".join(f"{m} {v['confidence']:.3f}{'' if v['verified'] else ' (cannot verify)'}"
+                         for m, v in result.verdicts.items())
+        text = f"frame {result.index}: {what}" + (f" ({conf})" if conf else "") + f"; state {result.state}"
+        if result.true_error_over_epsilon is not None:
+            text += f"; true error {result.true_error_over_epsilon:.2f} epsilon"
+        if result.reason:
+            text += f"; {result.reason}"
+        return text
+
+    def spans(self, summary: Mapping[str, Any]) -> None:
+        """The run's alert and blind spans, a static text document at run/summary."""
+        lines = [f"# {summary.get('run', 'run')}", "",
+                 f"{summary.get('frames')} frames: {summary.get('frames_checked')} checked, "
+                 f"{summary.get('frames_skipped')} skipped, {summary.get('frames_without_estimate')} without an estimate", ""]
+        for key, title in (("alert_spans", "Alert spans"), ("blind_spans", "Blind spans")):
+            spans = summary.get(key) or []
+            lines.append(f"{title} (frames): " + (", ".join(f"{a['first_frame']}-{a['last_frame']}" for a in spans)
+                                                  if spans else "none"))
+        self.log("run/summary", self.rr.TextDocument("\n".join(lines), media_type=self.rr.MediaType.MARKDOWN),
+                 static=True)
+
+    def close(self) -> None:
+        """Flush and close the file (its footer written): the recording is then complete."""
+        if not self.closed:
+            self.rec.flush()
+            self.rec.disconnect()
+            self.closed = True
+
+
+def log_run(path, run, results, views: Mapping[int, FrameView] | None = None, summary=None, scene_map=None) -> Path:
+    """A whole recording of a monitored run at ``path`` from its results (after the fact): the photo and the render
+    at the estimate are made here for frames without a view (the real-time replay's), without matches."""
+    from verf.monitoring.runner import _resolve_map
+
+    scene_map = scene_map if scene_map is not None else _resolve_map(run.map_spec)
+    log = RunLog(path, run, scene_map)
+    try:
+        for r in results:
+            v = (views or {}).get(r.index)
+            log.frame(r, v if v is not None else log.view_without_matches(r.index))
+        if summary is not None:
+            log.finish(summary)
+    finally:
+        log.close()
+    return Path(path)
+
+
+class RunLog(RerunLog):
+    """A recording of a recorded run: the map cloud and the paths first, then frames in order."""
+
+    def __init__(self, path, run, scene_map, methods: Sequence[str] = ()):
+        super().__init__(path, run.intrinsics, run.epsilon, name=run.name or "run", methods=methods)
+        self.run = run
+        self.scene_map = scene_map
+        self.true_error = run.true_errors()[0]
+        truth = run.world_from_gt
+        self.map_points(scene_map, truth if truth is not None and any(T is not None for T in truth)
+                        else run.world_from_est)
+        self.paths({"estimate": run.world_from_est, **({"truth": truth} if truth is not None else {})})
+
+    def view_without_matches(self, i: int) -> FrameView | None:
+        """The photo and the render at the estimate of frame i (no matches: they are the monitors')."""
+        from verf.maps.base import render_checked
+
+        T = self.run.world_from_est[i]
+        photo = _u8(self.run.images.load(i))
+        render = None if T is None else _u8(render_checked(self.scene_map, self.run.intrinsics, T, "estimate"))
+        return FrameView(photo=photo, render=render)
+
+    def frame(self, result, view: FrameView | None = None, world_from_est=None, world_from_gt=None) -> None:
+        i = result.index
+        gt = self.run.world_from_gt[i] if self.run.world_from_gt is not None else None
+        if result.true_error_over_epsilon is None and np.isfinite(self.true_error[i]):
+            from dataclasses import replace  # the run's runner fills the truth in later: show it now
+
+            result = replace(result, true_error_over_epsilon=float(self.true_error[i] / self.run.epsilon))
+        super().frame(result, view, self.run.world_from_est[i], gt)
+
+    def finish(self, summary: Mapping[str, Any]) -> None:
+        self.spans(summary)
+
+
+@contextmanager
+def open_run_log(path, run, scene_map, methods: Sequence[str], out=None, tmp=None) -> Iterator[RunLog]:
+    """A RunLog at ``path``, closed on leaving. With ``out`` and ``tmp`` (a run folder being written in a temporary
+    folder, ``verf.evaluation.report.run_folder``): a path inside ``out`` is written at its place in ``tmp``."""
+    target = Path(path)
+    if out is not None and tmp is not None:
+        p, o = target.resolve(), Path(out).resolve()
+        if p == o:
+            raise InvalidInputError(f"--rerun {path}: give a file (e.g. {Path(out) / 'run.rrd'}), not the run folder")
+        if p.is_relative_to(o):
+            target = Path(tmp) / p.relative_to(o)
+    if target.is_dir():
+        raise InvalidInputError(f"--rerun {path} is a folder; give a file name ending in .rrd")
+    log = RunLog(target, run, scene_map, methods)
+    try:
+        yield log
+    finally:
+        log.close()
+
+
+def log_check(path, image, world_from_est, intrinsics, epsilon: float, scene_map, verdicts: Mapping,
+              observer=None, deciding: Sequence | None = None) -> Path:
+    """A recording of one `verf check`: the photo, the render at the estimate, the consistent matches (from
+    ``observer.observe``, a monitor's observation of the frame, when given), every verdict ({method: Verdict}), and
+    the estimate and corrected poses beside the map's point cloud, all at frame 0. ``deciding``: the verdicts that
+    decide (all of them when None): accept when all accept, cannot verify when none verified, else reject."""
+    from verf.monitoring.frames import FrameResult, verdict_record
+
+    T = np.asarray(world_from_est, float)
+    log = RerunLog(path, intrinsics, epsilon, name="check", methods=tuple(verdicts))
+    try:
+        log.map_points(scene_map, [T])
+        observations = {}
+        if observer is not None:
+            observations["obs"] = observer.observe(image, T, intrinsics, float(epsilon), scene_map)
+        view = view_of(image, observations, verdicts)
+        if view.render is None:
+            from verf.maps.base import render_checked
+
+            view.render = _u8(render_checked(scene_map, intrinsics, T, "estimate"))
+        records = {m: verdict_record(v) for m, v in verdicts.items()}
+        deciding = list(verdicts.values()) if deciding is None else list(deciding)
+        accepted = all(v.accepted for v in deciding)
+        verified = any(v.verified for v in deciding)
+        reason = next((f"{m}: {v.reason}" for m, v in verdicts.items() if v.reason), None)
+        result = FrameResult(index=0, timestamp=0.0, status="checked", verdicts=records, reason=reason,
+                             decision="accept" if accepted else ("reject" if verified else "cannot-verify"))
+        log.frame(result, view, T)
+        log.log("verdicts", log.rr.TextDocument("\n\n".join(v.summary() for v in verdicts.values())), static=True)
+    finally:
+        log.close()
+    return Path(path)
