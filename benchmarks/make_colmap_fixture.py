@@ -3,13 +3,13 @@
 Runs pycolmap's SIFT feature extraction, exhaustive matching and incremental mapping on the CPU on
 ``shared/data/llff/fern/images_8`` (504x378, one shared SIMPLE_RADIAL camera), then writes the
 largest model in COLMAP's binary format (cameras.bin, images.bin, points3D.bin, and rigs.bin /
-frames.bin as COLMAP 3.12+ writes them). The images are not copied: the tests read them from the
-shared data folder and skip when it is absent.
+frames.bin as COLMAP 3.12+ writes them) and a summary to ``made_by.json`` beside ``sparse/``. The
+images are not copied: the tests read them from the shared data folder and skip when it is absent.
 
     .venv/bin/python benchmarks/make_colmap_fixture.py [--images DIR] [--out DIR]
 
-Single-threaded with fixed seeds, so a rerun on the same pycolmap gives the same model up to
-floating point (COLMAP's RANSAC uses its own seeded generator when ``num_threads`` is 1).
+Single-threaded with fixed seeds (COLMAP's RANSAC uses its own seeded generator when ``num_threads``
+is 1): reruns with pycolmap 4.2.1 wrote byte-identical model files. About 15-25 s on two cores.
 """
 
 from __future__ import annotations
@@ -79,7 +79,11 @@ def main() -> int:
                    "params": np.asarray(cam.params).round(6).tolist()},
         "seconds": round(elapsed, 1),
     }
-    print(json.dumps(summary, indent=2))
+    summary["command"] = "python benchmarks/make_colmap_fixture.py"
+    text = json.dumps(summary, indent=2)
+    print(text)
+    if args.out == DEFAULT_OUT:
+        (DEFAULT_OUT.parents[1] / "made_by.json").write_text(text + "\n")  # beside sparse/, not in the model
     print(f"wrote {sorted(p.name for p in args.out.iterdir())} to {args.out}")
     return 0
 
