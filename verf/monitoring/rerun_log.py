@@ -163,7 +163,7 @@ def map_cloud(scene_map, intrinsics, poses: Sequence[np.ndarray], max_points: in
             all_p.append((p_cam @ T[:3, :3].T + T[:3, 3]).astype(np.float32))
             all_c.append(rgb[ok])
         pts, col = np.concatenate(all_p), np.concatenate(all_c)
-        how = f"the map's depth back-projected at {len(picks)} view{"s" if len(picks) > 1 else ""}, every {CLOUD_STRIDE}th pixel"
+        how = f"the map's depth back-projected at {len(picks)} view{'s' if len(picks) > 1 else ''}, every {CLOUD_STRIDE}th pixel"
     else:
         return None
     if len(pts) > max_points:
