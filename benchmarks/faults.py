@@ -289,7 +289,7 @@ def main() -> None:
         plot(res, args.figure)
         return
 
-    from tqdm import tqdm
+    from verf.progress import progress_bar
 
     from verf.evaluation.machine import machine_info
     from verf.evaluation.protocol import generate_tests
@@ -305,7 +305,7 @@ def main() -> None:
     rows: list[dict] = []
     workers = args.workers or os.cpu_count() or 1
     with mp.get_context("spawn").Pool(workers, initializer=_init, initargs=(specs,)) as pool:
-        for r in tqdm(pool.imap_unordered(run_task, tasks), total=len(tasks), desc="fault tests", unit="test"):
+        for r in progress_bar(pool.imap_unordered(run_task, tasks), total=len(tasks), desc="fault tests", unit="test"):
             rows.extend(r)
     per_source = {}
     for spec in specs:

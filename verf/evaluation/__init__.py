@@ -9,6 +9,7 @@ from typing import Annotated, Literal
 
 import tyro
 
+from verf.config_checks import check_types
 from verf.evaluation.machine import machine_info
 from verf.evaluation.protocol import TestCase, generate_tests
 from verf.evaluation.runner import METHODS, Executor, MethodResult, MonitorSet, TestResult, run_tests
@@ -36,6 +37,9 @@ class EvaluateConfig:
     on every node."""
     monitors: Annotated[MonitorSet, tyro.conf.arg(name="")] = field(default_factory=MonitorSet)
     """The monitors and their parameters (on the command line without a prefix: --methods, --light.cutoff, ...)."""
+
+    def __post_init__(self) -> None:
+        check_types(self)
 
 
 def evaluate(source: EvalSource, config: EvaluateConfig, out: str | Path, command: str = "", overwrite: bool = False,

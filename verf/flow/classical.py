@@ -8,6 +8,7 @@ from typing import Literal
 import cv2
 import numpy as np
 
+from verf.config_checks import check_types
 from verf.errors import InvalidImageError, InvalidInputError
 
 _DIS_PRESETS = {
@@ -60,6 +61,7 @@ class DISConfig:
     """Override the gradient-constancy weight of the variational refinement (10 in every preset)."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         bounds = {"finest_scale": (0, 6), "patch_size": (2, 64), "patch_stride": (1, 64),
                   "gradient_descent_iterations": (1, 1000), "variational_iterations": (0, 1000)}
         for name, (lo, hi) in bounds.items():
@@ -124,6 +126,9 @@ class FarnebackConfig:
     """Neighbourhood of the polynomial expansion, pixels (5 or 7)."""
     poly_sigma: float = 1.5
     """Gaussian standard deviation of the polynomial expansion (1.1 for poly_n 5, 1.5 for 7)."""
+
+    def __post_init__(self) -> None:
+        check_types(self)
 
     def setup(self) -> "FarnebackFlow":
         """The backend."""

@@ -7,6 +7,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from verf.config_checks import check_types
 from verf.flow.classical import to_gray_u8
 
 
@@ -24,6 +25,9 @@ class FeatureConfig:
     """Window of the corner (minimum-eigenvalue) measure, pixels."""
     border: int = 6
     """Points closer than this to the image edge are dropped (flow is poor there)."""
+
+    def __post_init__(self) -> None:
+        check_types(self)
 
 
 def good_features(image: np.ndarray, config: FeatureConfig = FeatureConfig(), mask: np.ndarray | None = None) -> np.ndarray:

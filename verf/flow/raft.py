@@ -15,6 +15,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Literal
 
+from verf.config_checks import check_types
+
 if TYPE_CHECKING:
     from verf.flow.raft_net import RaftFlow
 
@@ -43,6 +45,9 @@ class RaftConfig:
     """Number of recurrent flow updates; more is slower and usually more accurate."""
     device: str | None = None
     """Torch device, e.g. 'cpu' or 'cuda:0'; None picks CUDA when available, else CPU."""
+
+    def __post_init__(self) -> None:
+        check_types(self)
 
     def setup(self) -> "RaftFlow":
         """The backend: loads the weights (raises BackendUnavailableError without torch or a weights file)."""

@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from verf.camera import Intrinsics
+from verf.config_checks import check_types
 
 
 def skew(v: np.ndarray) -> np.ndarray:
@@ -152,6 +153,7 @@ class PoselibOptions:
     """poselib BundleOptions for the final refinement on the inliers ({} keeps poselib's)."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         poselib_options("ransac", self.ransac)
         poselib_options("bundle", self.bundle)
 

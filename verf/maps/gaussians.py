@@ -44,6 +44,7 @@ from typing import Literal
 
 import numpy as np
 
+from verf.config_checks import check_types
 from verf.camera import Intrinsics
 from verf.errors import BackendUnavailableError, InvalidInputError, MapLoadError
 from verf.poses import check_pose, invert
@@ -361,6 +362,9 @@ class GaussianRenderConfig:
     """auto: gsplat when torch sees CUDA and gsplat is installed, else the numba CPU kernel."""
     threads: int = 0
     """numba threads for the CPU kernel (0: numba's default, every core)."""
+
+    def __post_init__(self) -> None:
+        check_types(self)
 
 
 @dataclass

@@ -31,6 +31,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from verf.config_checks import check_types
 from verf.camera import Intrinsics
 from verf.errors import InvalidInputError
 from verf.maps.gaussians import SH_C0, GaussianMap, GaussianRenderConfig, GaussianSplats
@@ -75,6 +76,9 @@ class MeshToSplatsConfig:
     """Fit poses are trajectory views moved by up to this many epsilons in a random direction ..."""
     fit_rotation_deg: float = 1.0
     """... and turned by up to this angle about a random axis."""
+
+    def __post_init__(self) -> None:
+        check_types(self)
 
 
 def _plane_coords(p: np.ndarray, axis: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

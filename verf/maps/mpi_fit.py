@@ -41,8 +41,8 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from tqdm.auto import tqdm
 
+from verf.config_checks import check_types
 from verf.camera import Intrinsics
 from verf.datasets.base import PosedImages
 from verf.errors import InvalidInputError
@@ -59,6 +59,7 @@ from verf.maps.mpi import (
     pull_back,
     texture_size,
 )
+from verf.progress import progress_bar
 
 
 @dataclass
@@ -107,6 +108,7 @@ class MPIFitConfig:
     """Torch device; None: CUDA when available, else CPU."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         if self.planes < 2 or self.planes % self.color_groups:
             raise InvalidInputError(f"planes ({self.planes}) must be >= 2 and a multiple of color_groups")
         if self.steps is None and self.minutes is None:
@@ -159,7 +161,10 @@ def build_geometry(dataset: PosedImages, train_indices: np.ndarray, config: MPIF
     ref_pose = mean_pose(poses)
     if config.near is None or config.far is None:
         if dataset.near_far is None:
-            raise InvalidInputError(f"{dataset.name} has no near/far bounds: set MPIFitConfig.near and .far")
+            raise InvalidInputError(
+                f"{dataset.name} has no near/far bounds (its poses give none): give the nearest and farthest scene "
+                "depth, in the poses' units, with `verf map-fit DATASET OUT --near NEAR --far FAR` (from Python: "
+                "MPIFitConfig(near=..., far=...))")
         bounds = dataset.near_far[train_indices]
     near = config.near if config.near is not None else float(bounds[:, 0].min()) * config.near_factor
     far = config.far if config.far is not None else float(bounds[:, 1].max())
@@ -314,7 +319,7 @@ def fit_mpi(
     mpi, steps0, seconds0 = _start(dataset, idx, config, out_path, device, resume)
     rays = _TrainingRays(dataset, idx, mpi, config, device, seed=config.seed + steps0)
     budget = _Budget(config, steps0, seconds0)
-    bar = tqdm(total=config.steps, initial=steps0, disable=not progress, desc=f"MPI {dataset.name}", unit="step")
+    bar = progress_bar(total=config.steps, initial=steps0, disable=not progress, desc=f"MPI {dataset.name}", unit="step")
     history: list[float] = []  # one MSE per step of this run: the step count is steps0 + len(history)
     try:
         _optimise(mpi, config, rays, budget, bar, history, steps0,

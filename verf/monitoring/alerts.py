@@ -21,6 +21,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from typing import Literal
 
+from verf.config_checks import check_types
 from verf.errors import InvalidInputError
 
 Decision = Literal["accept", "reject", "cannot-verify"]
@@ -41,6 +42,7 @@ class AlertConfig:
     """Raise the blind state after this many consecutive cannot-verify frames."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         for name in ("k", "n", "m", "blind_after"):
             v = getattr(self, name)
             if not isinstance(v, int) or isinstance(v, bool) or v < 1:

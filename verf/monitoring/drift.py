@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from verf.config_checks import check_types
 from verf.errors import InvalidInputError
 from verf.monitoring.recorded import RecordedRun
 from verf.poses import axis_angle
@@ -51,6 +52,9 @@ class DriftPlan:
     residual: float = 0.1
     """Error left by a relocalisation, epsilon."""
     rotation_step_deg: float = 0.01
+
+    def __post_init__(self) -> None:
+        check_types(self)
 
 
 class DriftImages:

@@ -19,11 +19,11 @@ from collections import deque
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
-from tqdm import tqdm
 
 from verf.monitoring.frames import FrameChecker, FrameResult, MonitoringConfig
 from verf.monitoring.recorded import RecordedRun
 from verf.monitoring.stream import RealtimeMonitor, RunRecorder, TrajectoryMonitor
+from verf.progress import progress_bar
 
 _W: dict = {}
 
@@ -100,7 +100,7 @@ def monitor_run(run: RecordedRun, config: MonitoringConfig = MonitoringConfig(),
     workers = workers or os.cpu_count() or 1
     rec = RunRecorder(config)
     results: list[FrameResult] = []
-    bar = tqdm(total=len(run), desc=f"monitor {run.name}", unit="frame", disable=not progress, dynamic_ncols=True)
+    bar = progress_bar(total=len(run), desc=f"monitor {run.name}", unit="frame", disable=not progress, dynamic_ncols=True)
     try:
         nxt = 0
         def add(result, view=None):
@@ -136,7 +136,7 @@ def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float,
     rt = RealtimeMonitor(mon, budget_s, max_queue)
     out: list[FrameResult] = []
     missing: dict[int, FrameResult] = {}
-    bar = tqdm(total=len(run), desc=f"real-time {run.name}", unit="frame", disable=not progress, dynamic_ncols=True)
+    bar = progress_bar(total=len(run), desc=f"real-time {run.name}", unit="frame", disable=not progress, dynamic_ncols=True)
     t_start = time.perf_counter()
     t0 = float(run.timestamps[0])
     seq_to_frame: list[int] = []

@@ -8,6 +8,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.special import ndtr
 
+from verf.config_checks import check_types
 from verf.flow import FlowBackend
 from verf.geometry import EssentialConfig, estimate_relative_pose
 from verf.monitors.base import Stopwatch, Verdict, check_config, decided
@@ -28,6 +29,7 @@ class DisparityConfig:
     essential: EssentialConfig = field(default_factory=EssentialConfig)
 
     def __post_init__(self) -> None:
+        check_types(self)
         check_config(self, positive=("sigma_px",), fractions=("cutoff",), counts=("min_features",))
 
 

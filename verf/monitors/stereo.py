@@ -19,6 +19,7 @@ from typing import Literal
 
 import numpy as np
 
+from verf.config_checks import check_types
 from verf.flow import FlowBackend
 from verf.geometry import (
     AbsolutePose, EssentialConfig, PnPConfig, RelativePose, estimate_relative_pose, solve_pnp, triangulate_rendered_pair,
@@ -59,6 +60,7 @@ class StereoPnPConfig:
     """The essential matrix whose direction places the partner (partner=offset)."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         check_config(self, positive=("baseline_factor", "max_triangulation_error_px"), nonnegative=("min_shift_px",),
                      counts=("baseline_retries", "min_points"))
         if self.partner not in ("offset", "right"):

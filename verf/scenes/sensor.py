@@ -7,6 +7,7 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
+from verf.config_checks import check_types
 
 
 @dataclass(frozen=True)
@@ -23,6 +24,9 @@ class SensorModel:
     noise_std: tuple[float, float] = (0.005, 0.02)
     """Additive Gaussian read noise, in [0, 1] intensity units."""
     jpeg_quality: tuple[int, int] = (70, 95)
+
+    def __post_init__(self) -> None:
+        check_types(self)
 
     def apply(self, image: np.ndarray, rng: np.random.Generator) -> np.ndarray:
         """float32 RGB (H, W, 3) in [0, 1] -> degraded float32 RGB in [0, 1]."""
