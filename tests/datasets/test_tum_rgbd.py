@@ -284,3 +284,24 @@ def test_depth_sensor_model_on_a_step():
     assert np.all(d_hole[:, 100:] == 0)  # beyond the range
     d_inf = model.apply(np.full_like(true, np.inf), colour, Kc, np.random.default_rng(1))
     assert np.all(d_inf == 0)  # nothing hit: no depth
+
+
+@pytest.mark.slow  # about 10 s: 12 frames through VERF-Light and VERF-PnP
+def test_verf_monitor_runs_on_an_exported_rgbd_folder(tmp_path):
+    """issue 20 item 5: the same folder with an estimate trajectory; monitoring uses the colour frames (rgb.txt)."""
+    from verf.cli import main
+    from verf.monitoring.tum import read_tum
+
+    folder = tmp_path / "tiny_rgbd"
+    assert main(["scene-export", "tiny", str(folder), "--format", "tum-rgbd"]) == 0
+    gt = read_tum(folder / "groundtruth.txt")
+    est = gt.world_from_cam.copy()
+    est[6:, :3, 3] += [0.2, 0.0, 0.0]  # the estimate jumps 4 epsilon away at frame 6
+    write_tum(tmp_path / "est.tum", gt.timestamps + 0.002, est)
+    run = tmp_path / "run"
+    main(["monitor", str(run), "--images", str(folder), "--trajectory", str(tmp_path / "est.tum"),
+          "--intrinsics", str(folder / "intrinsics.json"), "--map", str(folder / "map.npz"), "--epsilon", "0.05",
+          "--ground-truth", str(folder / "groundtruth.txt"), "--workers", "1"])
+    summary = json.loads((run / "summary.json").read_text())
+    assert summary["frames"] == 12 and summary["frames_without_estimate"] == 0
+    assert summary["alert_raised"] and summary["frame_of_first_alert"] >= 6
