@@ -252,7 +252,7 @@ class RerunLog:
         ``world_from_cam`` is None."""
         rr = self.rr
         if world_from_cam is None:
-            self.log(entity, rr.Clear(recursive=True))
+            self._clear(entity, f"{entity}/cam")
             return
         T = np.asarray(world_from_cam, float)
         K = self.intrinsics
@@ -269,27 +269,29 @@ class RerunLog:
         img = self.rr.Image(rgb)
         return img.compress(jpeg_quality=self.jpeg_quality) if self.jpeg_quality else img
 
+    def _clear(self, *entities: str) -> None:
+        for e in entities:
+            self.log(e, self.rr.Clear(recursive=False))
+
     def images(self, view: FrameView | None) -> None:
+        """The photo and the render with their matches; what a frame lacks is cleared (not left from the last)."""
         rr = self.rr
-        if view is None:
-            self.log("camera", rr.Clear(recursive=True))
-            return
+        view = view or FrameView()
         if view.photo is not None:
             self.log("camera/photo", self._image(view.photo))
         else:
-            self.log("camera/photo", rr.Clear(recursive=True))
+            self._clear("camera/photo")
         if view.render is not None:
             self.log("camera/render", self._image(view.render))
         else:
-            self.log("camera/render", rr.Clear(recursive=True))
+            self._clear("camera/render")
         if view.points is not None and len(view.points):
             self.log("camera/render/matches", rr.Points2D(view.points, colors=[(255, 60, 60)], radii=2.0))
             self.log("camera/photo/matches", rr.Points2D(view.points_sensor, colors=[(60, 255, 60)], radii=2.0))
             self.log("camera/photo/flow", rr.LineStrips2D(np.stack([view.points, view.points_sensor], 1),
                                                           colors=[(255, 255, 0)], radii=0.5))
         else:
-            for e in ("camera/render/matches", "camera/photo/matches", "camera/photo/flow"):
-                self.log(e, rr.Clear(recursive=False))
+            self._clear("camera/render/matches", "camera/photo/matches", "camera/photo/flow")
 
     def frame(self, result, view: FrameView | None = None, world_from_est=None, world_from_gt=None) -> None:
         """Log one frame: its FrameResult (verdicts, decision, alert and blind state), its view and poses."""
