@@ -148,14 +148,11 @@ def choose(args) -> None:
     out = {"command": "python " + " ".join(sys.argv), "grid": GRID, "chosen_bounds": bounds,
            "good_map_verified_tests_lost": None if best is None else best[1],
            "good_map_verified_tests": None if best is None else best[2], "sources": table}
-    try:
-        from verf.evaluation.provenance import stamp  # the results' provenance, where this version has it
+    from verf.evaluation.provenance import EVALUATION, input_provenance, write_results
 
-        out = stamp(out, ["verf/monitors", "verf/evaluation", "verf/maps", "verf/flow", "verf/geometry",
-                          "verf/scenes", "benchmarks/map_reliability.py"])
-    except ImportError:
-        pass
-    (RESULTS / "map_reliability.json").write_text(json.dumps(out, indent=2))
+    # current while this code and the code of the run folders it was chosen on are
+    out = write_results(RESULTS / "map_reliability.json", out, EVALUATION, script=__file__,
+                        inputs=[input_provenance(p) for p in sorted(args.runs.iterdir()) if (p / "results.json").is_file()])
     print(json.dumps({"chosen": bounds, "lost": out["good_map_verified_tests_lost"],
                       "of": out["good_map_verified_tests"]}))
     for row in table:
