@@ -305,3 +305,27 @@ def test_verf_monitor_runs_on_an_exported_rgbd_folder(tmp_path):
     summary = json.loads((run / "summary.json").read_text())
     assert summary["frames"] == 12 and summary["frames_without_estimate"] == 0
     assert summary["alert_raised"] and summary["frame_of_first_alert"] >= 6
+
+
+def test_exported_run_through_a_real_kinect_lens_reads_back_undistorted(tmp_path):
+    """TUM freiburg1's distortion on the exported camera: the files hold distorted colour and depth; the reader's
+    undistortion brings the depth back onto the pinhole truth, which the raw files are not."""
+    from verf.scenes import build_scene
+    from verf.scenes.export import TUM_FR1_DISTORTION, export_tum_rgbd
+
+    scene = build_scene("tiny")
+    out = export_tum_rgbd(scene, tmp_path / "fr1_like", n_frames=3, distortion=TUM_FR1_DISTORTION)
+    cam = json.loads((out / "intrinsics.json").read_text())
+    assert [cam[k] for k in ("k1", "k2", "p1", "p2", "k3")] == list(TUM_FR1_DISTORTION)
+    ds = load_tum_rgbd(out)
+    depth_files = [line.split()[1] for line in (out / "depth.txt").read_text().splitlines() if not line.startswith("#")]
+    for k in range(3):
+        true = scene.world.render_depth(scene.intrinsics, scene.views[k])
+        d = ds.depths[k]
+        ok = d > 0
+        assert ok.mean() > 0.6 and (np.abs(d - true) < 0.03 * true)[ok].mean() > 0.98
+        raw = read_depth(out / depth_files[k], 5000.0)
+        rim = np.zeros_like(ok)
+        rim[:20], rim[-20:], rim[:, :20], rim[:, -20:] = True, True, True, True
+        raw_ok, und_ok = rim & (raw > 0), rim & ok
+        assert (np.abs(raw - true) < 0.03 * true)[raw_ok].mean() < (np.abs(d - true) < 0.03 * true)[und_ok].mean() - 0.1

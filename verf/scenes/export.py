@@ -18,6 +18,8 @@ real recording:
   and 0.3 % at random (the room loses 15-20 % of its pixels, median error 6-18 mm at 2.5-4.3 m);
 - depth stamped ``depth_offset_s`` (4 ms) after its colour frame, ground truth 1.5 ms after it; depth and
   truth are those at the colour frame's pose.
+- optionally a lens (``distortion``, e.g. TUM freiburg1's): colour and the registered depth are rendered
+  through it and ``intrinsics.json`` states k1 k2 p1 p2 k3, so the reader's undistortion is exercised.
 
 The colour frames are the scene's sensor images (exposure, white balance, gamma, blur, noise, JPEG; see
 :class:`verf.scenes.sensor.SensorModel`) plus a short motion blur along a random direction and an exposure
@@ -38,6 +40,8 @@ from verf.scenes.base import Scene
 
 TUM_DEPTH_SCALE = 5000.0
 """TUM RGB-D depth PNGs: 5000 per metre."""
+TUM_FR1_DISTORTION = (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)
+"""OpenCV k1, k2, p1, p2, k3 of the TUM RGB-D 'freiburg1' Kinect (the benchmark's published calibration)."""
 
 
 @dataclass(frozen=True)
@@ -121,22 +125,54 @@ def _motion_blur(image: np.ndarray, length_px: float, angle: float) -> np.ndarra
     return cv2.filter2D(image, -1, kernel / kernel.sum(), borderType=cv2.BORDER_REFLECT)
 
 
-def _colour_frame(scene: Scene, T: np.ndarray, t: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
-    """(sensor colour frame, clean render) at a pose."""
-    clean = scene.world.render(scene.intrinsics, T)
+def _colour_frame(scene: Scene, T: np.ndarray, t: float, rng: np.random.Generator, lens=None
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """(sensor colour frame, clean pinhole render: on the lens's wider canvas when ``lens`` is given) at a pose."""
+    clean = scene.world.render(scene.intrinsics if lens is None else lens.canvas, T)
     img = _motion_blur(clean, rng.uniform(0.0, 2.5), rng.uniform(0, np.pi))
     img = np.clip(img * np.float32(1.0 + 0.12 * np.sin(2 * np.pi * t / 3.7)), 0.0, 1.0)  # drifting auto-exposure
+    if lens is not None:
+        img = lens.distort(img, cv2.INTER_LINEAR)
     return scene.sensor_model.apply(img, rng), clean
+
+
+@dataclass(frozen=True)
+class _Lens:
+    """OpenCV radial-tangential distortion applied to pinhole renders: ``canvas`` is the pinhole camera (same
+    focal lengths, a margin all round) whose render is resampled at each distorted pixel's undistorted position."""
+
+    canvas: Intrinsics
+    map_u: np.ndarray
+    map_v: np.ndarray
+
+    @classmethod
+    def make(cls, K: Intrinsics, dist) -> "_Lens":
+        u, v = pixel_grid(K)
+        pts = np.stack([u.ravel(), v.ravel()], axis=-1).reshape(-1, 1, 2)
+        criteria = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 100, 1e-10)
+        und = cv2.undistortPoints(pts, K.K, np.asarray(dist, np.float64), None, K.K, criteria=criteria)
+        und = und.reshape(K.height, K.width, 2)
+        over = max(0.0, -float(und.min()), float(und[..., 0].max()) - (K.width - 1),
+                   float(und[..., 1].max()) - (K.height - 1))
+        m = int(np.ceil(over)) + 2
+        canvas = Intrinsics(K.fx, K.fy, K.cx + m, K.cy + m, K.width + 2 * m, K.height + 2 * m)
+        return cls(canvas, (und[..., 0] + m).astype(np.float32), (und[..., 1] + m).astype(np.float32))
+
+    def distort(self, image: np.ndarray, interpolation: int) -> np.ndarray:
+        return cv2.remap(image, self.map_u, self.map_v, interpolation=interpolation, borderMode=cv2.BORDER_REPLICATE)
 
 
 def export_tum_rgbd(scene: Scene, out: str | Path, n_frames: int | None = None, seed: int = 0, fps: float = 30.0,
                     depth_offset_s: float = 0.004, gt_offset_s: float = 0.0015, t0: float = 1700000000.0,
-                    depth_model: DepthSensorModel = DepthSensorModel()) -> Path:
+                    depth_model: DepthSensorModel = DepthSensorModel(),
+                    distortion: tuple[float, float, float, float, float] | None = None) -> Path:
     """Write ``scene`` as a TUM RGB-D folder: rgb/, depth/, rgb.txt, depth.txt, groundtruth.txt,
     intrinsics.json, map.npz (the scene's map) and export.json (what was written, epsilon, units).
 
     Frames are the scene's views (the first ``n_frames``, default all) at ``fps``; see the module docstring
-    for the depth and colour models. Returns the folder."""
+    for the depth and colour models. ``distortion`` (OpenCV k1, k2, p1, p2, k3; e.g. :data:`TUM_FR1_DISTORTION`)
+    puts a lens on the camera: colour and the registered depth (nearest neighbour) are rendered through it and
+    intrinsics.json states it, as a real Kinect recording does. Returns the folder."""
     from verf.io import write_image
     from verf.maps.mesh import save_mesh
     from verf.monitoring.tum import write_tum
@@ -151,12 +187,17 @@ def export_tum_rgbd(scene: Scene, out: str | Path, n_frames: int | None = None, 
     times = t0 + np.arange(len(views)) / fps
     rgb_lines = ["# color images", f"# exported from the built-in scene {scene.name}", "# timestamp filename"]
     depth_lines = ["# depth maps", f"# exported from the built-in scene {scene.name}", "# timestamp filename"]
+    dist = np.zeros(5) if distortion is None else np.asarray(distortion, dtype=np.float64).reshape(5)
+    lens = _Lens.make(K, dist) if np.any(dist) else None
     for T, t in zip(views, times):
-        colour, clean = _colour_frame(scene, T, t - t0, rng)
+        colour, clean = _colour_frame(scene, T, t - t0, rng, lens)
         name = f"rgb/{t:.6f}.png"
         write_image(out / name, colour)
         rgb_lines.append(f"{t:.6f} {name}")
-        depth = depth_model.apply(scene.world.render_depth(K, T), clean, K, rng, unit_m)
+        Kd = K if lens is None else lens.canvas
+        depth = depth_model.apply(scene.world.render_depth(Kd, T), clean, Kd, rng, unit_m)
+        if lens is not None:
+            depth = lens.distort(depth.astype(np.float32), cv2.INTER_NEAREST)
         png = np.clip(np.round(depth * unit_m * TUM_DEPTH_SCALE), 0, 65535).astype(np.uint16)
         td = t + depth_offset_s
         dname = f"depth/{td:.6f}.png"
@@ -166,7 +207,7 @@ def export_tum_rgbd(scene: Scene, out: str | Path, n_frames: int | None = None, 
     (out / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
     (out / "depth.txt").write_text("\n".join(depth_lines) + "\n")
     write_tum(out / "groundtruth.txt", times + gt_offset_s, views)
-    cam = {**K.to_dict(), "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0, "k3": 0.0,
+    cam = {**K.to_dict(), **dict(zip(("k1", "k2", "p1", "p2", "k3"), (float(x) for x in dist))),
            "depth_scale": TUM_DEPTH_SCALE / unit_m}
     (out / "intrinsics.json").write_text(json.dumps(cam, indent=2))
     save_mesh(scene.map.mesh, out / "map.npz")
