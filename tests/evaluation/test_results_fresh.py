@@ -131,3 +131,18 @@ def test_relative_paths_leave_outside_paths_alone(tmp_path: Path):
     root = tmp_path / "repo"
     obj = {"a": f"{root}/runs/x", "b": [Path(root / "maps" / "m.pt")], "c": "/data/llff/fern", f"{root}/k": 1}
     assert relative_paths(obj, root) == {"a": "runs/x", "b": ["maps/m.pt"], "c": "/data/llff/fern", "k": 1}
+
+
+def test_verf_evaluate_records_its_code_and_repo_relative_paths(tiny_scene, tmp_path):
+    from verf.evaluation import EvaluateConfig, MonitorSet, SceneSource, evaluate
+    from verf.evaluation.provenance import check_file
+
+    out = tmp_path / "run"
+    config = EvaluateConfig(n_tests=2, seed=0, workers=1, variants=("translation",),
+                            monitors=MonitorSet(methods=("verf-light",)))
+    evaluate(SceneSource(tiny_scene), config, out, command=f"verf evaluate {REPO}/runs/x --scene tiny", progress=False)
+    data = json.loads((out / "results.json").read_text())
+    assert data["provenance"]["depends_on"] == list(EVALUATION)
+    assert data["provenance"]["source_sha256"] == source_hash(EVALUATION)
+    assert data["command"] == "verf evaluate runs/x --scene tiny"  # inside the repository: relative
+    assert check_file(out / "results.json") == []
