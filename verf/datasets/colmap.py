@@ -140,7 +140,7 @@ def colmap_points(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _points(rec) -> tuple[np.ndarray, np.ndarray]:
-    pts = list(rec.points3D.values())
+    pts = [rec.points3D[pid] for pid in rec.points3D]
     xyz = np.array([q.xyz for q in pts], dtype=np.float64).reshape(-1, 3)
     rgb = np.array([q.color for q in pts], dtype=np.float32).reshape(-1, 3) / 255.0
     return xyz, rgb
@@ -171,10 +171,11 @@ def _registered(rec, model_dir: Path) -> tuple[list[str], np.ndarray, list[Colma
 
 def _near_far(rec, images: list, poses: np.ndarray, xyz_all: np.ndarray) -> np.ndarray | None:
     """Per view 0.1 / 99.9 percentile depth of its observed points (all points in front when it sees few)."""
+    row = {pid: k for k, pid in enumerate(rec.points3D)}  # the order of _points(rec)
     out = []
     for im, T in zip(images, poses):
-        ids = [p.point3D_id for p in im.points2D if p.has_point3D()]
-        xyz = np.array([rec.points3D[i].xyz for i in ids]).reshape(-1, 3) if ids else xyz_all
+        rows = [row[p.point3D_id] for p in im.points2D if p.has_point3D()]
+        xyz = xyz_all[rows] if rows else xyz_all
         z = (xyz - T[:3, 3]) @ T[:3, 2]
         z = z[z > 0]
         if len(z) < MIN_POINTS_FOR_BOUNDS:
