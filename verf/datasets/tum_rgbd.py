@@ -118,7 +118,10 @@ def read_intrinsics(path: Path) -> tuple[Intrinsics, np.ndarray, float | None]:
 def read_depth(path: Path, scale: float) -> np.ndarray:
     """A 16-bit depth PNG -> float32 metres (0 = missing); DatasetError for a missing or non-16-bit file."""
     require_file(path, f"depth image (16-bit PNG, {scale:g} per metre)")
-    data = np.frombuffer(path.read_bytes(), np.uint8)
+    try:
+        data = np.frombuffer(path.read_bytes(), np.uint8)
+    except OSError as e:
+        raise DatasetError(f"cannot read depth image {path}: {e.strerror or e}") from None
     raw = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if raw is None:
         raise DatasetError(f"cannot decode depth image {path}: it must be a 16-bit single-channel PNG")
