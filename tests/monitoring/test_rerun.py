@@ -185,3 +185,24 @@ def test_capture_leaves_the_verdicts_as_they_are():
     assert view.photo.dtype == np.uint8 and view.render.shape == view.photo.shape
     assert len(view.points) == len(view.points_sensor) >= 10
     assert view.corrected_world_from_cam is not None and view.corrected_world_from_cam.shape == (4, 4)
+
+
+def test_map_cloud_of_gaussians_subsampled_and_none_without_depth():
+    from verf.camera import Intrinsics
+    from verf.maps.gaussians import GaussianMap, GaussianSplats
+    from verf.monitoring.rerun_log import MAX_MAP_POINTS, map_cloud
+
+    n = MAX_MAP_POINTS + 1000
+    rng = np.random.default_rng(0)
+    splats = GaussianSplats(means=rng.normal(size=(n, 3)), quats=np.tile([1.0, 0, 0, 0], (n, 1)),
+                            scales=np.full((n, 3), 0.01), opacities=np.full(n, 0.5), sh=np.zeros((n, 1, 3)))
+    K = Intrinsics(fx=50.0, fy=50.0, cx=16.0, cy=12.0, width=32, height=24)
+    pts, col, how = map_cloud(GaussianMap(splats), K, [np.eye(4)])
+    assert pts.shape == (MAX_MAP_POINTS, 3) and col.shape == (MAX_MAP_POINTS, 3) and col.dtype == np.uint8
+    assert np.isin(pts[:100], splats.means).all() and "Gaussians" in how
+
+    class RenderOnly:
+        def render(self, intrinsics, world_from_cam):
+            return np.zeros((intrinsics.height, intrinsics.width, 3), np.float32)
+
+    assert map_cloud(RenderOnly(), K, [np.eye(4)]) is None

@@ -20,6 +20,7 @@ stream goes to a file, so it works headless.
 
 from __future__ import annotations
 
+import uuid
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -191,12 +192,15 @@ class RerunLog:
         self.intrinsics = intrinsics
         self.epsilon = float(epsilon)
         self.methods = tuple(methods)
-        self.rec = rr.RecordingStream("verf", recording_id=f"verf-{name}")
+        self.rec = rr.RecordingStream("verf", recording_id=uuid.uuid4())  # two files never merge in a viewer
         self.rec.save(str(self.path), default_blueprint=self._blueprint())
         self.rec.set_log_time_enabled(False)  # only the frame and time timelines: the same file for the same run
         self.rec.send_recording_name(name)
         self.t0: float | None = None
         self.closed = False
+        about = [f"# verf: {name}", "", f"epsilon {self.epsilon:g}; monitors: {', '.join(self.methods) or '-'}",
+                 "", "Poses are world_from_cam in the OpenCV camera frame (x right, y down, z forward)."]
+        self.log("run/about", rr.TextDocument("\n".join(about), media_type=rr.MediaType.MARKDOWN), static=True)
 
     def _blueprint(self):
         try:
@@ -356,24 +360,6 @@ class RerunLog:
             self.closed = True
 
 
-def log_run(path, run, results, views: Mapping[int, FrameView] | None = None, summary=None, scene_map=None) -> Path:
-    """A whole recording of a monitored run at ``path`` from its results (after the fact): the photo and the render
-    at the estimate are made here for frames without a view (the real-time replay's), without matches."""
-    from verf.monitoring.runner import _resolve_map
-
-    scene_map = scene_map if scene_map is not None else _resolve_map(run.map_spec)
-    log = RunLog(path, run, scene_map)
-    try:
-        for r in results:
-            v = (views or {}).get(r.index)
-            log.frame(r, v if v is not None else log.view_without_matches(r.index))
-        if summary is not None:
-            log.finish(summary)
-    finally:
-        log.close()
-    return Path(path)
-
-
 class RunLog(RerunLog):
     """A recording of a recorded run: the map cloud and the paths first, then frames in order."""
 
@@ -399,6 +385,8 @@ class RunLog(RerunLog):
     def frame(self, result, view: FrameView | None = None, world_from_est=None, world_from_gt=None) -> None:
         i = result.index
         gt = self.run.world_from_gt[i] if self.run.world_from_gt is not None else None
+        if view is None and result.status == "no-estimate":  # nothing was checked, but the photo is there
+            view = FrameView(photo=_u8(self.run.images.load(i)))
         if result.true_error_over_epsilon is None and np.isfinite(self.true_error[i]):
             from dataclasses import replace  # the run's runner fills the truth in later: show it now
 
