@@ -64,6 +64,11 @@ class DepthSensorModel:
     dark_drop: float = 0.6
     random_drop: float = 0.003
 
+    def __post_init__(self) -> None:
+        from verf.config_checks import check_types
+
+        check_types(self)
+
     def apply(self, depth: np.ndarray, colour: np.ndarray, K: Intrinsics, rng: np.random.Generator,
               unit_m: float = 1.0) -> np.ndarray:
         """True z-depth (H, W) in scene units (inf: nothing hit) and the clean colour -> sensor depth, 0 = missing.
