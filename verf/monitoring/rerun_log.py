@@ -42,6 +42,7 @@ DECISION_VALUE = {"accept": 1.0, "reject": 0.0, "cannot-verify": -1.0}
 
 
 def require_rerun():
+    """The ``rerun`` module (rerun-sdk); BackendUnavailableError, saying how to install it, when it is missing."""
     try:
         import rerun as rr
     except ImportError as e:
@@ -194,7 +195,7 @@ class RerunLog:
         self.methods = tuple(methods)
         self.rec = rr.RecordingStream("verf", recording_id=uuid.uuid4())  # two files never merge in a viewer
         self.rec.save(str(self.path), default_blueprint=self._blueprint())
-        self.rec.set_log_time_enabled(False)  # only the frame and time timelines: the same file for the same run
+        self.rec.set_log_time_enabled(False)  # only the frame and time timelines
         self.rec.send_recording_name(name)
         self.t0: float | None = None
         self.closed = False
