@@ -196,6 +196,7 @@ def monitor_to_folder(run: RecordedRun, config: MonitoringConfig, out, workers: 
     from dataclasses import asdict
 
     from verf.evaluation.machine import machine_info
+    from verf.evaluation.provenance import MONITORING, provenance, relative_paths
     from verf.evaluation.report import run_folder
     from verf.monitoring import report as rep
     from verf.monitoring.scoring import bar_room_drift, run_summary, score_run
@@ -214,8 +215,9 @@ def monitor_to_folder(run: RecordedRun, config: MonitoringConfig, out, workers: 
         cfg = asdict(config)
         cfg.pop("fuse", None)
         cfg["fuse"] = None if config.fuse is None else getattr(config.fuse, "__qualname__", repr(config.fuse))
-        summary.update(run=run.name, source=run.source, units=run.units, notes=run.notes, config=cfg,
-                       command=command, machine=machine_info(), wall_s=time.perf_counter() - t0,
+        summary.update(run=run.name, source=relative_paths(run.source), units=run.units, notes=run.notes, config=cfg,
+                       command=relative_paths(command), provenance=provenance(MONITORING),
+                       machine=machine_info(), wall_s=time.perf_counter() - t0,
                        workers=1 if realtime_budget_s is not None else (workers or os.cpu_count() or 1),
                        realtime=rt_stats, intrinsics=run.intrinsics.to_dict())
         score = score_run(results, run.epsilon, run.events, config.alert.blind_after)
