@@ -107,21 +107,22 @@ def source_files(depends_on: Sequence[str], root: Path = REPO) -> list[str]:
     return sorted(chosen)
 
 
-_file_hash_cache: dict[tuple[str, int, int], str] = {}
-
-
-def file_sha256(path: Path) -> str:
-    st = path.stat()
-    key = (str(path), st.st_mtime_ns, st.st_size)
-    h = _file_hash_cache.get(key)
-    if h is None:
-        h = _file_hash_cache[key] = hashlib.sha256(path.read_bytes()).hexdigest()
+def file_sha256(path: Path, cache: dict[str, str] | None = None) -> str:
+    """sha256 of a file's contents; ``cache`` (path -> hash) saves reading a file twice within one check (never
+    across checks: a file rewritten within the clock's resolution keeps its mtime and size)."""
+    key = str(path)
+    if cache is not None and key in cache:
+        return cache[key]
+    h = hashlib.sha256(path.read_bytes()).hexdigest()
+    if cache is not None:
+        cache[key] = h
     return h
 
 
-def source_digest(depends_on: Sequence[str], root: Path = REPO) -> tuple[str, dict[str, str]]:
+def source_digest(depends_on: Sequence[str], root: Path = REPO,
+                  cache: dict[str, str] | None = None) -> tuple[str, dict[str, str]]:
     """sha256 over the depended-on files (their repo-relative paths and contents), and each file's own sha256."""
-    files = {f: file_sha256(root / f) for f in source_files(depends_on, root)}
+    files = {f: file_sha256(root / f, cache) for f in source_files(depends_on, root)}
     total = hashlib.sha256()
     for f, h in files.items():
         total.update(f"{f}\0{h}\n".encode())
@@ -246,7 +247,7 @@ class Problem:
         return f"{self.path}: {self.kind}" + (f" ({self.detail})" if self.detail else "")
 
 
-def check_file(path: Path, root: Path = REPO) -> list[Problem]:
+def check_file(path: Path, root: Path = REPO, cache: dict[str, str] | None = None) -> list[Problem]:
     """What is wrong with one results file, against the sources at ``root`` now."""
     try:
         shown = path.resolve().relative_to(root.resolve()).as_posix()
@@ -265,7 +266,7 @@ def check_file(path: Path, root: Path = REPO) -> list[Problem]:
         if not isinstance(record, dict) or "source_sha256" not in record or "depends_on" not in record:
             problems.append(Problem(shown, "no provenance", f"{which}a run folder it was collected from has none"))
             continue
-        digest, files = source_digest(record["depends_on"], root)
+        digest, files = source_digest(record["depends_on"], root, cache)
         if digest != record["source_sha256"]:
             then = record.get("files") or {}
             changed = sorted(f for f in set(then) | set(files) if then.get(f) != files.get(f, "")[:16])
@@ -285,11 +286,12 @@ def check_results(results_dir: str | os.PathLike, root: Path = REPO, skip: Seque
     not)."""
     results_dir = Path(results_dir)
     problems: list[Problem] = []
+    cache: dict[str, str] = {}  # each source file read once for all the results files
     for path in sorted(results_dir.rglob("*.json")):
         rel = path.relative_to(results_dir).parts
         if any(part in skip for part in rel[:-1]):
             continue
-        problems += check_file(path, root)
+        problems += check_file(path, root, cache)
     return problems
 
 
