@@ -270,6 +270,9 @@ def _map_fit_command():
         train = ds.train_indices() if held_out else list(range(len(ds.world_from_cam)))
         fit_mpi(ds, fit, out, train_indices=train, progress=True, resume=resume)
         print(f"map written to {out}")
+        if held_out:
+            print("checking the map on the held-out views (verf map-check) ...", file=sys.stderr)
+            map_check(str(out), dataset)
         return 0
 
     map_fit.__doc__ = _MAP_FIT_DOC
@@ -285,6 +288,33 @@ _MAP_FIT_DOC = """Fit a learned map (multiplane image) to posed photos and save 
         held_out: Keep every 8th view out of training (the protocol's held-out sensor views).
         resume: Continue from an existing file at OUT.
     """
+
+
+def map_check(
+    map: Annotated[str, tyro.conf.arg(metavar="MAP")],
+    dataset: Annotated[Path, tyro.conf.arg(metavar="DATASET")],
+    /,
+    out: Path | None = None,
+    epsilon: float = 0.05,
+) -> int:
+    """Can MAP support verification on DATASET's views, and how far from them? Held-out PSNR and SSIM per view, the
+    map-reliability signals at the views and 1 and 2 epsilon away, the capture's geometry, and one sentence.
+
+    Args:
+        map: The map to check (.pt from `verf map-fit`, a 3DGS .ply or .splat, a .npz mesh map).
+        dataset: The posed photos it was made from (the same folder or file `verf map-fit` took).
+        out: Folder for map_check.json and map_check.png (default: beside the map, named after it).
+        epsilon: The position tolerance the map should support, in the dataset's units (0.05 in LLFF's NeRF units).
+    """
+    from verf.evaluation.map_check import check_map
+
+    result = check_map(map, dataset, out, epsilon)
+    for q in result["per_view"]:
+        print(f"view {q['view']}: PSNR {q['psnr']:.2f} dB, SSIM {q['ssim']:.3f}")
+    for d, f in result["reliability_pass_fraction"].items():
+        print(f"{d} epsilon from the views: {100 * f:.0f} % of checks pass the map-reliability gate")
+    print(result["sentence"])
+    return 0
 
 
 def _map_fit_listing(dataset: Annotated[Path, tyro.conf.arg(metavar="DATASET")],
@@ -309,6 +339,7 @@ def main(argv: list[str] | None = None) -> int:
         "altitude": altitude,
         "scene-export": scene_export,
         "map-fit": _map_fit_command() if chosen == "map-fit" else _map_fit_listing,
+        "map-check": map_check,
         "monitor": __import__("verf.monitoring.cli", fromlist=["monitor"]).monitor,
     }
     try:

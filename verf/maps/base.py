@@ -23,7 +23,9 @@ class SceneMap(Protocol):
     """Renders the scene. Implementations: ``MeshMap`` (textured mesh), ``MPIMap`` (learned), ``GaussianMap`` (3DGS).
 
     Maps that also give depth along the camera z axis have ``render_depth(intrinsics, world_from_cam)`` (the mesh and
-    Gaussian maps; used by diagnostics and benchmarks)."""
+    Gaussian maps; used by diagnostics and benchmarks). Maps may also say how far to trust themselves at a pose with
+    ``reliability(intrinsics, world_from_cam) -> dict`` of finite figures (``"score"`` in [0, 1]: the fraction of the
+    render the map vouches for), which ``verf map-check`` reports (verf.monitors.reliability)."""
 
     def render(self, intrinsics: Intrinsics, world_from_cam: np.ndarray) -> np.ndarray:
         """RGB float32 image of shape (intrinsics.height, intrinsics.width, 3), values in [0, 1]."""

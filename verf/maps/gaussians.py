@@ -439,6 +439,14 @@ class GaussianMap:
     def render_depth(self, intrinsics: Intrinsics, world_from_cam: np.ndarray) -> np.ndarray:
         return self.render_full(intrinsics, world_from_cam).depth
 
+    def reliability(self, intrinsics: Intrinsics, world_from_cam: np.ndarray) -> dict:
+        """The map's own view of itself at a pose (the optional hook of verf.monitors.reliability), from a render at
+        a quarter of the resolution: ``score``, the fraction of pixels covered by opaque splats (accumulated opacity
+        >= 0.9), and ``holes``, the fraction the background shows through (< 0.5)."""
+        small = intrinsics.scaled(max(8, int(intrinsics.width) // 4), max(8, int(intrinsics.height) // 4))
+        alpha = self.render_full(small, world_from_cam).alpha
+        return {"score": float(np.mean(alpha >= 0.9)), "holes": float(np.mean(alpha < 0.5))}
+
     def render_full(self, intrinsics: Intrinsics, world_from_cam: np.ndarray) -> SplatRender:
         if not isinstance(intrinsics, Intrinsics):
             raise InvalidInputError(f"intrinsics must be verf.Intrinsics, got {type(intrinsics).__name__}")

@@ -305,6 +305,26 @@ class MPIMap:
             _over(out, rgba, lo, hi, u0, v0, v1)
         return np.clip(out, 0.0, 1.0, out=out)
 
+    def reliability(self, intrinsics: Intrinsics, world_from_cam: np.ndarray) -> dict:
+        """The map's own view of itself at a pose (the optional hook of verf.monitors.reliability): how far the camera
+        is from the reference view (``ref_distance_baselines``) and from the nearest training camera
+        (``train_distance_baselines``), in units of the capture's baseline (the median distance between neighbouring
+        training cameras). An MPI is exact only near its reference view; away from the views it was fitted on its
+        layers separate into ghosts. Maps fitted before verf recorded the training cameras give only the first."""
+        T = check_pose(world_from_cam, "world_from_cam")
+        c = T[:3, 3]
+        centres = np.asarray(self.meta.get("train_centres") or [], dtype=np.float64).reshape(-1, 3)
+        out = {}
+        if len(centres) >= 2:
+            d = np.linalg.norm(centres[:, None] - centres[None], axis=2)
+            np.fill_diagonal(d, np.inf)
+            baseline = float(np.median(d.min(axis=1)))
+            if baseline > 0:
+                out["train_distance_baselines"] = float(np.linalg.norm(centres - c, axis=1).min() / baseline)
+                out["ref_distance_baselines"] = float(np.linalg.norm(self.geometry.ref_world_from_cam[:3, 3] - c)
+                                                      / baseline)
+        return out
+
     def _cpu_textures(self) -> tuple[np.ndarray, np.ndarray]:
         """(per-plane RGBA logits (D, h, w, 4) float32, the farthest plane's mean colour (3,) float32).
 

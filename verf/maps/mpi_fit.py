@@ -285,6 +285,8 @@ def _save(mpi: MPIMap, path: Path, config: MPIFitConfig, dataset: PosedImages, s
           train_indices: np.ndarray | None = None) -> None:
     if train_indices is not None:  # so that an evaluation can refuse held-out views the map has seen
         mpi.meta["train_indices"] = [int(i) for i in train_indices]
+        # the training cameras' centres: MPIMap.reliability measures how far a pose is from what the map saw
+        mpi.meta["train_centres"] = np.asarray(dataset.world_from_cam)[np.asarray(train_indices), :3, 3].tolist()
     mpi.meta.update({
         "steps": step,
         "seconds": seconds,

@@ -22,7 +22,7 @@ from verf.camera import Intrinsics
 from verf.flow import DISConfig, FeatureConfig, FlowBackend, FlowConfig, good_features, sample_flow
 from verf.flow.classical import to_gray_u8
 from verf.monitors.base import StageTimes, Stopwatch, Verdict, render_checked, unverified
-from verf.monitors.reliability import appearance_signals, map_hook_signals
+from verf.monitors.reliability import appearance_signals
 
 
 @dataclass(frozen=True)
@@ -273,7 +273,6 @@ def observe(scene_map, sensor_image: np.ndarray, world_from_est: np.ndarray, int
                 with sw.stage("geometry"):
                     signals, obs.point_ncc = appearance_signals(obs.render, gray, pts, obs.points, obs.points_sensor,
                                                                 intrinsics.width, intrinsics.height)
-                    signals.update(map_hook_signals(scene_map, intrinsics, world_from_est))
                 obs.extras["reliability"] = signals
     sw.finish()
     return obs

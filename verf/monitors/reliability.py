@@ -15,10 +15,13 @@ them with confidence. This module measures, on every frame, how well the map sup
   map's depth (``stereo.map_depth_pose``), when it was solved: a map whose geometry is wrong at the
   estimate leaves few.
 - the map's own view of itself, when it has one: ``scene_map.reliability(intrinsics, world_from_cam)``
-  (the optional hook of :class:`verf.maps.base.SceneMap`), a dict whose ``"score"`` in [0, 1] is the
-  fraction of the render the map vouches for (the MPI: pixels whose compositing weight is not spread
-  over many planes, seen from within the training views' span; the Gaussians: pixels covered by
-  opaque splats).
+  (the optional hook of :class:`verf.maps.base.SceneMap`), a dict of figures; a ``"score"`` in [0, 1] is the
+  fraction of the render the map vouches for. The MPI gives its distance from the reference view and from
+  its training cameras in baselines; the Gaussians the fraction of pixels covered by opaque splats and of
+  holes. ``verf map-check`` reports them. The monitors do not call the hook on every check: the Gaussians'
+  costs a second render, and on the development sources the map-agnostic signals alone kept every bad map
+  from accepting an estimate 1.25 epsilon off (benchmarks/results/map_reliability.json), so no bound on
+  them could be chosen from data. A caller that wants it passes the figures to ``map_failure``.
 
 ``map_failure`` turns them into "cannot verify: the map is unreliable here (...)" with the figure that
 failed. Every threshold was chosen on the development sources with known truth (the built-in scenes,
@@ -59,7 +62,8 @@ class ReliabilityConfig:
     min_pnp_support: float | None = 0.25
     """Fewest good features that are inliers of the pose solved from the map's depth, as a fraction."""
     min_map_score: float | None = 0.5
-    """Fewest of the render the map itself vouches for (its ``reliability`` hook's ``score``), when it has one."""
+    """Fewest of the render the map itself vouches for (its ``reliability`` hook's ``score``), when a caller
+    measured it (``verf map-check``)."""
     gate: bool = True
     """False: measure and report the signals (a verdict's extras["reliability"]), never refuse on them."""
 

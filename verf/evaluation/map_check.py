@@ -1,0 +1,172 @@
+"""``verf map-check MAP DATASET``: can this map support verification, and how far from its views?
+
+Three answers, each measured on the dataset's own photos and poses:
+
+1. **Image quality**: PSNR and SSIM of the map's render against each held-out photo (every 8th view;
+   every view when the map was fitted on all of them).
+2. **Reliability around the views**: at each view, and at poses 1 and 2 epsilon away in random
+   directions, VERF-PnP checks the photo against the map with the map-reliability gate off and records its
+   signals (``verf.monitors.reliability``); the fraction of checks the gate would let through, per
+   distance, is how far from these views the map supports a verdict.
+3. **The capture's geometry**: how far the cameras' viewing directions spread. A multiplane image holds a
+   forward-facing capture only; a capture that circles its subject (the instant-ngp fox) needs 3D Gaussians.
+
+It ends with one plain sentence, writes ``map_check.json`` and a figure, and ``verf map-fit`` runs it when a fit
+finishes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+MAX_FORWARD_FACING_DEG = 45.0
+"""A capture is forward-facing when every camera looks within this angle of the mean viewing direction (LLFF
+scenes: at most 12 degrees; the room's circling camera and the fox: up to 180)."""
+SUPPORT_FRACTION = 0.9
+"""The map 'supports verification' at a distance where at least this fraction of checks pass its gate."""
+
+
+@dataclass
+class CaptureGeometry:
+    max_view_angle_deg: float
+    """Largest angle between a camera's optical axis and the mean axis."""
+    forward_facing: bool
+
+    def sentence(self) -> str | None:
+        if self.forward_facing:
+            return None
+        return (f"this capture is not forward-facing enough for a multiplane image: its cameras look up to "
+                f"{self.max_view_angle_deg:.0f} degrees away from their mean direction (an MPI holds up to about "
+                f"{MAX_FORWARD_FACING_DEG:.0f}); fit 3D Gaussians instead")
+
+
+def capture_geometry(world_from_cam: np.ndarray) -> CaptureGeometry:
+    """How far the viewing directions of a capture spread (OpenCV cameras: the optical axis is +z)."""
+    z = np.asarray(world_from_cam, float)[:, :3, 2]
+    mean = z.mean(axis=0)
+    norm = np.linalg.norm(mean)
+    if norm < 1e-6:  # directions that cancel: all round
+        return CaptureGeometry(180.0, False)
+    cos = np.clip(z @ (mean / norm), -1.0, 1.0)
+    worst = float(np.degrees(np.arccos(cos.min())))
+    return CaptureGeometry(worst, worst <= MAX_FORWARD_FACING_DEG)
+
+
+def image_quality(scene_map, dataset, views) -> list[dict]:
+    """PSNR and SSIM of the map's render at each view against its photo."""
+    from skimage.metrics import structural_similarity
+
+    out = []
+    for i in views:
+        render = scene_map.render(dataset.intrinsics[i], dataset.world_from_cam[i])
+        photo = dataset.images[i]
+        mse = float(np.mean((render.astype(np.float64) - photo) ** 2))
+        out.append({"view": int(i), "psnr": -10 * math.log10(max(mse, 1e-12)),
+                    "ssim": float(structural_similarity(photo, render, channel_axis=2, data_range=1.0))})
+    return out
+
+
+def reliability_around(scene_map, dataset, views, epsilon: float, distances=(0.0, 1.0, 2.0), per_view: int = 2,
+                       seed: int = 0) -> list[dict]:
+    """Map-reliability signals of VERF-PnP's checks at each view and at poses ``distances`` epsilon away."""
+    from dataclasses import replace
+
+    from verf.monitors import PnPMonitorConfig, VerfPnP
+    from verf.monitors.reliability import ReliabilityConfig, map_failure, map_hook_signals
+
+    cfg = PnPMonitorConfig()
+    bounds = cfg.reliability
+    monitor = VerfPnP(replace(cfg, reliability=ReliabilityConfig(gate=False)))
+    rng = np.random.default_rng(seed)
+    rows = []
+    for i in views:
+        for d in distances:
+            for _ in range(1 if d == 0 else per_view):
+                T = np.array(dataset.world_from_cam[i], float)
+                u = rng.normal(size=3)
+                T[:3, 3] += d * epsilon * u / np.linalg.norm(u)
+                v = monitor.check(dataset.images[i], T, dataset.intrinsics[i], epsilon, scene_map)
+                signals = {**v.extras.get("reliability", {}), **map_hook_signals(scene_map, dataset.intrinsics[i], T)}
+                why = v.reason if not v.verified else map_failure(signals, bounds)
+                rows.append({"view": int(i), "distance_eps": float(d), "passes": why is None, "why": why,
+                             **{k: float(x) for k, x in signals.items()}})
+    return rows
+
+
+def check_map(map_path: str | Path, dataset_path: str | Path, out: str | Path | None = None,
+              epsilon: float = 0.05, distances=(0.0, 1.0, 2.0), per_view: int = 2) -> dict:
+    """Run the three checks; write ``map_check.json`` and ``map_check.png`` into ``out`` (default: beside the map).
+    ``distances`` (epsilon) and ``per_view`` (random directions at each distance) set the poses around each view."""
+    from verf.datasets import load_dataset
+    from verf.io import load_map
+
+    ds = load_dataset(dataset_path)
+    scene_map = load_map(str(map_path))
+    fitted_on = (getattr(scene_map, "meta", None) or {}).get("train_indices")
+    held = [int(i) for i in ds.held_out_indices()]
+    if fitted_on is not None and set(held) & set(int(i) for i in fitted_on):
+        held = [i for i in range(len(ds.images)) if i not in set(int(j) for j in fitted_on)] or held
+    views = held or list(range(len(ds.images)))
+    geometry = capture_geometry(ds.world_from_cam)
+    quality = image_quality(scene_map, ds, views)
+    rel = reliability_around(scene_map, ds, views, epsilon, distances, per_view)
+    by_distance = {}
+    for d in sorted({r["distance_eps"] for r in rel}):
+        rs = [r for r in rel if r["distance_eps"] == d]
+        by_distance[f"{d:g}"] = float(np.mean([r["passes"] for r in rs]))
+    reach = None  # the farthest distance up to which every distance passes
+    for d in sorted(by_distance, key=float):
+        if by_distance[d] < SUPPORT_FRACTION:
+            break
+        reach = float(d)
+    psnr = float(np.mean([q["psnr"] for q in quality]))
+    if geometry.sentence() and type(scene_map).__name__ == "MPIMap":
+        sentence = geometry.sentence()
+    elif reach is None:
+        sentence = (f"this map does not support verification at these views: only {100 * by_distance.get('0', 0):.0f} "
+                    f"% of checks at the views themselves pass its reliability gate (held-out PSNR {psnr:.1f} dB)")
+    else:
+        sentence = (f"this map supports verification within {reach:g} epsilon ({reach * epsilon:g} "
+                    f"{ds.units.split(' (')[0]}) of these views (held-out PSNR {psnr:.1f} dB)")
+    result = {"map": str(map_path), "dataset": str(dataset_path), "epsilon": epsilon, "views": views,
+              "heldout_psnr": psnr, "heldout_ssim": float(np.mean([q["ssim"] for q in quality])),
+              "per_view": quality, "reliability_pass_fraction": by_distance,
+              "capture": {"max_view_angle_deg": geometry.max_view_angle_deg,
+                          "forward_facing": geometry.forward_facing}, "checks": rel, "sentence": sentence}
+    out = Path(out) if out is not None else Path(map_path).with_suffix("")
+    out.mkdir(parents=True, exist_ok=True)
+    from verf.monitors.base import strict_jsonable
+
+    (out / "map_check.json").write_text(json.dumps(strict_jsonable(result), indent=2))
+    _plot(result, out / "map_check.png")
+    return result
+
+
+def _plot(result: dict, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (a, b) = plt.subplots(1, 2, figsize=(10, 3.6))
+    q = result["per_view"]
+    a.bar([str(x["view"]) for x in q], [x["psnr"] for x in q], color="tab:blue")
+    a.set_xlabel("held-out view")
+    a.set_ylabel("PSNR (dB)")
+    a.set_title(f"render against photo (mean {result['heldout_psnr']:.1f} dB)")
+    d = list(result["reliability_pass_fraction"])
+    b.plot([float(x) for x in d], [result["reliability_pass_fraction"][x] for x in d], "o-", color="tab:purple")
+    b.axhline(SUPPORT_FRACTION, color="k", ls=":", lw=0.8)
+    b.set_ylim(-0.02, 1.02)
+    b.set_xlabel("distance from the view (epsilon)")
+    b.set_ylabel("checks the map supports")
+    b.set_title("map reliability around the views")
+    fig.suptitle(result["sentence"], fontsize=8, wrap=True)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
