@@ -67,8 +67,11 @@ def altitude_experiment(out: str | Path, error_m: float = 15.0, seed: int = 0, w
             acc = np.array([r.methods[m].accepted for r in rows])
             summary[m] = {f"{lo / 1000:g}-{hi / 1000:g} km": float(acc[(alt >= lo) & (alt < hi)].mean()) for lo, hi in bands}
             summary[m]["all"] = float(acc.mean())
-        write_json({"command": command, "machine": machine_info(), "error_m": error_m, "epsilon": scene.epsilon,
-                    "accept_rate_by_altitude": summary, "rows": [r.to_jsonable() for r in rows]}, tmp / "results.json")
+        from verf.evaluation.provenance import EVALUATION, stamp
+
+        write_json(stamp({"command": command, "machine": machine_info(), "error_m": error_m, "epsilon": scene.epsilon,
+                          "accept_rate_by_altitude": summary, "rows": [r.to_jsonable() for r in rows]}, EVALUATION),
+                   tmp / "results.json")
         lines = ["# Altitude experiment (terrain scene)", "", f"Command: `{command}`", "",
                  f"Every one of the {len(rows)} ascent views, estimate displaced {error_m:g} m in a random direction, "
                  f"epsilon {scene.epsilon:g} m: every estimate is correct, so the right answer is always 'accept'.", ""]
