@@ -253,6 +253,7 @@ def scene_export(name: Annotated[str, tyro.conf.arg(metavar="NAME")], out: Annot
 
 def _map_fit_command():
     """`verf map-fit`, built only when it runs: its config lives beside the fitting code, which imports torch."""
+    from verf.maps.gaussian_fit import GaussianFitConfig
     from verf.maps.mpi_fit import MPIFitConfig
 
     def map_fit(
@@ -260,15 +261,29 @@ def _map_fit_command():
         out: Annotated[Path, tyro.conf.arg(metavar="OUT")],
         /,
         fit: Annotated[MPIFitConfig, tyro.conf.arg(name="")] = MPIFitConfig(),
+        representation: Literal["auto", "mpi", "gaussians"] = "auto",
+        gaussians: GaussianFitConfig = GaussianFitConfig(),
         held_out: bool = True,
         resume: bool = False,
     ) -> int:
+        import dataclasses
+
         from verf.datasets import load_dataset
+        from verf.maps.gaussian_fit import choose_representation, fit_gaussians
         from verf.maps.mpi_fit import fit_mpi
 
         ds = load_dataset(dataset)
         train = ds.train_indices() if held_out else list(range(len(ds.world_from_cam)))
-        fit_mpi(ds, fit, out, train_indices=train, progress=True, resume=resume)
+        if representation == "auto":
+            representation, why = choose_representation(ds, train)
+            print(f"representation: {representation} ({why})", file=sys.stderr)
+        if representation == "gaussians":
+            if out.suffix.lower() != ".ply":
+                print(f"verf: note: {out} gets an INRIA 3DGS .ply (verf reads it by its content)", file=sys.stderr)
+            fit_gaussians(ds, dataclasses.replace(gaussians, minutes=fit.minutes, steps=fit.steps), out,
+                          train_indices=train, progress=True, resume=resume)
+        else:
+            fit_mpi(ds, fit, out, train_indices=train, progress=True, resume=resume)
         print(f"map written to {out}")
         if held_out:
             print("checking the map on the held-out views (verf map-check) ...", file=sys.stderr)
@@ -279,12 +294,14 @@ def _map_fit_command():
     return map_fit
 
 
-_MAP_FIT_DOC = """Fit a learned map (multiplane image) to posed photos and save it as one file.
+_MAP_FIT_DOC = """Fit a learned map (a multiplane image, or 3D Gaussians) to posed photos and save it as one file.
 
     Args:
-        dataset: An LLFF scene folder, a NeX scene folder, or a transforms.json (or its folder).
-        out: The map file to write (.pt); written atomically, so an interrupt leaves the last checkpoint.
-        fit: How the map is built and fitted.
+        dataset: An LLFF scene folder, a NeX scene folder, a COLMAP model, or a transforms.json (or its folder).
+        out: The map file to write (.pt for an MPI, .ply for Gaussians); written atomically, so an interrupt leaves the last checkpoint.
+        fit: How the MPI is built and fitted; --minutes and --steps are the budget of either representation.
+        representation: mpi (forward-facing captures), gaussians (an INRIA 3DGS .ply, fitted on the CPU), or auto: chosen from the capture's geometry (MPI when the cameras' optical axes lie within 30 deg of their mean and the dataset has near/far bounds), saying which and why.
+        gaussians: How the 3D Gaussians are initialised and fitted (with --representation gaussians).
         held_out: Keep every 8th view out of training (the protocol's held-out sensor views).
         resume: Continue from an existing file at OUT.
     """

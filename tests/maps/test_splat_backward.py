@@ -188,3 +188,15 @@ def test_gradients_match_autograd_through_gsplat_torch_functions(seed, degree):
         rel = np.linalg.norm(a - ref) / np.linalg.norm(ref)
         assert rel <= 1e-3, (name, rel)
         np.testing.assert_allclose(a, ref, atol=1e-3 * np.abs(ref).max())
+
+
+def test_numpy_api_gives_the_torch_gradients():
+    params = scene(6, n=30, degree=2)
+    cam = camera(6)
+    w = np.random.default_rng(1).normal(size=(cam.height, cam.width, 3))
+    r, grads = analytic(params, 2, cam, w)
+    img, out, state = sb.forward(*params, 2, cam, BG)
+    np.testing.assert_array_equal(img, r.image.detach().numpy())
+    for a, b in zip(sb.backward(state, w), grads):
+        np.testing.assert_array_equal(a, b)
+    assert out.xy_grad.shape == (30, 2) and out.visible.sum() > 10 and (out.radii[out.visible] > 0).all()

@@ -534,50 +534,71 @@ class RenderOut:
     xy_grad: np.ndarray | None = None
 
 
+def forward(means, quats, log_scales, logits, sh, degree: int, cam: Camera, background=(0.0, 0.0, 0.0),
+            near: float = 0.01, far: float = 1e10, eps2d: float = 0.3, chunks: int = 2):
+    """The plain numpy API: render float64 arrays (as :func:`render` takes them); returns (image (H, W, 3),
+    RenderOut, state for :func:`backward`)."""
+    c64 = lambda a: np.ascontiguousarray(a, dtype=np.float64)  # noqa: E731
+    m, q, ls, lg, s = c64(means), c64(quats), c64(log_scales), c64(logits).reshape(-1), c64(sh)
+    if s.shape[1] < (degree + 1) ** 2:
+        raise ValueError(f"sh holds {s.shape[1]} coefficients, degree {degree} needs {(degree + 1) ** 2}")
+    bg = c64(background)
+    scales = np.exp(ls)
+    op = 0.5 * (1.0 + np.tanh(0.5 * lg))
+    W, H, n = int(cam.width), int(cam.height), m.shape[0]
+    xy, depth, conic, rgb = np.empty((n, 2)), np.empty(n), np.empty((n, 3)), np.empty((n, 3))
+    box, n_tiles = np.empty((n, 4), np.int64), np.empty(n, np.int64)
+    cw = c64(cam.cam_from_world)
+    kern.preprocess(m, q, scales, op, s, int(degree), cw, float(cam.fx), float(cam.fy), float(cam.cx), float(cam.cy),
+                    W, H, float(near), float(far), float(eps2d), xy, depth, conic, rgb, box, n_tiles)
+    vis = np.flatnonzero(n_tiles)
+    order = vis[np.argsort(depth[vis], kind="stable")]
+    offsets, ids = kern.bin_tiles(order, box, n_tiles, W, H)
+    img = np.empty((H, W, 3))
+    fT = np.empty((H, W))
+    last = np.empty((H, W), np.int64)
+    rasterise_forward(offsets, ids, xy, conic, op, rgb, box, W, H, bg, 16, img, fT, last)
+    radii = np.zeros(n)
+    ca, cb, cc = conic[vis, 0], conic[vis, 1], conic[vis, 2]
+    radii[vis] = 3.0 * np.sqrt(np.maximum(ca, cc) / np.maximum(ca * cc - cb * cb, 1e-30))
+    out = RenderOut(None, n_tiles > 0, radii, 1.0 - fT)
+    state = dict(arrays=(m, q, scales, op, s, cw, xy, conic, rgb, box, n_tiles, offsets, ids, fT, last),
+                 cam=cam, degree=int(degree), background=bg, eps2d=float(eps2d), chunks=int(chunks), out=out)
+    return img, out, state
+
+
+def backward(state, grad_img):
+    """dL/d(means, quats, log_scales, logits, sh) (numpy float64) from dL/dimage (H, W, 3); also sets
+    ``state["out"].xy_grad``."""
+    m, q, scales, op, s, cw, xy, conic, rgb, box, n_tiles, offsets, ids, fT, last = state["arrays"]
+    cam = state["cam"]
+    W, H, n = int(cam.width), int(cam.height), m.shape[0]
+    g = np.ascontiguousarray(grad_img, dtype=np.float64)
+    g2d = rasterise_backward(offsets, ids, xy, conic, op, rgb, box, W, H, state["background"], fT, last, g,
+                             state["chunks"])
+    gm, gq, gl = np.empty((n, 3)), np.empty((n, 4)), np.empty((n, 3))
+    go, gs = np.empty(n), np.empty(s.shape)
+    project_backward(m, q, scales, op, s, state["degree"], cw, float(cam.fx), float(cam.fy), float(cam.cx),
+                     float(cam.cy), W, H, state["eps2d"], n_tiles, g2d, gm, gq, gl, go, gs)
+    state["out"].xy_grad = g2d[:, :2]
+    return gm, gq, gl, go, gs
+
+
 class _Render(torch.autograd.Function):
     @staticmethod
     def forward(ctx, means, quats, log_scales, logits, sh, job):
-        f64 = lambda t: np.ascontiguousarray(t.detach().numpy(), dtype=np.float64)  # noqa: E731
-        m, q, ls, lg, s = f64(means), f64(quats), f64(log_scales), f64(logits), f64(sh)
-        scales = np.exp(ls)
-        op = 0.5 * (1.0 + np.tanh(0.5 * lg))
-        cam, out = job["cam"], job["out"]
-        W, H, n = int(cam.width), int(cam.height), m.shape[0]
-        xy, depth, conic, rgb = np.empty((n, 2)), np.empty(n), np.empty((n, 3)), np.empty((n, 3))
-        box, n_tiles = np.empty((n, 4), np.int64), np.empty(n, np.int64)
-        cw = np.ascontiguousarray(cam.cam_from_world, dtype=np.float64)
-        kern.preprocess(m, q, scales, op, s, job["degree"], cw, cam.fx, cam.fy, cam.cx, cam.cy, W, H,
-                        job["near"], job["far"], job["eps2d"], xy, depth, conic, rgb, box, n_tiles)
-        vis = np.flatnonzero(n_tiles)
-        order = vis[np.argsort(depth[vis], kind="stable")]
-        offsets, ids = kern.bin_tiles(order, box, n_tiles, W, H)
-        img = np.empty((H, W, 3))
-        fT = np.empty((H, W))
-        last = np.empty((H, W), np.int64)
-        rasterise_forward(offsets, ids, xy, conic, op, rgb, box, W, H, job["background"], 16, img, fT, last)
-        ctx.saved = (m, q, scales, op, s, cw, xy, conic, rgb, box, n_tiles, offsets, ids, fT, last)
-        ctx.job, ctx.dtypes = job, tuple(t.dtype for t in (means, quats, log_scales, logits, sh))
-        visible = n_tiles > 0
-        radii = np.zeros(n)
-        ca, cb, cc = conic[vis, 0], conic[vis, 1], conic[vis, 2]
-        radii[vis] = 3.0 * np.sqrt(np.maximum(ca, cc) / np.maximum(ca * cc - cb * cb, 1e-30))
-        out.visible, out.radii, out.alpha = visible, radii, 1.0 - fT
+        a = [t.detach().numpy() for t in (means, quats, log_scales, logits, sh)]
+        img, out, state = forward(*a, job["degree"], job["cam"], job["background"], job["near"], job["far"],
+                                  job["eps2d"], job["chunks"])
+        job["out"].visible, job["out"].radii, job["out"].alpha = out.visible, out.radii, out.alpha
+        state["out"] = job["out"]
+        ctx.state, ctx.dtypes = state, tuple(t.dtype for t in (means, quats, log_scales, logits, sh))
         return torch.from_numpy(img).to(means.dtype)
 
     @staticmethod
     def backward(ctx, grad_img):
-        m, q, scales, op, s, cw, xy, conic, rgb, box, n_tiles, offsets, ids, fT, last = ctx.saved
-        job, cam = ctx.job, ctx.job["cam"]
-        W, H, n = int(cam.width), int(cam.height), m.shape[0]
-        g = np.ascontiguousarray(grad_img.detach().numpy(), dtype=np.float64)
-        g2d = rasterise_backward(offsets, ids, xy, conic, op, rgb, box, W, H, job["background"], fT, last, g,
-                                 job["chunks"])
-        gm, gq, gl = np.empty((n, 3)), np.empty((n, 4)), np.empty((n, 3))
-        go, gs = np.empty(n), np.empty(s.shape)
-        project_backward(m, q, scales, op, s, job["degree"], cw, cam.fx, cam.fy, cam.cx, cam.cy, W, H, job["eps2d"],
-                         n_tiles, g2d, gm, gq, gl, go, gs)
-        job["out"].xy_grad = g2d[:, :2]
-        t = [torch.from_numpy(a).to(d) for a, d in zip((gm, gq, gl, go, gs), ctx.dtypes)]
+        grads = backward(ctx.state, grad_img.detach().numpy())
+        t = [torch.from_numpy(a).to(d) for a, d in zip(grads, ctx.dtypes)]
         return t[0], t[1], t[2], t[3], t[4], None
 
 
@@ -588,12 +609,10 @@ def render(means, quats, log_scales, opacity_logits, sh, degree: int, cam: Camer
     means (N, 3), quats (N, 4) wxyz of any norm, log-scales (N, 3), opacity logits (N,), sh (N, K, 3) with
     K >= (degree + 1)^2 (coefficients above ``degree`` are ignored and get zero gradient). Computes in float64.
     ``chunks``: gradient buffers of the tile-parallel backward (its result does not depend on the threads).
+    The plain numpy equivalent is :func:`forward` then :func:`backward`.
     """
-    bg = np.ascontiguousarray(background, dtype=np.float64)
-    if sh.shape[1] < (degree + 1) ** 2:
-        raise ValueError(f"sh holds {sh.shape[1]} coefficients, degree {degree} needs {(degree + 1) ** 2}")
     out = RenderOut(None, None, None, None)
-    job = dict(cam=cam, degree=int(degree), background=bg, near=float(near), far=float(far), eps2d=float(eps2d),
-               chunks=int(chunks), out=out)
+    job = dict(cam=cam, degree=int(degree), background=background, near=float(near), far=float(far),
+               eps2d=float(eps2d), chunks=int(chunks), out=out)
     out.image = _Render.apply(means, quats, log_scales, opacity_logits, sh, job)
     return out
