@@ -4,6 +4,8 @@
     .venv/bin/python benchmarks/map_reliability.py run SOURCE... [--n-tests 200] [--variants translation rotation]
     # 2. choose the bounds on those runs and write results/map_reliability.json
     .venv/bin/python benchmarks/map_reliability.py choose [--runs runs/reliability]
+    # 3. the same runs with the bounds applied, to refit verf-fused over map quality
+    .venv/bin/python benchmarks/map_reliability.py gated && python -m verf.evaluation.fit_fusion runs/reliability-gated/*
 
 A SOURCE is ``room`` (a built-in scene and its mesh map), ``room:BAD`` (a bad map of
 ``verf.evaluation.bad_maps``), or ``llff:NAME:MAP.pt[:LABEL]`` (an LLFF scene's held-out views with a map
@@ -11,9 +13,11 @@ fitted by ``verf map-fit``). Only development sources belong here (docs/protocol
 their bad maps, LLFF fern and fortress. ``choose`` simulates the gate on the recorded signals, which is exact:
 the gate only turns both monitors' verdicts into "cannot verify" together, and verf-fused follows them.
 
-The rule it applies: among bounds on a grid, keep those under which no bad-map source has an accepted estimate
-at 1.25 epsilon or more (VERF-PnP, VERF-Light), then take the one that loses the fewest verified tests on
-the good maps.
+The rule it applies, over bounds on a grid: keep those under which no bad-map source has an accepted estimate
+at 1.25 epsilon or more (VERF-PnP, VERF-Light, verf-fused) and the good maps lose at most 1 % of their
+verified tests (2 % in any one source); of those, take the one that leaves the fewest false accepts on the
+bad maps (all three monitors), then the one that loses the fewest good-map tests. A bound that only just
+separates the development maps would not hold on maps nobody tuned on, so the strictest affordable one wins.
 """
 
 from __future__ import annotations
@@ -109,21 +113,24 @@ def choose(args) -> None:
     best = None
     for combo in itertools.product(*GRID.values()):
         bounds = dict(zip(GRID, combo))
-        ok, lost, total = True, 0, 0
+        ok, lost, total, bad_fa = True, 0, 0, 0
         for (name, variant), (kind, rows) in data.items():
             refused = _refused(_signals(rows), bounds)
             err = np.array([r.error_over_epsilon for r in rows])
             if kind == "bad":
-                for m in ("verf-pnp", "verf-light"):
+                for m in GATED:
                     acc = np.array([r.methods[m].accepted for r in rows]) & ~refused
-                    if np.any(acc & (err >= 1.25)):
-                        ok = False
+                    ok &= not np.any(acc & (err >= 1.25))
+                    bad_fa += int(np.sum(acc & (err >= 1.0)))
             else:
                 ver = np.array([r.methods["verf-fused"].verified for r in rows])
-                lost += int(np.sum(ver & refused))
+                n_lost = int(np.sum(ver & refused))
+                ok &= n_lost <= 0.02 * max(int(ver.sum()), 1)
+                lost += n_lost
                 total += int(ver.sum())
-        if ok and (best is None or lost < best[1]):
-            best = (bounds, lost, total)
+        ok &= lost <= 0.01 * max(total, 1)
+        if ok and (best is None or (bad_fa, lost) < (best[3], best[1])):
+            best = (bounds, lost, total, bad_fa)
     table = []
     bounds = best[0] if best else {k: None for k in GRID}
     for (name, variant), (kind, rows) in sorted(data.items()):
@@ -147,7 +154,8 @@ def choose(args) -> None:
         table.append(row)
     out = {"command": "python " + " ".join(sys.argv), "grid": GRID, "chosen_bounds": bounds,
            "good_map_verified_tests_lost": None if best is None else best[1],
-           "good_map_verified_tests": None if best is None else best[2], "sources": table}
+           "good_map_verified_tests": None if best is None else best[2],
+           "bad_map_false_accepts_left": None if best is None else best[3], "sources": table}
     from verf.evaluation.provenance import EVALUATION, input_provenance, write_results
 
     # current while this code and the code of the run folders it was chosen on are
@@ -161,6 +169,28 @@ def choose(args) -> None:
                    round(row[f"{m}.before"]["accuracy"], 3), round(row[f"{m}.after"]["accuracy"], 3)) for m in GATED})
 
 
+def gated(args) -> None:
+    """Copies of the run folders with the chosen bounds applied to their rows (both monitors 'cannot verify' where
+    the gate refuses), for ``python -m verf.evaluation.fit_fusion``: the fusion and its conformal threshold are fitted
+    over map quality, on the development sources' seed-1 tests."""
+    from verf.evaluation.report import write_csv
+
+    bounds = json.loads((RESULTS / "map_reliability.json").read_text())["chosen_bounds"]
+    for (name, variant), (kind, rows) in _load(args.runs).items():
+        refused = _refused(_signals(rows), bounds)
+        for r, no in zip(rows, refused):
+            if no:
+                for m in ("verf-pnp", "verf-light"):
+                    x = r.methods[m]
+                    x.verified, x.accepted, x.confidence, x.reason = False, False, 0.0, "cannot verify: map unreliable"
+        out = args.out / name
+        out.mkdir(parents=True, exist_ok=True)
+        write_csv([r.to_row() for r in rows], out / f"results_{variant}.csv")
+        src = json.loads((args.runs / name / "results.json").read_text())["source"]
+        (out / "results.json").write_text(json.dumps({"source": src}))
+        print(f"{name} {variant}: {int(refused.sum())} of {len(rows)} refused -> {out}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -171,8 +201,11 @@ def main() -> None:
     r.add_argument("--runs", type=Path, default=Path("runs/reliability"))
     c = sub.add_parser("choose")
     c.add_argument("--runs", type=Path, default=Path("runs/reliability"))
+    g = sub.add_parser("gated")
+    g.add_argument("--runs", type=Path, default=Path("runs/reliability"))
+    g.add_argument("--out", type=Path, default=Path("runs/reliability-gated"))
     args = ap.parse_args()
-    run(args) if args.cmd == "run" else choose(args)
+    {"run": run, "choose": choose, "gated": gated}[args.cmd](args)
 
 
 if __name__ == "__main__":
