@@ -6,6 +6,8 @@
     .venv/bin/python benchmarks/map_reliability.py choose [--runs runs/reliability]
     # 3. the same runs with the bounds applied, to refit verf-fused over map quality
     .venv/bin/python benchmarks/map_reliability.py gated && python -m verf.evaluation.fit_fusion runs/reliability-gated/*
+    # 4. verf-fused-safe's bound on VERF-PnP's confidence, on the same gated runs with the refitted calibration
+    .venv/bin/python benchmarks/map_reliability.py safe
 
 A SOURCE is ``room`` (a built-in scene and its mesh map), ``room:BAD`` (a bad map of
 ``verf.evaluation.bad_maps``), or ``llff:NAME:MAP.pt[:LABEL]`` (an LLFF scene's held-out views with a map
@@ -191,6 +193,64 @@ def gated(args) -> None:
         print(f"{name} {variant}: {int(refused.sum())} of {len(rows)} refused -> {out}")
 
 
+def safe(args) -> None:
+    """Choose verf-fused-safe's ``safe_pnp_confidence`` on the gated seed-1 runs with the refitted calibration: the
+    smallest value (least conservative) under which the pooled false-accept rate of the development sources is at
+    most 1 % and none of them accepts 1.25 epsilon or more. Recorded in results/map_reliability.json."""
+    import csv
+
+    from verf.evaluation.fit_fusion import design
+    from verf.monitors.fused import FusionCalibration
+
+    cal = FusionCalibration.load(args.calibration)
+    rows_by_source = {}
+    for folder in sorted(p for p in args.gated.iterdir() if p.is_dir()):
+        rows = []
+        for f in sorted(folder.glob("results_*.csv")):
+            with open(f, newline="") as fh:
+                rows.extend(csv.DictReader(fh))
+        rows_by_source[folder.name] = rows
+    grid = [0.5, 0.6, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95]
+    table, chosen = [], None
+    for c in grid:
+        fp = neg = acc_right = n = hi = 0
+        per = {}
+        for name, rows in rows_by_source.items():
+            X, y = design(rows)
+            p = np.array([cal.probability(x) for x in X])
+            lv = np.array([r["verf-light.verified"] == "True" for r in rows])
+            la = np.array([r["verf-light.accepted"] == "True" for r in rows])
+            pv = np.array([r["verf-pnp.verified"] == "True" for r in rows])
+            pa = np.array([r["verf-pnp.accepted"] == "True" for r in rows])
+            pc = np.array([float(r["verf-pnp.confidence"]) for r in rows])
+            err = np.array([float(r["error_over_epsilon"]) for r in rows])
+            accept = pv & (~lv | (la == pa)) & (pc >= c) & (p > cal.conformal_threshold)
+            per[name] = {"accuracy": float(np.mean(accept == y)), "false_accepts": int(np.sum(accept & ~y)),
+                         "negatives": int(np.sum(~y)), "accepted_at_1.25": int(np.sum(accept & (err >= 1.25)))}
+            fp += int(np.sum(accept & ~y))
+            neg += int(np.sum(~y))
+            acc_right += int(np.sum(accept == y))
+            n += len(y)
+            hi += int(np.sum(accept & (err >= 1.25)))
+        row = {"safe_pnp_confidence": c, "pooled_false_accept_rate": fp / max(neg, 1), "pooled_accuracy": acc_right / n,
+               "accepted_at_1.25": hi, "per_source": per}
+        table.append(row)
+        if chosen is None and row["pooled_false_accept_rate"] <= 0.01 and hi == 0:
+            chosen = c
+    path = RESULTS / "map_reliability.json"
+    d = json.loads(path.read_text())
+    d["safe_operating_point"] = {"chosen_safe_pnp_confidence": chosen, "calibration": cal.to_json(),
+                                 "rule": "smallest value with pooled false-accept rate <= 1 % and no accept at >= 1.25 "
+                                         "epsilon, on the gated seed-1 development runs", "grid": table}
+    from verf.evaluation.provenance import EVALUATION, write_results
+
+    prov = d.pop("provenance", {})
+    write_results(path, d, EVALUATION, script=__file__, inputs=prov.get("inputs"))
+    print(json.dumps({"chosen": chosen, "grid": [(r["safe_pnp_confidence"], round(r["pooled_accuracy"], 4),
+                                                  round(r["pooled_false_accept_rate"], 4), r["accepted_at_1.25"])
+                                                 for r in table]}))
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -204,8 +264,11 @@ def main() -> None:
     g = sub.add_parser("gated")
     g.add_argument("--runs", type=Path, default=Path("runs/reliability"))
     g.add_argument("--out", type=Path, default=Path("runs/reliability-gated"))
+    f = sub.add_parser("safe")
+    f.add_argument("--gated", type=Path, default=Path("runs/reliability-gated"))
+    f.add_argument("--calibration", type=Path, default=None, help="default: the one shipped with verf")
     args = ap.parse_args()
-    {"run": run, "choose": choose, "gated": gated}[args.cmd](args)
+    {"run": run, "choose": choose, "gated": gated, "safe": safe}[args.cmd](args)
 
 
 if __name__ == "__main__":

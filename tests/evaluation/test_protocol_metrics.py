@@ -80,3 +80,41 @@ def test_precision_coverage_rewards_ranking_and_not_constant_scores():
     _, _, constant = precision_coverage(labels, np.full(6, 0.5))
     assert inverted <= constant < area
     assert constant <= np.mean(labels) + 1e-12  # ties broken against the method
+
+
+def test_wilson_interval_known_values():
+    from verf.evaluation.metrics import wilson
+
+    lo, hi = wilson(0, 10)
+    assert lo == 0.0 and abs(hi - 0.2775) < 1e-3  # holds at 0 successes, unlike the normal interval
+    lo, hi = wilson(5, 10)
+    assert abs(lo - 0.2366) < 1e-3 and abs(hi - 0.7634) < 1e-3
+    lo, hi = wilson(196, 200)
+    assert lo < 0.98 < hi and hi <= 1.0
+    assert all(x != x for x in wilson(0, 0))  # NaN: nothing to bound
+
+
+def test_mcnemar_counts_only_discordant_pairs():
+    import numpy as np
+
+    from verf.evaluation.metrics import mcnemar
+
+    a = np.array([True] * 50 + [True] * 10 + [False] * 5)
+    b = np.array([True] * 50 + [False] * 10 + [False] * 5)
+    r = mcnemar(a, b)
+    assert r["only_a_right"] == 10 and r["only_b_right"] == 0 and abs(r["p_value"] - 2 * 0.5**10) < 1e-12
+    assert mcnemar(a, a)["p_value"] == 1.0
+
+
+def test_false_accepts_by_band():
+    import numpy as np
+
+    from verf.evaluation.metrics import false_accepts_by_band
+
+    e = np.array([0.5, 1.0, 1.05, 1.1, 1.2, 1.25, 3.0])
+    a = np.array([True, True, False, True, False, False, True])
+    r = false_accepts_by_band(e, a)
+    assert r["bands"] == {"1-1.1": {"tests": 2, "accepted": 1}, "1.1-1.25": {"tests": 2, "accepted": 1},
+                          ">=1.25": {"tests": 2, "accepted": 1}}
+    assert r["worst_accepted"] == 3.0
+    assert false_accepts_by_band(e, np.zeros(7, bool))["worst_accepted"] is None
