@@ -8,13 +8,15 @@ patch. The learning rate decays exponentially over the budget (steps or
 minutes, whichever ends first). Checkpoints are written atomically, so an
 interrupted fit leaves the last good file, and ``resume=True`` continues one.
 
-How the defaults were chosen, first (2-minute fits, one CPU thread, PSNR over the
-views with index % 8 == 0, the very views later used as held-out sensor images;
-short runs rank settings, they do not predict the 20-minute numbers). The
-protocol now chooses on a validation split instead (index % 8 == 4,
-``benchmarks/mpi_settings.py``); its 250-step sweep on fern and horns favours
-``color_groups = 32`` by 0.31 dB, against the first choice below, and is not yet
-adopted (the maps in use were fitted with these defaults):
+How the defaults were chosen (2-minute fits, one CPU thread): on PSNR over the
+views with index % 8 == 0 of LLFF fern and horns, the very views later used as
+held-out sensor images, so these defaults were tuned on held-out data (short runs
+rank settings, they do not predict the 20-minute numbers). A later 250-step sweep
+on the validation split (index % 8 == 4, ``benchmarks/mpi_settings.py``) of fern
+and horns favoured ``color_groups = 32`` by 0.31 dB and was not adopted; the maps
+in use were fitted with the defaults below. From now on map settings are chosen
+only on the validation split (index % 8 == 4) of development scenes (LLFF fern and
+fortress; horns and flower are test scenes, docs/protocol.md):
 
 - ray batches instead of whole images: a step costs ~0.2 s for 16k rays x 32
   planes; the dense Adam step on all texels is cheap with ``fused=True`` (10 ms
