@@ -180,23 +180,24 @@ def look_at_point(dataset: PosedImages, idx: np.ndarray) -> np.ndarray:
     return np.linalg.lstsq(A, b, rcond=None)[0]
 
 
-def _depth_range(dataset: PosedImages, idx: np.ndarray, k: int) -> tuple[float, float]:
+def _depth_range(dataset: PosedImages, idx: np.ndarray, k: int) -> tuple[float, float, bool]:
+    """(near, far, uniform in disparity) of the initial points on view k's rays."""
     if dataset.near_far is not None:
         near, far = dataset.near_far[k]
-        return float(near), float(far)
-    # No bounds: around the point the cameras look at (an object capture), from a third of the distance
-    # to it to twice the distance.
+        return float(near), float(far), True
+    # No bounds: around the point the cameras look at (an object capture), uniform in depth from 0.4 to
+    # 1.6 times the distance to it (uniform in disparity would crowd the space in front of the cameras).
     p = look_at_point(dataset, idx)
     T = dataset.world_from_cam[k]
     z = float((invert(T) @ np.append(p, 1.0))[2])
     if not z > 0:
         z = scene_extent(dataset, idx)
-    return 0.3 * z, 2.0 * z
+    return 0.4 * z, 1.6 * z, False
 
 
 def random_points(dataset: PosedImages, idx: np.ndarray, n: int, rng: np.random.Generator):
-    """n points on random rays of random training views, depth uniform in disparity within the view's range;
-    each with its pixel's colour."""
+    """n points on random rays of random training views (depth uniform in disparity within the view's near/far
+    bounds, or uniform in depth around the point the cameras look at), each with its pixel's colour."""
     views = rng.choice(idx, size=n)
     pts, cols = np.empty((n, 3)), np.empty((n, 3))
     for k in np.unique(views):
@@ -205,9 +206,11 @@ def random_points(dataset: PosedImages, idx: np.ndarray, n: int, rng: np.random.
         img = dataset.images[k]
         u = rng.integers(0, K.width, sel.size)
         v = rng.integers(0, K.height, sel.size)
-        near, far = _depth_range(dataset, idx, int(k))
-        disp = rng.uniform(1.0 / far, 1.0 / max(near, 1e-6), sel.size)
-        z = 1.0 / disp
+        near, far, in_disparity = _depth_range(dataset, idx, int(k))
+        if in_disparity:
+            z = 1.0 / rng.uniform(1.0 / far, 1.0 / max(near, 1e-6), sel.size)
+        else:
+            z = rng.uniform(near, far, sel.size)
         xc = np.stack([(u - K.cx) / K.fx * z, (v - K.cy) / K.fy * z, z, np.ones_like(z)], axis=1)
         pts[sel] = (xc @ dataset.world_from_cam[k].T)[:, :3]
         cols[sel] = img[v, u]
