@@ -140,7 +140,9 @@ def round_two() -> list[str]:
         out += [f"CLI processes with an unexpected exit: {c.get('cli_bad_exit', 0)}. "
                 + (f"Commit: {z['commit']}. " if z.get("commit") else "") + (z.get("note") or ""), ""]
     d = load("drift_runs.json")
-    if d is not None:
+    if d is not None and "profiles" in d:  # several seeds per profile: drift_runs_section
+        out += drift_runs_section(d)
+    elif d is not None:
         out += ["## Monitoring a run: built-in drift runs", "", f"Command: `{d['command']}`  ",
                 f"Machine: {machine_line(d['machine'])}", ""]
         rows = []
@@ -221,6 +223,51 @@ def round_two() -> list[str]:
                       for m, ratio in lat["own_work_in_dis_flows"].items()])
         out.append("")
     return out if len(out) > 2 else []
+
+
+def _med_range(sp: dict | None, fmt: str = "{:.1f}") -> str:
+    """A figure's spread over seeds: 'median [min-max]' ('-' when no seed has it)."""
+    if not sp or sp.get("median") is None:
+        return "-"
+    med, lo, hi = (fmt.format(sp[k]) for k in ("median", "min", "max"))
+    return med if lo == hi else f"{med} [{lo}-{hi}]"
+
+
+def drift_runs_section(d: dict) -> list[str]:
+    """benchmarks/drift_runs.py: every drift profile over its seeds, median [min-max] of each figure, for the default
+    decision (safe) and, from the same verdicts, 'any'."""
+    out = ["## Monitoring a run: drift profiles over seeds", "", f"Command: `{d['command']}`  ",
+           f"Machine: {machine_line(d['machine'])}; {d.get('wall_s', 0) / 60:.0f} min; seeds {d.get('seeds')}; "
+           f"complete: {d.get('complete')}" + (f" ({d['stopped_early']})" if d.get("stopped_early") else ""), "",
+           "Each cell: median [min-max] over the seeds. Detection delay: frames from the first frame of a span over "
+           "epsilon to the alert (first span; all detected spans pooled); missed: spans over epsilon in which the alert "
+           "never stood, summed over seeds. False alarms: alerts raised with the error under 0.8 epsilon, per 100 such "
+           "frames. Blind: seconds in the blind state (10 Hz); 'unverifiable' frames are those nobody can verify "
+           "(dropout, black or blurred frames, the bad-map stretch): the share of them blind (after the "
+           "blind_after - 1 frames the blind rule needs) and how many were accepted.", ""]
+    rows = []
+    for name, p in d["profiles"].items():
+        for rule in ("safe", "any"):
+            a = p.get(rule)
+            if not a:
+                continue
+            missed, spans = a["missed_of_spans"]
+            rows.append([name if rule == "safe" else "", f"{p['frames']} x {len(p['seeds'])}", rule,
+                         _med_range(a["detection_delay_first_span"], "{:.0f}")
+                         + (" ({} of {} missed)".format(*a["first_span_missed_of_runs"])
+                            if a.get("first_span_missed_of_runs", [0])[0] else ""),
+                         _med_range(a["detection_delay_all_spans"], "{:.0f}"), f"{missed} / {spans}",
+                         _med_range(a["false_alarms_per_100_frames"]), _med_range(a["accepted_over_epsilon"], "{:.0f}"),
+                         _med_range(a["alert_percent_over_epsilon"], "{:.0f} %"), _med_range(a["blind_s"]),
+                         _med_range(a["unverifiable_fraction_blind"], "{:.2f}"),
+                         _med_range(a["unverifiable_accepted"], "{:.0f}")])
+    out += table(["run", "frames x seeds", "decide by", "detection delay, first span", "all spans", "missed / spans",
+                  "false alarms / 100 frames", "frames accepted over eps", "frames over eps with alert up",
+                  "blind (s)", "unverifiable: share blind", "unverifiable: accepted"], rows) + [""]
+    for name in d["profiles"]:
+        if (RESULTS / "figures" / f"{name}_timeline.png").is_file():
+            out += [f"![{name}, seed {d['seeds'][0]}](results/figures/{name}_timeline.png)", ""]
+    return out
 
 
 def mpi_check_time() -> list[str]:

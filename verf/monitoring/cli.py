@@ -33,7 +33,8 @@ def _read_matrix(spec: str):
 def monitor(
     out: Annotated[Path, tyro.conf.arg(metavar="OUT")],
     /,
-    scene: Literal["room-drift", "terrain-drift"] | None = None,
+    scene: Literal["room-drift", "terrain-drift", "room-slow-drift", "room-hover", "room-intermittent",
+                   "room-bad-map"] | None = None,
     images: Path | None = None,
     trajectory: Path | None = None,
     bag: Path | None = None,
@@ -72,7 +73,7 @@ def monitor(
 
     Args:
         out: Run folder to create (refused if it exists and is not empty, unless --overwrite).
-        scene: A built-in run with exact truth: room-drift (100 frames, about a minute on 2 cores) or terrain-drift (80 frames).
+        scene: A built-in run with exact truth: room-drift (100 frames, about a minute on 2 cores) or terrain-drift (80 frames); the harder profiles (verf.monitoring.drift.PROFILES) room-slow-drift (0.02 epsilon per frame, 60 frames), room-hover (0.8-1.2 epsilon, 50), room-intermittent (blurred, occluded and black frames, 50) and room-bad-map (a stretch where the map is poor, 50).
         images: A folder of images named by their time stamp in seconds (1305031102.175304.png), or with an rgb.txt of 'timestamp filename' lines.
         trajectory: With --images: the estimate, a TUM file of 'timestamp tx ty tz qx qy qz qw' lines (world_from_cam).
         bag: A ROS 1 .bag, a ROS 2 bag folder or an .mcap file with images, poses (PoseStamped, PoseWithCovarianceStamped or Odometry) and optionally CameraInfo.
@@ -97,7 +98,7 @@ def monitor(
         budget_ms: With --realtime: per-frame budget; a frame that waited longer than this for its check is skipped.
         max_queue: With --realtime: most frames waiting for a check (the oldest is dropped for a new one).
         speed: With --realtime: replay speed (2 plays the run twice as fast).
-        frames: With --scene: number of frames (default 100 for room-drift, 80 for terrain-drift).
+        frames: With --scene: number of frames (default 100 for room-drift, 80 for terrain-drift, 60 for room-slow-drift, 50 for the other profiles).
         seed: With --scene: seed of the drift and the sensor noise.
         overwrite: Replace an existing run folder.
         rerun: Also write a Rerun recording (.rrd, e.g. OUT/run.rrd) of the run: per frame the photo, the render at the estimate, the consistent matches and the verdict; over time the confidences, alerts and blind spans; in 3D the estimate, VERF-PnP's corrected pose and the truth beside the map as a point cloud. Open it with `rerun FILE.rrd`.

@@ -144,3 +144,162 @@ def bar_room_drift(score: dict, max_delay: int = 3, max_clear: int = 3) -> dict:
     }
     checks["passed"] = all(checks.values())
     return checks
+
+
+# --- Harder drift runs (several seeds, profiles of verf.monitoring.drift): blind time, per-run headline figures,
+# their spread over seeds, and the same frames decided by another rule. ---------------------------------------------
+
+
+def _frame_seconds(results: Sequence[FrameResult]) -> float:
+    t = np.array([r.timestamp for r in results], float)
+    d = np.diff(t)
+    d = d[np.isfinite(d) & (d > 0)]
+    return float(np.median(d)) if len(d) else 0.0
+
+
+def score_blind(results: Sequence[FrameResult], events: dict | None = None, blind_after: int = 1) -> dict:
+    """Time blind, and what the monitor did on the frames it should not verify.
+
+    ``events["unverifiable"]``: spans [first, last + 1) of frames no monitor should verify (a dropout, black or
+    blurred frames, a stretch where the map is poor). Reported: frames (and seconds) in the blind state, over the
+    whole run and outside those spans (blind where the run could be verified); cannot-verify frames; on the
+    unverifiable frames, how many were accepted, rejected or not verified; and per span of at least
+    ``blind_after`` frames whether it was **reported blind** (no frame accepted, the blind state standing from
+    ``blind_after - 1`` frames after its start to its end) and the fraction of it that was blind (of the frames
+    after the first ``blind_after - 1``, which the blind rule needs)."""
+    n = len(results)
+    dt = _frame_seconds(results)
+    blind = np.array([r.blind for r in results], bool)
+    dec = np.array([r.decision or "" for r in results])
+    raised = np.array(["alert-raised" in r.events for r in results], bool)
+    expected = np.zeros(n, bool)
+    spans_ = [(int(a), int(b)) for a, b in (events or {}).get("unverifiable", []) if 0 <= int(a) < int(b) <= n]
+    for a, b in spans_:
+        expected[a:b] = True
+    lag = max(blind_after - 1, 0)
+    per_span = []
+    for a, b in spans_:
+        if b - a < blind_after:
+            continue
+        after_lag = blind[a + lag:b]
+        per_span.append({"first_frame": a, "last_frame": b - 1, "frames": b - a, "frames_blind": int(blind[a:b].sum()),
+                         "fraction_blind": float(after_lag.mean()) if len(after_lag) else None,
+                         "accepted": int(np.sum(dec[a:b] == "accept")), "rejected": int(np.sum(dec[a:b] == "reject")),
+                         "alerts_raised": int(raised[a:b].sum()),
+                         "reported_blind": bool(np.sum(dec[a:b] == "accept") == 0 and after_lag.all())})
+    return {
+        "frames_blind": int(blind.sum()),
+        "blind_s": float(blind.sum() * dt),
+        "blind_per_100_frames": 100.0 * float(blind.sum()) / n if n else None,
+        "frames_cannot_verify": int(np.sum(dec == "cannot-verify")),
+        "frames_blind_outside_unverifiable": int(np.sum(blind & ~expected)),
+        "unverifiable_frames": int(expected.sum()),
+        "unverifiable_accepted": int(np.sum(expected & (dec == "accept"))),
+        "unverifiable_rejected": int(np.sum(expected & (dec == "reject"))),
+        "unverifiable_cannot_verify": int(np.sum(expected & (dec == "cannot-verify"))),
+        "unverifiable_spans": per_span,
+    }
+
+
+def score_faults(results: Sequence[FrameResult], epsilon: float, events: dict | None = None) -> dict:
+    """Decisions on the faulty frames of an ``intermittent`` run (``events["faulty"]``: {frame: kind}), by kind, and
+    the wrong ones: accepted with the true error >= epsilon, or rejected with it below 0.8 epsilon."""
+    faulty = {int(k): v for k, v in ((events or {}).get("faulty") or {}).items()}
+    out: dict = {}
+    for i, kind in sorted(faulty.items()):
+        if not 0 <= i < len(results):
+            continue
+        r = results[i]
+        e = None if r.true_error is None else r.true_error / epsilon
+        k = out.setdefault(kind, {"frames": 0, "accept": 0, "reject": 0, "cannot-verify": 0, "wrong": 0})
+        k["frames"] += 1
+        if r.decision in ("accept", "reject", "cannot-verify"):
+            k[r.decision] += 1
+        if e is not None and ((r.decision == "accept" and e >= 1.0) or (r.decision == "reject" and e < GOOD_BELOW)):
+            k["wrong"] += 1
+    return out
+
+
+def headline(results: Sequence[FrameResult], epsilon: float, events: dict | None = None, blind_after: int = 1) -> dict:
+    """The figures a drift run is reported by: detection delay (first bad span, and every detected span), missed
+    spans, false alarms per 100 frames, frames accepted over epsilon, the share of frames over epsilon with the
+    alert up, and time blind (see score_run and score_blind)."""
+    score = score_run(results, epsilon, events, blind_after)
+    blind = score_blind(results, events, blind_after)
+    e = np.array([np.nan if r.true_error is None else r.true_error / epsilon for r in results])
+    bad = np.nan_to_num(e, nan=0.0) >= 1.0
+    alert = np.array([r.alert for r in results], bool)
+    accepted = np.array([r.decision == "accept" for r in results], bool)
+    spans_ = score["bad_spans"] if score else []
+    spans_blind = blind["unverifiable_spans"]
+    out = {
+        "n_bad_spans": len(spans_),
+        "missed_spans": sum(s["missed"] for s in spans_),
+        "detection_delay_first_span": spans_[0]["detection_delay_frames"] if spans_ else None,
+        "first_span_missed": spans_[0]["missed"] if spans_ else None,
+        "detection_delays": [s["detection_delay_frames"] for s in spans_ if s["detection_delay_frames"] is not None],
+        "frames_to_clear": [s["frames_to_clear"] for s in spans_],
+        "false_alarms": score["false_alarms"] if score else None,
+        "false_alarms_per_100_frames": score["false_alarms_per_100_frames"] if score else None,
+        "frames_over_epsilon": int(bad.sum()),
+        "alert_percent_over_epsilon": 100.0 * float(np.sum(alert & bad)) / int(bad.sum()) if bad.any() else None,
+        "accepted_over_epsilon": int(np.sum(accepted & bad)),
+        "blind_s": blind["blind_s"],
+        "blind_per_100_frames": blind["blind_per_100_frames"],
+        "frames_blind_outside_unverifiable": blind["frames_blind_outside_unverifiable"],
+        "unverifiable_accepted": blind["unverifiable_accepted"],
+        "unverifiable_fraction_blind": (float(np.mean([s["fraction_blind"] for s in spans_blind]))
+                                        if spans_blind and all(s["fraction_blind"] is not None for s in spans_blind)
+                                        else None),
+    }
+    return out
+
+
+def spread(values: Sequence[float | None]) -> dict:
+    """Median, min, max, mean and standard deviation over seeds of a figure (None values left out and counted)."""
+    v = np.array([x for x in values if x is not None], float)
+    out = {"n": int(len(v)), "n_none": int(sum(x is None for x in values)), "values": list(values)}
+    if len(v):
+        out.update(median=float(np.median(v)), min=float(v.min()), max=float(v.max()), mean=float(v.mean()),
+                   sd=float(v.std(ddof=1)) if len(v) > 1 else 0.0)
+    else:
+        out.update(median=None, min=None, max=None, mean=None, sd=None)
+    return out
+
+
+def over_seeds(headlines: Sequence[dict]) -> dict:
+    """Each headline figure's spread over the seeds' runs; detection delays of every detected span pooled."""
+    keys = ("detection_delay_first_span", "missed_spans", "n_bad_spans", "false_alarms_per_100_frames",
+            "alert_percent_over_epsilon", "accepted_over_epsilon", "blind_s", "blind_per_100_frames",
+            "frames_blind_outside_unverifiable", "unverifiable_accepted", "unverifiable_fraction_blind")
+    out = {k: spread([h.get(k) for h in headlines]) for k in keys}
+    out["detection_delay_all_spans"] = spread([d for h in headlines for d in h.get("detection_delays", [])])
+    out["missed_of_spans"] = [int(sum(h["missed_spans"] for h in headlines)), int(sum(h["n_bad_spans"] for h in headlines))]
+    firsts = [h.get("first_span_missed") for h in headlines if h.get("first_span_missed") is not None]
+    out["first_span_missed_of_runs"] = [int(sum(firsts)), len(firsts)]
+    return out
+
+
+def redecide(results: Sequence[FrameResult], decide_by: str, alert=None) -> list[FrameResult]:
+    """The same frames decided by another rule (``decide_by`` of MonitoringConfig, from the verdict records they
+    hold; 'safe' needs the fused records and is refused) through the alert rule ``alert`` (an AlertConfig; None:
+    its defaults). Truth and latencies are kept; nothing is checked again."""
+    from dataclasses import replace
+
+    from verf.errors import InvalidInputError
+    from verf.monitoring.alerts import AlertConfig, AlertTracker
+    from verf.monitoring.frames import decide
+
+    if decide_by == "safe":
+        raise InvalidInputError("redecide: 'safe' needs the fused verdicts of the checks; run the monitor with it")
+    tracker = AlertTracker(alert or AlertConfig())
+    out = []
+    for r in results:
+        if r.status != "checked":
+            st = tracker.update(None)
+            out.append(replace(r, alert=st.alert, blind=st.blind, events=list(st.events)))
+            continue
+        d = decide(r.verdicts, decide_by, None)
+        st = tracker.update(d)
+        out.append(replace(r, decision=d, fused=None, alert=st.alert, blind=st.blind, events=list(st.events)))
+    return out
