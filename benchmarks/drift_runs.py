@@ -29,7 +29,8 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-RUNS = ("room-drift", "terrain-drift", "room-slow-drift", "room-hover", "room-intermittent", "room-bad-map")
+RUNS = ("room-slow-drift", "room-hover", "room-intermittent", "room-bad-map", "room-drift", "terrain-drift")
+"""In this order within each seed: a run stopped early (--stop-at) loses the first profiles' last seed last."""
 FRAMES = {"room-drift": 60, "terrain-drift": 40, "room-slow-drift": 60, "room-hover": 50, "room-intermittent": 50,
           "room-bad-map": 50}
 """Frames per run here (short, so that 3 seeds x 6 profiles fit in about 25 min on 2 busy cores)."""
