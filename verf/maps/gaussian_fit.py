@@ -99,6 +99,9 @@ class GaussianFitConfig:
     """Gaussians with opacity below this are pruned at each densification."""
     prune_scale: float = 0.5
     """Gaussians larger than this fraction of the scene extent are pruned at each densification."""
+    visible_adam: bool = False
+    """Adam updates only the Gaussians in the step's view (gsplat's visible_adam: cheaper where most are out of
+    view); False: all of them, as the reference."""
     opacity_reset_at: tuple[float, ...] = ()
     """Budget fractions at which every opacity is reset to at most 0.01 (the reference resets every 3000 of
     30000 steps; off by default: a short CPU budget does not recover from it)."""
@@ -265,9 +268,11 @@ def params_from_splats(s: GaussianSplats, sh_degree: int) -> dict[str, np.ndarra
 
 
 @njit(cache=True)
-def _adam_rows(p, g, m, v, t, lr, b1, b2, eps, c0, c1):
-    """Adam on columns [c0, c1) of (N, D) arrays with a step count per row (rows added later start afresh)."""
-    for i in range(p.shape[0]):  # serial: memory bound, and a parallel launch costs more on small maps
+def _adam_rows(p, g, m, v, t, lr, b1, b2, eps, c0, c1, rows):
+    """Adam on columns [c0, c1) of the given rows of (N, D) arrays, with a step count per row (rows added
+    later start afresh)."""
+    for r in range(rows.shape[0]):  # serial: memory bound, and a parallel launch costs more on small maps
+        i = rows[r]
         ti = t[i] + 1.0
         k1 = 1.0 / (1.0 - b1 ** ti)
         k2 = 1.0 / (1.0 - b2 ** ti)
@@ -290,17 +295,20 @@ class _Adam:
         self.t = {k: np.zeros(v.shape[0]) for k, v in self.p.items()}
         self.b1, self.b2, self.eps = betas[0], betas[1], eps
 
-    def step(self, grads: dict[str, np.ndarray], lrs: dict[str, float]) -> None:
+    def step(self, grads: dict[str, np.ndarray], lrs: dict[str, float], rows: np.ndarray | None = None) -> None:
+        """One step; ``rows``: only these Gaussians (those in view) are updated and count a step, as gsplat's
+        ``visible_adam`` (the others' gradients are zero; their moments are left as they are)."""
         for k, g in grads.items():
             n = self.p[k].shape[0]
+            r = np.arange(n) if rows is None else np.asarray(rows, np.int64)
             p2, m2, v2 = (a.reshape(n, -1) for a in (self.p[k], self.m[k], self.v[k]))
             g2 = np.ascontiguousarray(g).reshape(n, -1)
             if k == "sh":  # DC and the rest at their own rates
-                _adam_rows(p2, g2, m2, v2, self.t[k], lrs["sh_dc"], self.b1, self.b2, self.eps, 0, 3)
-                _adam_rows(p2, g2, m2, v2, self.t[k], lrs["sh_rest"], self.b1, self.b2, self.eps, 3, p2.shape[1])
+                _adam_rows(p2, g2, m2, v2, self.t[k], lrs["sh_dc"], self.b1, self.b2, self.eps, 0, 3, r)
+                _adam_rows(p2, g2, m2, v2, self.t[k], lrs["sh_rest"], self.b1, self.b2, self.eps, 3, p2.shape[1], r)
             else:
-                _adam_rows(p2, g2, m2, v2, self.t[k], lrs[k], self.b1, self.b2, self.eps, 0, p2.shape[1])
-            self.t[k] += 1.0
+                _adam_rows(p2, g2, m2, v2, self.t[k], lrs[k], self.b1, self.b2, self.eps, 0, p2.shape[1], r)
+            self.t[k][r] += 1.0
 
     def keep(self, mask: np.ndarray) -> None:
         for d in (self.p, self.m, self.v, self.t):
@@ -503,7 +511,8 @@ def fit_gaussians(dataset: PosedImages, config: GaussianFitConfig, out_path: str
                 lr_m = extent * config.lr_means * (config.lr_means_final / config.lr_means) ** min(frac, 1.0)
                 adam.step(dict(means=gm, quats=gq, log_scales=gl, logits=go, sh=gs),
                           dict(means=lr_m, quats=config.lr_quats, log_scales=config.lr_scales,
-                               logits=config.lr_opacity, sh_dc=config.lr_sh_dc, sh_rest=config.lr_sh_rest))
+                               logits=config.lr_opacity, sh_dc=config.lr_sh_dc, sh_rest=config.lr_sh_rest),
+                          rows=np.flatnonzero(out.visible) if config.visible_adam else None)
                 history.append(loss)
                 mses.append(float(np.mean(diff * diff)))
                 step += 1
