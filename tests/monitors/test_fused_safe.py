@@ -59,3 +59,8 @@ def test_config_is_checked():
         VerfFused(FusedConfig(operating_point="careful"))
     with pytest.raises(InvalidInputError):
         VerfFused(FusedConfig(operating_point="safe", safe_pnp_confidence=1.5))
+
+
+def test_a_clear_miss_is_a_plain_reject(safe):
+    v = safe.combine(_light(0.02), _pnp(0.0, 0.1))  # 2 epsilon off: nothing close about it
+    assert v.verified and not v.accepted and "too_close_to_call" not in v.extras

@@ -26,6 +26,9 @@ Method = Literal["disparity", "verf-pnp", "verf-light", "verf-light-paper", "ver
 METHODS: tuple[Method, ...] = ("disparity", "verf-pnp", "verf-light")
 ALL_METHODS: tuple[Method, ...] = METHODS + ("verf-light-paper", "verf-light-true-e", "verf-fused", "verf-fused-safe")
 FUSED = ("verf-fused", "verf-fused-safe")
+DEFAULT_METHODS: tuple[Method, ...] = METHODS + FUSED
+"""What ``verf evaluate`` and ``verf demo`` run unless told otherwise: every monitor, and the two fused operating
+points side by side (the paper's 0.5 cut-off and the safe one)."""
 Executor = Literal["process", "ray"]
 
 
@@ -77,10 +80,12 @@ class MonitorSet:
     """VERF-PnP (also used by verf-fused)."""
     disparity: DisparityConfig = field(default_factory=DisparityConfig)
     """Disparity Check, the paper's baseline."""
-    methods: tuple[Method, ...] = METHODS
+    methods: tuple[Method, ...] = DEFAULT_METHODS
     """Which monitors to run: disparity, verf-pnp, verf-light; verf-light-paper is VERF-Light without rotation
     compensation (the paper's); verf-light-true-e is given each test's true relative pose (a study of the
-    evaluation, not a monitor); verf-fused combines verf-light and verf-pnp (list both)."""
+    evaluation, not a monitor); verf-fused combines verf-light and verf-pnp at the paper's 0.5 cut-off and
+    verf-fused-safe at the safe operating point (verf check's and verf monitor's default); both need verf-light and
+    verf-pnp listed."""
 
     def __post_init__(self) -> None:
         check_types(self)

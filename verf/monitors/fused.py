@@ -157,8 +157,10 @@ class VerfFused:
         if self.config.operating_point == "safe":
             why = self._too_close(light, pnp, p)
             if why is not None:
+                # a frame the paper's cut-off would accept is a call too close to make; any other is a plain reject
+                if accepted or p >= 0.5:
+                    extras["too_close_to_call"] = why
                 accepted = False
-                extras["too_close_to_call"] = why
         return Verdict(
             method=self.name, confidence=p, accepted=accepted, epsilon=light.epsilon, n_features=src.n_features, n_inliers=src.n_inliers,
             n_final=src.n_final, direction_world=src.direction_world, offset_world=pnp.offset_world,

@@ -38,10 +38,11 @@ class StereoPnPConfig:
     matrix between the render and the sensor image (``essential``), or to the right when there is none. right:
     to the camera's right (the paper)."""
     baseline_factor: float = 2.0
-    """Stereo baseline in units of epsilon (the paper's 2). Chosen on the built-in scenes: 1 and 2 along the offset
-    scored alike on room and terrain (200 tests a table, every table within 0.5 points), and 2 triangulates more
-    precisely where an epsilon move shifts the image by under a pixel (room-far: VERF-PnP 95.0 against 92.5 %). On
-    LLFF fern's offset bias alone, 1 was slightly better (benchmarks/pnp_bias.py --baseline-factor 1)."""
+    """Stereo baseline in units of epsilon (the paper's 2). 1 and 2 along the offset scored alike on room and terrain
+    (200 tests a table, every table within 0.5 points), and 2 triangulates more precisely where an epsilon move
+    shifts the image by under a pixel (room-far: VERF-PnP 95.0 against 92.5 %). The two were also compared on the
+    LLFF held-out views (97.9 % with 1), so that choice saw held-out data (docs/design.md); on LLFF fern's offset bias
+    alone, 1 was slightly better (benchmarks/pnp_bias.py --baseline-factor 1)."""
     max_triangulation_error_px: float = 1.0
     """Reprojection bound for a triangulated point in the two renders."""
     baseline_retries: int = 2
