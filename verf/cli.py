@@ -255,14 +255,16 @@ def _map_fit_command():
     """`verf map-fit`, built only when it runs: its config lives beside the fitting code, which imports torch."""
     from verf.maps.gaussian_fit import GaussianFitConfig
     from verf.maps.mpi_fit import MPIFitConfig
+    from verf.maps.rgbd_fusion import RGBDFusionConfig
 
     def map_fit(
         dataset: Annotated[Path, tyro.conf.arg(metavar="DATASET")],
         out: Annotated[Path, tyro.conf.arg(metavar="OUT")],
         /,
         fit: Annotated[MPIFitConfig, tyro.conf.arg(name="")] = MPIFitConfig(),
-        representation: Literal["auto", "mpi", "gaussians"] = "auto",
+        representation: Literal["auto", "mpi", "gaussians", "rgbd-fusion"] = "auto",
         gaussians: GaussianFitConfig = GaussianFitConfig(),
+        rgbd: RGBDFusionConfig = RGBDFusionConfig(),
         held_out: bool = True,
         resume: bool = False,
     ) -> int:
@@ -275,9 +277,14 @@ def _map_fit_command():
         ds = load_dataset(dataset)
         train = ds.train_indices() if held_out else list(range(len(ds.world_from_cam)))
         if representation == "auto":
-            representation, why = choose_representation(ds, train)
+            representation, why = ("rgbd-fusion", "the dataset has depth images") if ds.depths is not None \
+                else choose_representation(ds, train)
             print(f"representation: {representation} ({why})", file=sys.stderr)
-        if representation == "gaussians":
+        if representation == "rgbd-fusion":
+            from verf.maps.rgbd_fusion import fuse_rgbd
+
+            fuse_rgbd(ds, rgbd, out, train_indices=train)
+        elif representation == "gaussians":
             if out.suffix.lower() != ".ply":
                 print(f"verf: note: {out} gets an INRIA 3DGS .ply (verf reads it by its content)", file=sys.stderr)
             fit_gaussians(ds, dataclasses.replace(gaussians, minutes=fit.minutes, steps=fit.steps), out,
@@ -297,11 +304,12 @@ def _map_fit_command():
 _MAP_FIT_DOC = """Fit a learned map (a multiplane image, or 3D Gaussians) to posed photos and save it as one file.
 
     Args:
-        dataset: An LLFF scene folder, a NeX scene folder, a COLMAP model, or a transforms.json (or its folder).
+        dataset: An LLFF scene folder, a NeX scene folder, a COLMAP model, a TUM RGB-D folder, or a transforms.json (or its folder).
         out: The map file to write (.pt for an MPI, .ply for Gaussians); written atomically, so an interrupt leaves the last checkpoint.
         fit: How the MPI is built and fitted; --minutes and --steps are the budget of either representation.
-        representation: mpi (forward-facing captures), gaussians (an INRIA 3DGS .ply, fitted on the CPU), or auto: chosen from the capture's geometry (MPI when the cameras' optical axes lie within 30 deg of their mean and the dataset has near/far bounds), saying which and why.
+        representation: mpi (forward-facing captures), gaussians (an INRIA 3DGS .ply, fitted on the CPU), rgbd-fusion (an INRIA 3DGS .ply fused from an RGB-D run's depth and poses, colours fitted to the photos; minutes on the CPU), or auto: rgbd-fusion when the dataset has depth images, else chosen from the capture's geometry (MPI when the cameras' optical axes lie within 30 deg of their mean and the dataset has near/far bounds), saying which and why.
         gaussians: How the 3D Gaussians are initialised and fitted (with --representation gaussians).
+        rgbd: How depth is fused into Gaussians (with --representation rgbd-fusion).
         held_out: Keep every 8th view out of training (the protocol's held-out sensor views).
         resume: Continue from an existing file at OUT.
     """
