@@ -56,7 +56,7 @@ def run(args) -> None:
 
 
 def collect(args) -> None:
-    from verf.evaluation.provenance import EVALUATION, input_provenance, write_results
+    from verf.evaluation.provenance import input_provenance, loaded_sources, write_results
     from verf.evaluation.report import summarise_rows
     from verf.evaluation.runner import TestResult
 
@@ -78,7 +78,8 @@ def collect(args) -> None:
     out = {"command": "python benchmarks/bad_maps.py run SOURCE... && python benchmarks/bad_maps.py collect",
            "note": "seed 0, 200 tests per variant; reliability bounds chosen on seed 1 (map_reliability.json)",
            "sources": sources}
-    write_results(RESULTS / "bad_maps.json", out, (*EVALUATION, *DEPENDS), script=__file__,
+    # this process's own code (the summary of the rows) and, through the inputs, each run's code
+    write_results(RESULTS / "bad_maps.json", out, (*loaded_sources(), *DEPENDS), script=__file__,
                   inputs=[input_provenance(f) for f in folders])
     _figure(sources, RESULTS / "figures" / "bad_maps.png")
     print(f"wrote {RESULTS / 'bad_maps.json'} ({len(sources)} sources)")

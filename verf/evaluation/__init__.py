@@ -47,14 +47,14 @@ def evaluate(source: EvalSource, config: EvaluateConfig, out: str | Path, comman
     """Run the protocol on a source and write the run folder ``out``. Returns what results.json holds: the
     summary per variant, with its rows (``TestResult.to_jsonable``), and the code it ran on (``provenance``,
     verf/evaluation/provenance.py); paths inside the repository are written relative to it."""
-    from verf.evaluation.provenance import EVALUATION, provenance, relative_paths
+    from verf.evaluation.provenance import loaded_sources, provenance, relative_paths
     from verf.evaluation.report import (
         plot_confidence, plot_correction, plot_precision_coverage, run_folder, short_units, summarise_rows, table_markdown,
         table_text, write_csv, write_json,
     )
 
     results: dict = {"command": command, "source": source.describe(), "machine": machine_info(),
-                     "config": asdict(config), "variants": {}, "provenance": provenance(EVALUATION)}
+                     "config": asdict(config), "variants": {}}
     t0 = time.time()
     with run_folder(out, overwrite=overwrite) as tmp:
         (tmp / "figures").mkdir()
@@ -74,6 +74,12 @@ def evaluate(source: EvalSource, config: EvaluateConfig, out: str | Path, comman
                                             "table_text": table_text(summary), "methods": list(config.monitors.methods),
                                             "rows": [r.to_jsonable() for r in rows], "has_correction_figure": has_corr}
         results["wall_seconds"] = time.time() - t0
+        # the code the run could have run: every verf module imported here (the workers import the same ones), and
+        # the splat kernel, which a Gaussian map's render imports only in the workers
+        deps = loaded_sources()
+        if "verf/maps/gaussians.py" in deps:
+            deps.append("verf/maps/_splat_kernel.py")
+        results["provenance"] = provenance(sorted(set(deps)))
         results = relative_paths(results)
         write_json(results, tmp / "results.json")
         (tmp / "report.md").write_text(report_markdown(results))

@@ -198,6 +198,30 @@ def relative_paths(obj, root: Path = REPO):
     return walk(obj)
 
 
+def loaded_sources(package: str = "verf", root: Path = REPO) -> list[str]:
+    """Repo-relative files of every module of ``package`` imported in this process, and the data files beside them
+    (the shipped fusion calibration): the code a run in this process could have run. More precise than a folder's
+    glob for a result measured at the end of a run: a module added to the package later, and never imported by the
+    run, does not make the result stale."""
+    import sys
+
+    root_r = root.resolve()
+    out: set[str] = set()
+    for name, mod in list(sys.modules.items()):
+        if name != package and not name.startswith(package + "."):
+            continue
+        f = getattr(mod, "__file__", None)
+        if not f:
+            continue
+        try:
+            path = Path(f).resolve()
+            out.add(path.relative_to(root_r).as_posix())
+            out.update(q.relative_to(root_r).as_posix() for q in path.parent.glob("*.json"))
+        except ValueError:  # installed outside the repository: nothing of ours to hash
+            continue
+    return sorted(out)
+
+
 def input_provenance(run_folder: str | os.PathLike) -> dict | None:
     """The provenance record of a run folder's ``results.json`` (``verf evaluate``), None if it has none."""
     p = Path(run_folder) / "results.json"
@@ -296,5 +320,5 @@ def check_results(results_dir: str | os.PathLike, root: Path = REPO, skip: Seque
 
 
 __all__ = ["REPO", "CORE", "FLOW", "GEOMETRY", "MAPS", "SCENES", "MONITORS", "EVALUATION", "MONITORING", "ALL_CODE",
-           "TESTS", "source_files", "source_hash", "source_digest", "git_state", "provenance", "relative_paths", "stamp",
+           "TESTS", "loaded_sources", "source_files", "source_hash", "source_digest", "git_state", "provenance", "relative_paths", "stamp",
            "write_results", "input_provenance", "check_results", "check_file", "Problem"]
