@@ -99,6 +99,7 @@ POSES = ("tests/test_poses.py",)
 COLMAP = ("tests/datasets/test_colmap.py", "-m", "not slow")
 TUM_RGBD = ("tests/datasets/test_tum_rgbd.py", "-m", "not slow")
 LOADERS = k("tests/datasets/test_loaders.py", "not real_fox")
+DRIFT = k("tests/monitoring/test_drift_profiles.py", "hand_made or missed_span or blind_time or faulty or spread")
 
 # This check's tests.
 N_FUSED = "tests/monitors/test_fused_mutants.py"
@@ -107,6 +108,7 @@ N_MON = "tests/monitors/test_monitors_mutants.py"
 N_ALERTS = "tests/monitoring/test_alerts_mutants.py"
 N_POSES = "tests/test_poses_mutants.py"
 N_METRICS = "tests/evaluation/test_metrics_mutants.py"
+N_SPLAT = "tests/maps/test_splat_kernel_mutants.py"
 
 MUTATIONS = [
     # ---- metrics (issue 8)
@@ -374,6 +376,13 @@ MUTATIONS = [
     M("bar-delay-strict", "scoring", SC, 'and first["detection_delay_frames"] <= max_delay),',
       'and first["detection_delay_frames"] < max_delay),', "an alert 3 frames after the crossing fails the bar",
       ALERTS, (N_ALERTS,)),
+    M("blind-span-lag-ignored", "scoring", SC, "after_lag = blind[a + lag:b]", "after_lag = blind[a:b]",
+      "an unverifiable span's blind fraction counts the frames the blind rule needs", DRIFT),
+    M("blind-outside-counts-all", "scoring", SC, '"frames_blind_outside_unverifiable": int(np.sum(blind & ~expected)),',
+      '"frames_blind_outside_unverifiable": int(blind.sum()),', "blind frames inside unverifiable spans counted as "
+      "outside", DRIFT),
+    M("headline-alert-share-all-frames", "scoring", SC, "100.0 * float(np.sum(alert & bad)) / int(bad.sum())",
+      "100.0 * float(np.sum(alert)) / int(bad.sum())", "alert share over epsilon counts alerts on good frames", DRIFT),
     # ---- the splat kernel: projection and compositing
     M("splat-camera-centre-sign", "splat", SK, "ccx = -(R00 * t0 + R10 * t1 + R20 * t2)", "ccx = (R00 * t0 + R10 * t1 + R20 * t2)",
       "view direction for SH from a wrong camera centre", SPLAT),
@@ -388,10 +397,11 @@ MUTATIONS = [
     M("splat-quaternion-entry", "splat", SK, "m01 = 2.0 * (qx * qy - qw * qz) * sy", "m01 = 2.0 * (qx * qy + qw * qz) * sy",
       "one rotation-matrix entry of the quaternion transposed", SPLAT),
     M("splat-box-axes", "splat", SK, "rx = SIGMA_EXTENT * math.sqrt(c00)", "rx = SIGMA_EXTENT * math.sqrt(c11)",
-      "pixel box's x radius from the y variance", SPLAT),
+      "pixel box's x radius from the y variance", SPLAT, (N_SPLAT,)),
     M("splat-no-near-cull", "splat", SK, "if not (z > near and z < far):", "if not (z < far):",
       "Gaussians behind the camera are drawn", SPLAT),
-    M("splat-alpha-max-one", "splat", SK, "ALPHA_MAX = 0.99", "ALPHA_MAX = 1.0", "no 0.99 opacity clamp", SPLAT),
+    M("splat-alpha-max-one", "splat", SK, "ALPHA_MAX = 0.99", "ALPHA_MAX = 1.0", "no 0.99 opacity clamp", SPLAT,
+      (N_SPLAT,)),
     M("splat-weight-without-transmittance", "splat", SK, "w = alpha * Ti\n                acc[i, 0]",
       "w = alpha\n                acc[i, 0]", "compositing weight ignores what is in front", SPLAT),
     M("splat-depth-unweighted", "splat", SK, "acc[i, 3] += w * z", "acc[i, 3] += w", "depth accumulates weights, not depths",
