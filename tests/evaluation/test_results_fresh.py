@@ -142,7 +142,10 @@ def test_verf_evaluate_records_its_code_and_repo_relative_paths(tiny_scene, tmp_
                             monitors=MonitorSet(methods=("verf-light",)))
     evaluate(SceneSource(tiny_scene), config, out, command=f"verf evaluate {REPO}/runs/x --scene tiny", progress=False)
     data = json.loads((out / "results.json").read_text())
-    assert data["provenance"]["depends_on"] == list(EVALUATION)
-    assert data["provenance"]["source_sha256"] == source_hash(EVALUATION)
+    deps = data["provenance"]["depends_on"]  # the modules the run imported, and the data beside them
+    assert {"verf/monitors/light.py", "verf/monitors/reliability.py", "verf/maps/mesh.py", "verf/flow/classical.py",
+            "verf/monitors/fused_calibration.json", "verf/evaluation/runner.py"} <= set(deps)
+    assert not any(d.startswith("tests/") or d.endswith(("__pycache__", ".pyc")) for d in deps)
+    assert data["provenance"]["source_sha256"] == source_hash(deps)
     assert data["command"] == "verf evaluate runs/x --scene tiny"  # inside the repository: relative
     assert check_file(out / "results.json") == []
