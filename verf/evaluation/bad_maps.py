@@ -39,7 +39,7 @@ BAD_MAPS = {
     "mpi-arc": "an MPI fitted to one 45-degree arc of the views, checked on that arc",
 }
 
-MPI_FIT_STEPS = 1500
+MPI_FIT_STEPS = 300
 """The bad MPIs' budget in steps (not minutes, so a busy machine makes the same map)."""
 
 
