@@ -595,7 +595,7 @@ def still_current(row: dict, m: Mutation | None, then: dict, now: dict) -> str |
     """Why a row of an earlier run does not hold for the code now, or None when it does. then, now: path -> hash."""
     if m is None:
         return "the mutation is no longer in the list"
-    if (row.get("old"), row.get("new"), row.get("file"), row.get("tests"), row.get("new_tests")) != \
+    if (row.get("original"), row.get("replacement"), row.get("file"), row.get("tests"), row.get("new_tests")) != \
             (m.old, m.new, m.path, list(m.tests), list(m.new_tests)):
         return "its definition changed"
     tests = set(test_files(tuple(row.get("tests") or ())) + test_files(tuple(row.get("new_tests") or ())))
@@ -696,7 +696,7 @@ def main() -> None:
     def run_one(m: Mutation, deselect: list[str]) -> dict:
         path = work / m.path
         original = path.read_text()
-        row = {"name": m.name, "area": m.area, "file": m.path, "what": m.why, "old": m.old, "new": m.new,
+        row = {"name": m.name, "area": m.area, "file": m.path, "what": m.why, "original": m.old, "replacement": m.new,
                "tests": list(m.tests), "new_tests": list(m.new_tests), "commit": commit, "status": "applied"}
         try:
             path.write_text(original.replace(m.old, m.new))
@@ -730,6 +730,7 @@ def main() -> None:
             f" ({row[w].get('seconds', 0)} s)" for w in ("existing", "new")), flush=True)
 
     # A kill counts only if the test that made it passes on the unmutated copy: run every killer once, clean.
+    failing_clean: set[str] = set()
     for attempt in range(3):
         killers = sorted({r[w]["first_failure"][0] for r in results for w in ("existing", "new")
                           if r.get(w, {}).get("killed") and r[w].get("first_failure")})
@@ -741,10 +742,11 @@ def main() -> None:
               + (f": {sorted(bad)}" if bad else ""), flush=True)
         if not bad:
             break
+        failing_clean |= bad
         for i, r in enumerate(results):
             if any(r[w].get("first_failure", [None])[0] in bad for w in ("existing", "new") if r[w].get("killed")):
-                results[i] = run_one(known[r["name"]], sorted(bad))
-                results[i]["deselected_failing_on_clean_copy"] = sorted(bad)
+                results[i] = run_one(known[r["name"]], sorted(failing_clean))
+                results[i]["deselected_failing_on_clean_copy"] = sorted(failing_clean)
                 print(f"  {r['name']} again without them: existing {results[i]['existing']['killed']}, "
                       f"new {results[i]['new']['killed']}", flush=True)
     summary = write(results, done=True)
