@@ -552,6 +552,13 @@ def check(results: Path = RESULTS, root: Path = REPO) -> int:
     problems = check_results(results, root)
     for pr in problems:
         print(pr)
+    readme = root / "README.md"
+    if results == RESULTS and readme.is_file() and README_START in readme.read_text():
+        shown = readme.read_text().split(README_START, 1)[1].split(README_END, 1)[0].strip("\n")
+        if shown != "\n".join(readme_table()):
+            print("README.md: its results table differs from benchmarks/results/bad_maps.json; run "
+                  "python benchmarks/summarise.py")
+            problems.append("README")
     n = len(list(p for p in results.rglob("*.json") if "archive" not in p.relative_to(results).parts[:-1]))
     if problems:
         print(f"{len(problems)} problem(s) in {n} results file(s) under {results}: regenerate them with the commands "
@@ -620,6 +627,48 @@ def map_reliability_sections() -> list[str]:
         if (RESULTS / "figures" / "bad_maps.png").is_file():
             out += ["![false-accept rate and coverage against held-out PSNR](results/figures/bad_maps.png)", ""]
     return out
+
+
+README = REPO / "README.md"
+README_START = "<!-- RESULTS TABLE: written by benchmarks/summarise.py from benchmarks/results/bad_maps.json -->"
+README_END = "<!-- END RESULTS TABLE -->"
+
+
+def readme_table() -> list[str]:
+    """The README's one table: every verf monitor's accuracy and verf-fused-safe's false accepts, per source."""
+    bm = load("bad_maps.json")
+    if not bm:
+        return ["(no current results: run benchmarks/bad_maps.py)"]
+    rows = []
+    for src in sorted(bm["sources"], key=lambda x: (x["kind"] != "good", x["source"])):
+        for variant in ("translation", "rotation"):
+            q = src["variants"].get(variant)
+            if not q:
+                continue
+            safe = q["verf-fused-safe"]
+            worst = [q[m]["worst_accepted"] for m in ("verf-pnp", "verf-light", "verf-fused", "verf-fused-safe")
+                     if q[m]["worst_accepted"] is not None]
+            name = src["source"] + (" *test*" if src["source"] in TEST_SCENES else "")
+            rows.append([f"{name}, {src['kind']} map ({src['heldout_psnr']:.1f} dB)", variant,
+                         *(f"{100 * q[m]['accuracy']:.1f} {_ci(q[m]['accuracy_ci'])}" for m in
+                           ("verf-pnp", "verf-light", "verf-fused", "verf-fused-safe")),
+                         f"{100 * safe['false_accept_rate']:.1f} {_ci(safe['false_accept_rate_ci'])}",
+                         f"{100 * safe['coverage']:.0f}", f"{max(worst):.2f}" if worst else "none"])
+    n = bm["sources"][0]["variants"]["translation"]["verf-pnp"]["tests"] if bm["sources"] else 0
+    return ([f"Accuracy in %, [Wilson 95 % interval], {n} tests per row, seed 0 (benchmarks/bad_maps.py; every "
+             "other metric in [benchmarks/RESULTS.md](benchmarks/RESULTS.md)):", ""]
+            + table(["source (map, its PSNR against the photos)", "variant", "VERF-PnP", "VERF-Light", "verf-fused",
+                     "verf-fused-safe", "safe: false accepts %", "safe: coverage %",
+                     "largest error accepted (epsilon)"], rows))
+
+
+def write_readme_table(readme: Path = README) -> None:
+    text = readme.read_text()
+    if README_START not in text or README_END not in text:
+        return
+    head, rest = text.split(README_START, 1)
+    _, tail = rest.split(README_END, 1)
+    readme.write_text(head + README_START + "\n" + "\n".join(readme_table()) + "\n" + README_END + tail)
 
 
 def main() -> None:
@@ -697,6 +746,7 @@ def main() -> None:
     out += mpi_check_time()
     out += archive_section()
     (HERE / "RESULTS.md").write_text("\n".join(out))
+    write_readme_table()
     print(f"wrote {HERE / 'RESULTS.md'}")
 
 
