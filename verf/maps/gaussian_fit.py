@@ -109,6 +109,11 @@ class GaussianFitConfig:
     """Colour behind the Gaussians while fitting (RGB in [0, 1])."""
     init_opacity: float = 0.1
     """Opacity of the initial Gaussians."""
+    init_scale: float = 0.4
+    """Multiplies the initial scales (the mean distance to the 3 nearest neighbours; the reference: 1): smaller
+    Gaussians make the steps cheaper on a CPU (a step costs about the sum of the Gaussians' pixel footprints).
+    3-minute fits, 1 vs 0.4: fox at 135x240 21.2-21.6 vs 21.9 dB held-out (about 400 vs 710 steps), fern at
+    504x378 (4 vs 3 minutes) 18.7 vs 20.3 dB."""
     near: float = 0.01
     """Gaussians nearer than this camera depth are culled."""
     threads: int = 2
@@ -241,7 +246,7 @@ def init_params(points: np.ndarray, colours: np.ndarray | None, config: Gaussian
     rgb = np.full((n, 3), 0.5) if colours is None else np.clip(np.asarray(colours, np.float64), 0.0, 1.0)
     sh = np.zeros((n, k, 3))
     sh[:, 0] = (rgb - 0.5) / SH_C0
-    s = nn_scales(points)
+    s = nn_scales(points) * config.init_scale
     logit = math.log(config.init_opacity / (1 - config.init_opacity))
     p = dict(means=np.asarray(points, np.float64), quats=np.tile([1.0, 0.0, 0.0, 0.0], (n, 1)),
              log_scales=np.repeat(np.log(s)[:, None], 3, axis=1), logits=np.full(n, logit), sh=sh)
