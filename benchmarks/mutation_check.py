@@ -659,6 +659,7 @@ def main() -> None:
                 sys.exit(f"cannot keep the earlier row {row['name']} ({why}); run it again (--only) or run all")
             kept.append(row)
     t_start = time.perf_counter()
+    verification: dict = {"killing_tests_rerun_clean": 0, "failing_on_clean_copy": []}
 
     def write(results: list[dict], done: bool) -> dict:
         rows = sorted(kept + results, key=lambda r: [m.name for m in MUTATIONS].index(r["name"]))
@@ -685,6 +686,7 @@ def main() -> None:
                     "new: this check's tests (tests/**/test_*_mutants.py), run only where the existing ones did not "
                     "kill; a kill counts only if the killing test passes on the unmutated copy"),
             "summary": summary,
+            "clean_rerun": verification,
             "mutations": rows,
             "provenance": prov,
         }
@@ -734,10 +736,17 @@ def main() -> None:
     for attempt in range(3):
         killers = sorted({r[w]["first_failure"][0] for r in results for w in ("existing", "new")
                           if r.get(w, {}).get("killed") and r[w].get("first_failure")})
+        killers = [t for t in killers if (work / t.split("::", 1)[0]).is_file()]  # a collection error names a module
         if not killers:
             break
         clean = run_pytest(work, tuple(killers), [], 4 * args.timeout, stop_first=False)
+        if clean["tests_run"] < len(killers):
+            print(f"WARNING: the clean rerun ran {clean['tests_run']} of {len(killers)} killing tests (rc {clean['rc']}):"
+                  f" {clean['tail'][-500:]}", flush=True)
         bad = set(clean["failed"]) & set(killers)
+        verification["killing_tests_rerun_clean"] = len(killers)
+        verification["seconds"] = round(verification.get("seconds", 0.0) + clean["seconds"], 1)
+        verification["failing_on_clean_copy"] = sorted(failing_clean | bad)
         print(f"clean copy: {len(killers)} killing test(s) rerun, {len(bad)} fail there too"
               + (f": {sorted(bad)}" if bad else ""), flush=True)
         if not bad:
