@@ -18,8 +18,9 @@ the gate only turns both monitors' verdicts into "cannot verify" together, and v
 The rule it applies, over bounds on a grid: keep those under which no bad-map source has an accepted estimate
 at 1.25 epsilon or more (VERF-PnP, VERF-Light, verf-fused) and the good maps lose at most 1 % of their
 verified tests (2 % in any one source); of those, take the one that leaves the fewest false accepts on the
-bad maps (all three monitors), then the one that loses the fewest good-map tests. A bound that only just
-separates the development maps would not hold on maps nobody tuned on, so the strictest affordable one wins.
+bad maps (all three monitors), then the one that refuses the most bad-map tests, then the one that loses the
+fewest good-map tests. A bound that only just separates the development maps would not hold on maps nobody
+tuned on, so the strictest one the good maps can afford wins.
 """
 
 from __future__ import annotations
@@ -115,11 +116,12 @@ def choose(args) -> None:
     best = None
     for combo in itertools.product(*GRID.values()):
         bounds = dict(zip(GRID, combo))
-        ok, lost, total, bad_fa = True, 0, 0, 0
+        ok, lost, total, bad_fa, bad_refused = True, 0, 0, 0, 0
         for (name, variant), (kind, rows) in data.items():
             refused = _refused(_signals(rows), bounds)
             err = np.array([r.error_over_epsilon for r in rows])
             if kind == "bad":
+                bad_refused += int(refused.sum())
                 for m in GATED:
                     acc = np.array([r.methods[m].accepted for r in rows]) & ~refused
                     ok &= not np.any(acc & (err >= 1.25))
@@ -131,8 +133,8 @@ def choose(args) -> None:
                 lost += n_lost
                 total += int(ver.sum())
         ok &= lost <= 0.01 * max(total, 1)
-        if ok and (best is None or (bad_fa, lost) < (best[3], best[1])):
-            best = (bounds, lost, total, bad_fa)
+        if ok and (best is None or (bad_fa, -bad_refused, lost) < (best[3], -best[4], best[1])):
+            best = (bounds, lost, total, bad_fa, bad_refused)
     table = []
     bounds = best[0] if best else {k: None for k in GRID}
     for (name, variant), (kind, rows) in sorted(data.items()):
@@ -157,7 +159,8 @@ def choose(args) -> None:
     out = {"command": "python " + " ".join(sys.argv), "grid": GRID, "chosen_bounds": bounds,
            "good_map_verified_tests_lost": None if best is None else best[1],
            "good_map_verified_tests": None if best is None else best[2],
-           "bad_map_false_accepts_left": None if best is None else best[3], "sources": table}
+           "bad_map_false_accepts_left": None if best is None else best[3],
+           "bad_map_tests_refused": None if best is None else best[4], "sources": table}
     from verf.evaluation.provenance import EVALUATION, input_provenance, write_results
 
     # current while this code and the code of the run folders it was chosen on are
