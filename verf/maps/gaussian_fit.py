@@ -21,6 +21,13 @@ Every ``checkpoint_every_s`` the map is written atomically (the INRIA ``.ply`` a
 state beside it in ``OUT.fit.pt``), so an interrupted fit leaves the last good file, and ``resume``
 continues it. The held-out views (index % 8 == 0) are never trained on; the views used are recorded in
 ``OUT.fit.json``.
+
+Measured (2 shared, heavily loaded cores, 3-minute fits, held-out PSNR over the views with index % 8 == 0):
+the fox (instant-ngp, 50 of its 67 frames on disk, no 3D points: random init) at 135x240, 712 steps,
+64k Gaussians: 21.9 dB (21.5 dB rendered at 270x480); fern (LLFF, random init within its near/far
+bounds) at 504x378, 252 steps: 20.3 dB, well below the MPI's 24.4 dB in 2 minutes (module
+:mod:`verf.maps.mpi_fit`): on a forward-facing capture without 3D points the MPI is the better map, which
+is what ``--representation auto`` picks.
 """
 
 from __future__ import annotations
