@@ -24,7 +24,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=60)
     ap.add_argument("--threads", type=int, default=1, help="OpenCV threads (cv2.setNumThreads)")
     ap.add_argument("--fast-flow", action="store_true", help="FlowSettings.cheaper() (s6g8-fast in "
-                    "benchmarks/flow_settings_ab.py) instead of the default")
+                    "benchmarks/studies/flow_settings_ab.py) instead of the default")
     ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "latency.json")
     args = ap.parse_args()
     cv2.setNumThreads(args.threads)

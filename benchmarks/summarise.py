@@ -175,7 +175,7 @@ def round_two() -> list[str]:
                 "![ply](results/gaussians_real_point_cloud_iter7000.png)", "", "![splat](results/gaussians_real_model.png)", ""]
         diag = {tag: load(f"gaussians/diagnose_{tag}.json") for tag in ("before", "after")}
         if all(diag.values()):
-            out += ["### Why the converted splat maps checked worse, measured (benchmarks/gaussians_diagnose.py)", "",
+            out += ["### Why the converted splat maps checked worse, measured (benchmarks/studies/gaussians_diagnose.py)", "",
                     "At the scenes' true poses: dense DIS flow from the mesh-map render to the splat render at good "
                     "features (the mesh map's own flow to the sensor image beside it), photometric error, mean gradient, "
                     "and VERF-Light at the truth and at 0.7 epsilon from it (sensor images as in the protocol).", "",
@@ -271,7 +271,7 @@ def drift_runs_section(d: dict) -> list[str]:
 
 
 def mpi_check_time() -> list[str]:
-    """Full VERF-Light / VERF-PnP checks with the MPI map, renders included, one thread (benchmarks/mpi_check_time.py)."""
+    """Full VERF-Light / VERF-PnP checks with the MPI map, renders included, one thread (benchmarks/studies/mpi_check_time.py)."""
     r = load("mpi_check_time.json")
     if r is None:
         return []
@@ -365,11 +365,11 @@ def round_three() -> list[str]:
 
 
 def flow_settings_ab(ab: dict, name: str) -> list[str]:
-    """One paired A/B of flow settings (benchmarks/flow_settings_ab.py collect)."""
+    """One paired A/B of flow settings (benchmarks/studies/flow_settings_ab.py collect)."""
     out: list[str] = []
     if ab:
         out += [f"## Flow settings A/B (paired tests): {name}", "",
-                f"Command: `{ab['command']}`", "", ab.get("note") or "Runs: `benchmarks/flow_settings_ab.py run ...`.", ""]
+                f"Command: `{ab['command']}`", "", ab.get("note") or "Runs: `benchmarks/studies/flow_settings_ab.py run ...`.", ""]
         out += [f"- **{k}**: {v}" for k, v in ab["settings"].items()] + [""]
         settings = [k for k in ab["settings"] if any(k in ms for vs in ab["table"].values() for m in vs.values() for ms in m.values())]
         out += table(["source", "variant", "method", *settings],
@@ -734,7 +734,7 @@ def main() -> None:
                        f"{rt['render'][name]['median_s']:.2f} s" if rt and name in rt["render"] else "-",
                        f"{v['flow_px_median']:.2f} px", f"{v['flow_px_p90']:.2f} px"] for name, v in mq["scenes"].items()])
         out += ["", f"Mean held-out PSNR: {mq['mean_heldout_psnr']:.2f} dB. 'render (fit run)' was timed while other benchmark "
-                "jobs shared the two cores; 'render (quiet)' is `benchmarks/map_render_time.py`." if rt else "", ""]
+                "jobs shared the two cores; 'render (quiet)' is `benchmarks/studies/map_render_time.py`." if rt else "", ""]
     for name in sorted(RESULTS.glob("llff_*.json")):
         r = json.loads(name.read_text())
         out += [f"## {name.stem}", "", f"Command: `{r['command']}`  ", f"Machine: {machine_line(r['machine'])}", ""]

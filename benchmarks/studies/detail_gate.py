@@ -7,7 +7,7 @@ tests `verf evaluate` draws (same seed, same sensor images, both variants) on th
 on LLFF photos with their learned maps, and reports the distribution of the detail ratio and how
 many tests fall below the gate's bound.
 
-    .venv/bin/python benchmarks/detail_gate.py --llff fern fortress horns --n-tests 200
+    .venv/bin/python benchmarks/studies/detail_gate.py --llff fern fortress horns --n-tests 200
 """
 
 from __future__ import annotations
@@ -28,10 +28,10 @@ def main() -> None:
     ap.add_argument("--scenes", nargs="*", default=["room", "terrain"])
     ap.add_argument("--llff", nargs="*", default=["fern", "fortress", "horns"], help="maps at runs/maps/NAME.pt")
     ap.add_argument("--data", type=Path, default=Path(os.environ.get(
-        "VERF_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")))
+        "VERF_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared" / "data")))
     ap.add_argument("--n-tests", type=int, default=200)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "detail_gate.json")
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "results" / "detail_gate.json")
     args = ap.parse_args()
     cv2.setNumThreads(1)
     from verf.datasets.evaluation import photo_source
@@ -68,7 +68,7 @@ def main() -> None:
                       "median": float(np.median(r)), "below_bound": int((r < bound).sum())}
         print(label, json.dumps(out[label]), flush=True)
     from verf.evaluation.provenance import EVALUATION, write_results
-    write_results(args.out, {"command": "python benchmarks/detail_gate.py " + " ".join(sys.argv[1:]),
+    write_results(args.out, {"command": "python benchmarks/studies/detail_gate.py " + " ".join(sys.argv[1:]),
                              "machine": machine_info(), "bound": bound, "wall_s": time.time() - t0,
                              "sources": out}, EVALUATION, script=__file__, indent=1)
     print("written", args.out)

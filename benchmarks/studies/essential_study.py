@@ -8,7 +8,7 @@ default since round 4), that pose's own direction, and the true rotation. "defau
 essential matrix with poselib's default settings (rotation_from="essential"). It reports accuracy, the direction error of the test render, and the
 rotation error of E, per estimator.
 
-    .venv/bin/python benchmarks/essential_study.py ../shared/data/llff/fern runs/maps/fern.pt --n-tests 60
+    .venv/bin/python benchmarks/studies/essential_study.py ../shared/data/llff/fern runs/maps/fern.pt --n-tests 60
 """
 
 from __future__ import annotations
@@ -134,9 +134,9 @@ def main() -> None:
                          "fp": int(sum(r[name]["accepted"] and not r["label"] for r in rows)),
                          "fn": int(sum((not r[name]["accepted"]) and r["label"] for r in rows))}
         print(name, summary[name])
-    out = args.out if args.out else Path(__file__).parent / "results" / f"essential_study_{Path(args.dataset).name.replace('scene:', '')}.json"
+    out = args.out if args.out else Path(__file__).resolve().parents[1] / "results" / f"essential_study_{Path(args.dataset).name.replace('scene:', '')}.json"
     from verf.evaluation.provenance import EVALUATION, write_results
-    write_results(out, {"command": "python benchmarks/essential_study.py " + " ".join(sys.argv[1:]), "machine": machine_info(), "load": os.getloadavg(),
+    write_results(out, {"command": "python benchmarks/studies/essential_study.py " + " ".join(sys.argv[1:]), "machine": machine_info(), "load": os.getloadavg(),
         "wall_s": time.time() - t0, "summary": summary, "rows": rows}, EVALUATION, script=__file__, indent=1)
 
 

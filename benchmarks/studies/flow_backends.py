@@ -5,7 +5,7 @@ rendered depth and the known poses), at good-features-to-track points of the map
 render, between a map render at the estimate and a degraded sensor photo of the
 world; offsets of 0-2 epsilon. Plus time per 504x378 flow.
 
-    .venv/bin/python benchmarks/flow_backends.py [--pairs 40]
+    .venv/bin/python benchmarks/studies/flow_backends.py [--pairs 40]
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy as np
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--pairs", type=int, default=40, help="image pairs per scene")
-    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "flow_backends.json")
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "results" / "flow_backends.json")
     args = ap.parse_args()
     cv2.setNumThreads(1)
 
@@ -61,7 +61,7 @@ def main() -> None:
     summary = {k: {"epe_median_px": float(np.median(v["epe"])), "epe_p90_px": float(np.percentile(v["epe"], 90)),
                    "outliers_over_3px": float(np.mean(np.asarray(v["epe"]) > 3)), "median_ms": 1e3 * float(np.median(v["t"]))}
                for k, v in stats.items()}
-    out = {"command": f"python benchmarks/flow_backends.py --pairs {args.pairs}", "machine": machine_info(),
+    out = {"command": f"python benchmarks/studies/flow_backends.py --pairs {args.pairs}", "machine": machine_info(),
            "setup": "map render at the estimate -> degraded sensor photo at the truth, offsets 0-2 eps, room + terrain",
            "results": summary}
     from verf.evaluation.provenance import FLOW, SCENES, write_results

@@ -4,7 +4,7 @@ For protocol tests of a built-in scene, the exact flow from the render at the es
 sensor image (and to a render epsilon away) follows from the mesh map's depth. Each DIS setting is
 timed on one thread and scored by its endpoint error at the good features the monitors track.
 
-    .venv/bin/python benchmarks/flow_levers.py [--scene room] [--n-tests 30]
+    .venv/bin/python benchmarks/studies/flow_levers.py [--scene room] [--n-tests 30]
 """
 
 from __future__ import annotations
@@ -122,9 +122,9 @@ def main() -> None:
         print(f"{name:18s} sensor {table[name]['sensor_ms']:5.1f} ms err {table[name]['sensor_err_median_px']:.3f}/"
               f"{table[name]['sensor_err_p90_px']:.3f}  render {table[name]['render_ms']:5.1f} ms err "
               f"{table[name]['render_err_median_px']:.3f}/{table[name]['render_err_p90_px']:.3f}")
-    out = args.out or Path(__file__).parent / "results" / f"flow_levers_{args.scene}.json"
+    out = args.out or Path(__file__).resolve().parents[1] / "results" / f"flow_levers_{args.scene}.json"
     from verf.evaluation.provenance import FLOW, SCENES, write_results
-    write_results(out, {"command": f"python benchmarks/flow_levers.py --scene {args.scene} --n-tests {args.n_tests}",
+    write_results(out, {"command": f"python benchmarks/studies/flow_levers.py --scene {args.scene} --n-tests {args.n_tests}",
                         "machine": machine_info(), "load": os.getloadavg(), "settings": {k: [v[0], v[1]] for k, v in SETTINGS.items()},
                         "sparse": {k: {kk: list(vv) if isinstance(vv, tuple) else vv for kk, vv in v.items()} for k, v in SPARSE.items()},
                         "table": table}, FLOW + SCENES + ("verf/evaluation/protocol.py",), script=__file__, indent=1)

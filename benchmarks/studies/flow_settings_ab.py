@@ -5,9 +5,9 @@ map runs/maps/NAME.pt, held-out views); ``collect`` reads the run folders and wr
 per setting, source, variant and method, and the tests whose answer changed between settings, with
 their error (a flip at 0.99 epsilon is a coin toss, one at 0.5 epsilon is not).
 
-    .venv/bin/python benchmarks/flow_settings_ab.py run base room --n-tests 200 --out runs/flow_ab/base-room
+    .venv/bin/python benchmarks/studies/flow_settings_ab.py run base room --n-tests 200 --out runs/flow_ab/base-room
     (run folders are named SETTING-SOURCE; llff:fern -> base-fern)
-    .venv/bin/python benchmarks/flow_settings_ab.py collect runs/flow_ab
+    .venv/bin/python benchmarks/studies/flow_settings_ab.py collect runs/flow_ab
 
 A ``verf evaluate`` run folder made with the same flow setting as the monitors' default serves as well (same
 seed, same tests, same verdicts); the round-7 A/B (``--out benchmarks/results/flow_settings_ab_r7.json``) links
@@ -62,7 +62,7 @@ def run(setting: str, source_name: str, n_tests: int, out: Path) -> None:
         source, views = SceneSource(build_scene(source_name)), None
     t0 = time.time()
     evaluate(source, EvaluateConfig(n_tests=n_tests, seed=0, monitors=monitors), out, overwrite=True, progress=False,
-             view_indices=views, command=f"python benchmarks/flow_settings_ab.py run {setting} {source_name} --n-tests {n_tests}")
+             view_indices=views, command=f"python benchmarks/studies/flow_settings_ab.py run {setting} {source_name} --n-tests {n_tests}")
     print(f"{setting} {source_name}: {time.time() - t0:.0f} s")
 
 
@@ -97,7 +97,7 @@ def collect(folder: Path, out: Path, note: str = "") -> None:
                             flips.append({"setting": setting, "source": source, "variant": variant, "method": m,
                                           "test": int(r["test"]), "error_over_epsilon": float(r["error_over_epsilon"]),
                                           "now_right": ok_n})
-    result = {"command": f"python benchmarks/flow_settings_ab.py collect {folder}", "note": note, "machine": machine_info(),
+    result = {"command": f"python benchmarks/studies/flow_settings_ab.py collect {folder}", "note": note, "machine": machine_info(),
               "settings": SETTINGS, "table": table, "flips": flips, "pnp_offset_bias": pnp_offset_bias(runs),
               "pnp_offset_bias_definition": "(|estimated offset| - true error) / true error of VERF-PnP: median over "
                                             "the tests, and over those between 0.8 and 1.2 epsilon"}
@@ -143,7 +143,7 @@ def main() -> None:
     r.add_argument("--out", type=Path, required=True)
     c = sub.add_parser("collect")
     c.add_argument("folder", type=Path)
-    c.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "flow_settings_ab.json")
+    c.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "results" / "flow_settings_ab.json")
     c.add_argument("--note", default="", help="where the run folders came from (kept in the results file)")
     args = ap.parse_args()
     if args.cmd == "run":

@@ -1,6 +1,6 @@
 """Score verf-fused, fitted on the built-in scenes only, on run folders it never saw (LLFF photos).
 
-    .venv/bin/python benchmarks/fused_eval.py --fit runs/room runs/terrain --score runs/fern-held-out
+    .venv/bin/python benchmarks/studies/fused_eval.py --fit runs/room runs/terrain --score runs/fern-held-out
 
 Refits the calibration on the --fit folders (as `python -m verf.evaluation.fit_fusion` does, and
 writes it to the package unless --no-write), then reports on every folder: accuracy, AUROC, ECE, Brier at
@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-RESULTS = Path(__file__).parent / "results"
+RESULTS = Path(__file__).resolve().parents[1] / "results"
 
 
 def ceiling(folders: list[Path], design, rows_of) -> dict:
@@ -55,7 +55,7 @@ def main() -> None:
 
     cal = fit(args.fit, args.alpha)
     if not args.no_write:
-        (Path(__file__).resolve().parents[1] / "verf" / "monitors" / "fused_calibration.json").write_text(cal.to_json() + "\n")
+        (Path(__file__).resolve().parents[2] / "verf" / "monitors" / "fused_calibration.json").write_text(cal.to_json() + "\n")
     out = {"command": "python " + " ".join(sys.argv), "machine": machine_info(), "alpha": args.alpha,
            "calibration": json.loads(cal.to_json()), "folders": {}}
     for role, folders in (("fit", args.fit), ("score", args.score)):

@@ -19,7 +19,7 @@ through the sensor model), and measure between them:
 With ``--runs`` it also reads per-test monitor fields from evaluation runs (results.json):
 VERF-Light's median_flow_test_px and verdicts at true (inside-epsilon) estimates.
 
-    .venv/bin/python benchmarks/gaussians_diagnose.py [--scenes room terrain] [--views 12] [--tag NAME]
+    .venv/bin/python benchmarks/studies/gaussians_diagnose.py [--scenes room terrain] [--views 12] [--tag NAME]
 """
 
 from __future__ import annotations
@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
 from verf.evaluation.machine import machine_info  # noqa: E402

@@ -5,7 +5,7 @@ Copies ``runs/gs-room/results.json`` and ``runs/gs-terrain/results.json`` (made 
 ``benchmarks/results/gaussians/SCENE_splat_results.json``, adding the load average when collected
 and the per-test monitor summary of :func:`benchmarks.gaussians_diagnose.monitor_view`.
 
-    .venv/bin/python benchmarks/gaussians_tables.py [--runs runs/gs-room runs/gs-terrain]
+    .venv/bin/python benchmarks/studies/gaussians_tables.py [--runs runs/gs-room runs/gs-terrain]
 """
 
 from __future__ import annotations
@@ -16,10 +16,10 @@ import os
 import sys
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 
-from benchmarks.gaussians_diagnose import monitor_view  # noqa: E402
+from benchmarks.studies.gaussians_diagnose import monitor_view  # noqa: E402
 
 OUT = ROOT / "benchmarks" / "results" / "gaussians"
 
@@ -37,7 +37,7 @@ def main() -> int:
         d["load_when_collected"] = os.getloadavg()
         d["per_test_monitor_summary"] = monitor_view(run)
         from verf.evaluation.provenance import EVALUATION, write_results
-        write_results(OUT / f"{scene}_splat_results.json", d, EVALUATION + ("benchmarks/gaussians_diagnose.py",),
+        write_results(OUT / f"{scene}_splat_results.json", d, EVALUATION + ("benchmarks/studies/gaussians_diagnose.py",),
                       script=__file__, indent=1, inputs=[d.pop("provenance", None)])
         for variant, v in d["variants"].items():
             print(f"{scene} {variant} ({d['source'].get('map')}):\n{v['table_text']}\n")

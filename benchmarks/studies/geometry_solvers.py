@@ -5,7 +5,7 @@ Scenes like the monitor's: points 3-8 units deep, a camera offset of 0.05-0.2 un
 (so the baseline is small against depth), up to 1 deg of rotation, 0.5 px noise,
 25 % outliers. Reports the median/p90 direction error (deg) and time per solve.
 
-    .venv/bin/python benchmarks/geometry_solvers.py [--trials 300]
+    .venv/bin/python benchmarks/studies/geometry_solvers.py [--trials 300]
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import numpy as np
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--trials", type=int, default=300)
-    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "geometry_solvers.json")
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "results" / "geometry_solvers.json")
     args = ap.parse_args()
     cv2.setNumThreads(1)
 
@@ -73,7 +73,7 @@ def main() -> None:
         unit = "deg" if k.startswith("essential") else "relative offset error"
         summary[k] = {"unit": unit, "median_err": float(np.median(e)), "p90_err": float(np.percentile(e, 90)),
                       "failures": v["fail"], "median_ms": 1e3 * float(np.median(v["t"]))}
-    out = {"command": f"python benchmarks/geometry_solvers.py --trials {args.trials}", "machine": machine_info(),
+    out = {"command": f"python benchmarks/studies/geometry_solvers.py --trials {args.trials}", "machine": machine_info(),
            "setup": "300 points, depth 3-8, offset 0.05-0.2, rotation <= 1 deg, 0.5 px noise, 25 % outliers",
            "results": summary}
     from verf.evaluation.provenance import GEOMETRY, write_results

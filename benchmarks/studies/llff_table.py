@@ -6,7 +6,7 @@ Needs the learned maps from benchmarks/map_quality.py (runs/maps/<scene>.pt, fit
 on the train views only, so one map serves both protocols: `train` draws sensor images
 from the views it was fitted on, `held-out` from every 8th view it never saw).
 
-    .venv/bin/python benchmarks/llff_table.py [--n-tests 1000] [--protocols train held-out]
+    .venv/bin/python benchmarks/studies/llff_table.py [--n-tests 1000] [--protocols train held-out]
 """
 
 from __future__ import annotations
@@ -19,14 +19,14 @@ import time
 from pathlib import Path
 
 
-RESULTS = Path(__file__).parent / "results"
+RESULTS = Path(__file__).resolve().parents[1] / "results"
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", nargs="+", default=["fern", "fortress", "horns"])
     ap.add_argument("--maps", type=Path, default=Path("runs/maps"))
-    ap.add_argument("--data", type=Path, default=Path(os.environ.get("VERF_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")))
+    ap.add_argument("--data", type=Path, default=Path(os.environ.get("VERF_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared" / "data")))
     ap.add_argument("--n-tests", type=int, default=1000, help="in all, split evenly over the scenes")
     ap.add_argument("--protocols", nargs="+", default=["train", "held-out"])
     ap.add_argument("--seed", type=int, default=0)

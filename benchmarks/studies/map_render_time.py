@@ -1,6 +1,6 @@
 """Time to render one ~504x378 image with each fitted MPI map (runs/maps/<scene>.pt), one torch thread.
 
-    .venv/bin/python benchmarks/map_render_time.py [--repeats 10]
+    .venv/bin/python benchmarks/studies/map_render_time.py [--repeats 10]
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenes", nargs="+", default=["fern", "fortress", "horns"])
     ap.add_argument("--maps", type=Path, default=Path("runs/maps"))
-    ap.add_argument("--data", type=Path, default=Path(os.environ.get("VERF_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")))
+    ap.add_argument("--data", type=Path, default=Path(os.environ.get("VERF_SHARED_DATA", Path(__file__).resolve().parents[3] / "shared" / "data")))
     ap.add_argument("--repeats", type=int, default=10)
     args = ap.parse_args()
     import torch
@@ -38,9 +38,9 @@ def main() -> None:
             ts.append(time.perf_counter() - t)
         out[s] = {"median_s": float(np.median(ts)), "p95_s": float(np.percentile(ts, 95)), "size": list(ds.image_size[::-1])}
         print(f"{s}: median {out[s]['median_s']:.3f} s, p95 {out[s]['p95_s']:.3f} s")
-    res = {"command": f"python benchmarks/map_render_time.py --repeats {args.repeats}", "machine": machine_info(),
+    res = {"command": f"python benchmarks/studies/map_render_time.py --repeats {args.repeats}", "machine": machine_info(),
            "torch_threads": 1, "render": out}
-    p = Path(__file__).parent / "results" / "map_render_time.json"
+    p = Path(__file__).resolve().parents[1] / "results" / "map_render_time.json"
     from verf.evaluation.provenance import MAPS, write_results
     write_results(p, res, MAPS + ("verf/datasets",), script=__file__)
 

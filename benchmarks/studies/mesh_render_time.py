@@ -3,7 +3,7 @@
 504x378, one thread, the built-in room and terrain maps; the first call (building the Embree
 scene, loading the compiled shading loop) is reported apart.
 
-    .venv/bin/python benchmarks/mesh_render_time.py [--repeats 20]
+    .venv/bin/python benchmarks/studies/mesh_render_time.py [--repeats 20]
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-RESULTS = Path(__file__).parent / "results"
+RESULTS = Path(__file__).resolve().parents[1] / "results"
 
 
 def main() -> None:

@@ -13,7 +13,7 @@ cv2.setNumThreads(1):
 After the timing, every check is run again on the torch reference render (untimed), and the confidences and
 accept decisions are compared with the timed ones.
 
-    .venv/bin/python benchmarks/mpi_check_time.py [--map runs/maps/fern.pt] [--repeats 30]
+    .venv/bin/python benchmarks/studies/mpi_check_time.py [--map runs/maps/fern.pt] [--repeats 30]
 """
 
 from __future__ import annotations
@@ -27,7 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 
 
 class CountingMap:
@@ -59,7 +59,7 @@ def main() -> None:
     ap.add_argument("--repeats", type=int, default=30, help="protocol tests timed (each times every item once)")
     ap.add_argument("--epsilon", type=float, default=0.05, help="in the dataset's units (LLFF: 0.05, the paper's 5 cm)")
     ap.add_argument("--seed", type=int, default=11)
-    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "mpi_check_time.json")
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "results" / "mpi_check_time.json")
     args = ap.parse_args()
     if args.repeats < 20:
         ap.error("--repeats must be at least 20 (median and p95 need them)")
@@ -144,7 +144,7 @@ def main() -> None:
     result = {
         "what": "full VERF-Light / VERF-PnP checks with an MPI map at LLFF held-out views, one torch and one OpenCV "
                 "thread; 'check' is wall time around Monitor.check, renders included",
-        "command": "python benchmarks/mpi_check_time.py " + " ".join(sys.argv[1:]),
+        "command": "python benchmarks/studies/mpi_check_time.py " + " ".join(sys.argv[1:]),
         "machine": machine_info(), "torch_threads": torch.get_num_threads(), "opencv_threads": cv2.getNumThreads(),
         "loadavg_before": list(load_before), "loadavg_after": list(os.getloadavg()),
         "map": str(args.map), "map_planes": mpi.planes, "map_color_groups": mpi.color_groups,

@@ -10,7 +10,7 @@ short fits rank settings within about that much of each other by chance); otherw
 stay. Each scene's own best is reported too. The maps the
 benchmarks use are then fitted with the chosen settings on all non-held-out views.
 
-    .venv/bin/python benchmarks/mpi_settings.py --scenes fern --steps 250
+    .venv/bin/python benchmarks/studies/mpi_settings.py --scenes fern --steps 250
 """
 
 from __future__ import annotations
@@ -30,7 +30,7 @@ from verf.evaluation.machine import machine_info
 from verf.maps.mpi import load_mpi
 from verf.maps.mpi_fit import MPIFitConfig, fit_mpi, psnr
 
-sys.path.insert(0, str(Path(__file__).parent))
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from map_quality import load_scene, shared_data  # noqa: E402
 
 CANDIDATES = {
@@ -50,7 +50,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--data", type=Path, default=None)
     ap.add_argument("--margin", type=float, default=0.1, help="dB a change must gain over the defaults to be chosen")
-    ap.add_argument("--out", type=Path, default=Path(__file__).parent / "results" / "mpi_settings.json")
+    ap.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "results" / "mpi_settings.json")
     ap.add_argument("--rescore", action="store_true", help="only re-decide from the fits stored in --out")
     ap.add_argument("--update", action="store_true", help="add these scenes to the ones stored in --out")
     args = ap.parse_args()
@@ -63,7 +63,7 @@ def main() -> None:
         args.out.write_text(json.dumps(relative_paths(res), indent=1))
         return
     torch.set_num_threads(args.threads)
-    res = {"command": "python benchmarks/mpi_settings.py " + " ".join(sys.argv[1:]), "machine": machine_info(),
+    res = {"command": "python benchmarks/studies/mpi_settings.py " + " ".join(sys.argv[1:]), "machine": machine_info(),
            "protocol": "fit on views with index % 8 not in (0, 4); PSNR on index % 8 == 4; held-out views unused",
            "steps": args.steps, "scenes": {}}
     if args.update and args.out.is_file():

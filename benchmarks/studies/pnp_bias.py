@@ -19,10 +19,10 @@ over a small baseline and narrow field of view, not the flow or the map's depth.
 variant: the median relative error of the offset length, over all tests with an error above 0.3
 epsilon and within 0.8-1.2 epsilon, and the rotation error of the PnP pose.
 
-    .venv/bin/python benchmarks/pnp_bias.py ../shared/data/llff/fern runs/maps/fern.pt --n-tests 100
-    .venv/bin/python benchmarks/pnp_bias.py ../shared/data/llff/fern runs/maps/fern.pt --n-tests 100 \
+    .venv/bin/python benchmarks/studies/pnp_bias.py ../shared/data/llff/fern runs/maps/fern.pt --n-tests 100
+    .venv/bin/python benchmarks/studies/pnp_bias.py ../shared/data/llff/fern runs/maps/fern.pt --n-tests 100 \
         --partner right --baseline-factor 2 --out benchmarks/results/pnp_bias_fern_right.json
-    .venv/bin/python benchmarks/pnp_bias.py ../shared/data/llff/fern runs/maps/fern.pt --n-tests 100 \
+    .venv/bin/python benchmarks/studies/pnp_bias.py ../shared/data/llff/fern runs/maps/fern.pt --n-tests 100 \
         --sensor-views train --dis-alpha 10 --out benchmarks/results/pnp_bias_fern_train_alpha10.json
 """
 
@@ -155,9 +155,9 @@ def main() -> None:
         out[variant]["pnp_rotation_error_deg_median"] = float(np.median(rot_err)) if rot_err else None
         out[variant]["parallax_slope_median"] = float(np.median(slopes)) if slopes else None
         print(variant, json.dumps(out[variant]), flush=True)
-    path = args.out or Path(__file__).parent / "results" / f"pnp_bias_{Path(args.dataset).name}.json"
+    path = args.out or Path(__file__).resolve().parents[1] / "results" / f"pnp_bias_{Path(args.dataset).name}.json"
     from verf.evaluation.provenance import EVALUATION, write_results
-    write_results(path, {"command": "python benchmarks/pnp_bias.py " + " ".join(sys.argv[1:]),
+    write_results(path, {"command": "python benchmarks/studies/pnp_bias.py " + " ".join(sys.argv[1:]),
                          "machine": machine_info(), "stereo": repr(cfg.stereo), "flow": repr(cfg.flow), "sensor_views": args.sensor_views, "wall_s": time.time() - t0, "variants": out},
                   EVALUATION, script=__file__, indent=1)
     print("written", path)

@@ -2,7 +2,7 @@
 methods, one parameter set. Writes each run folder under runs/bench/ and the summaries
 (tables, AUROC, ECE, Brier, latency, machine, command) to benchmarks/results/scene_<name>.json.
 
-    .venv/bin/python benchmarks/scene_tables.py [--scenes room room-far terrain] [--n-tests 1000]
+    .venv/bin/python benchmarks/studies/scene_tables.py [--scenes room room-far terrain] [--n-tests 1000]
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import sys
 import time
 from pathlib import Path
 
-RESULTS = Path(__file__).parent / "results"
+RESULTS = Path(__file__).resolve().parents[1] / "results"
 
 
 def main() -> None:

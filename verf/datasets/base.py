@@ -133,7 +133,7 @@ class PosedImages:
 
     def validation_indices(self) -> np.ndarray:
         """Indices of the validation views (index % 8 == 4): a map's settings are chosen on these, with the map
-        fitted on the other training views (benchmarks/mpi_settings.py); neither train nor held-out."""
+        fitted on the other training views (benchmarks/studies/mpi_settings.py); neither train nor held-out."""
         idx = np.arange(len(self), dtype=np.int64)
         return idx[idx % HOLD_OUT_EVERY == HOLD_OUT_EVERY // 2]
 

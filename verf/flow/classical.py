@@ -38,7 +38,7 @@ class DISConfig:
     """OpenCV's Dense Inverse Search flow (Kroeger et al. 2016)."""
 
     preset: Literal["ultrafast", "fast", "medium"] = "medium"
-    """Speed/accuracy preset; 'medium' measured best for the monitor (benchmarks/flow_backends.py)."""
+    """Speed/accuracy preset; 'medium' measured best for the monitor (benchmarks/studies/flow_backends.py)."""
     finest_scale: int | None = None
     """Override the preset's finest pyramid level (0: full resolution, 1: half, 2: quarter; None keeps the
     preset's: medium 1, fast and ultrafast 2). The flow's cost and precision are set mostly here."""
@@ -54,7 +54,7 @@ class DISConfig:
     """Override the smoothness weight of the variational refinement (20 in every preset). Dense flow smooths away
     part of the parallax, and PnP explains what is missing with a rotation: on LLFF fern's training views, VERF-PnP's
     offset (median absolute relative error, translation variant, 100 tests) was 1.53 % off with 20, 1.24 % with 10
-    and 1.79 % with 40 for every flow (benchmarks/pnp_bias.py --sensor-views train --dis-alpha A)."""
+    and 1.79 % with 40 for every flow (benchmarks/studies/pnp_bias.py --sensor-views train --dis-alpha A)."""
     variational_delta: float | None = None
     """Override the colour-constancy weight of the variational refinement (5 in every preset)."""
     variational_gamma: float | None = None

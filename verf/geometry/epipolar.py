@@ -163,7 +163,7 @@ class EssentialConfig(PoselibOptions):
     """5-point essential matrix with locally optimised RANSAC (poselib)."""
 
     backend: Literal["poselib", "opencv"] = "poselib"
-    """poselib (LO-RANSAC + bundle refinement) or OpenCV USAC_ACCURATE; see benchmarks/geometry_solvers.py."""
+    """poselib (LO-RANSAC + bundle refinement) or OpenCV USAC_ACCURATE; see benchmarks/studies/geometry_solvers.py."""
     threshold_px: float = 1.0
     """Inlier threshold on the epipolar (Sampson) error, pixels; also the paper's delta."""
 

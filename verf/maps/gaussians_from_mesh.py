@@ -12,7 +12,7 @@ map's own mip rule), as a degree-0 SH colour; its in-plane standard deviation is
 neighbours overlap and an opaque surface stays opaque. The quadtree refines a cell while
 any part of it (not only its centre) is seen closely.
 
-Point-sampled colours are not enough (measured in benchmarks/gaussians_diagnose.py): under
+Point-sampled colours are not enough (measured in benchmarks/studies/gaussians_diagnose.py): under
 the reference front-to-back compositing, of two overlapping coplanar disks the one nearer
 the camera takes most of a pixel, so the image of a surface shifts away from the camera by
 a large fraction of the disk spacing (about 1.5 px at 4 px spacing: the flow from the mesh

@@ -20,7 +20,7 @@ Why an MPI (and not a radiance field) on this machine: rendering an image is
 ``D`` bilinear texture look-ups per pixel (no network, no ray marching), and
 training on random ray batches needs only the same look-ups and their gradients.
 32 planes at 504x378 render in about 0.05 s on one CPU thread
-(benchmarks/mpi_check_time.py; the torch path below took 0.2-0.27 s).
+(benchmarks/studies/mpi_check_time.py; the torch path below took 0.2-0.27 s).
 
 Rendering (pixel convention of docs/conventions.md)
 ---------------------------------------------------

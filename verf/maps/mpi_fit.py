@@ -12,7 +12,7 @@ How the defaults were chosen (2-minute fits, one CPU thread): on PSNR over the
 views with index % 8 == 0 of LLFF fern and horns, the very views later used as
 held-out sensor images, so these defaults were tuned on held-out data (short runs
 rank settings, they do not predict the 20-minute numbers). A later 250-step sweep
-on the validation split (index % 8 == 4, ``benchmarks/mpi_settings.py``) of fern
+on the validation split (index % 8 == 4, ``benchmarks/studies/mpi_settings.py``) of fern
 and horns favoured ``color_groups = 32`` by 0.31 dB and was not adopted; the maps
 in use were fitted with the defaults below. From now on map settings are chosen
 only on the validation split (index % 8 == 4) of development scenes (LLFF fern and

@@ -56,7 +56,7 @@ class FlowSettings:
         """Half the monitors' own work: DIS medium with patch stride 6 and 8 descent iterations between the render
         and the photo, DIS fast between two renders. The same summed accuracy as the default over room, terrain and
         LLFF fern, but single tables moved by up to 2 points on tests within 10 % of epsilon
-        (benchmarks/flow_settings_ab.py), so it is an option, not the default."""
+        (benchmarks/studies/flow_settings_ab.py), so it is an option, not the default."""
         return cls(backend=DISConfig(patch_stride=6, gradient_descent_iterations=8), render_backend=DISConfig("fast"))
 
 
@@ -87,7 +87,7 @@ class SensorGateConfig:
     """Fewest fine detail in the sensor image, as a fraction of the render's at the estimate (``detail``: the mean
     absolute difference to a 2 px Gaussian blur). Below: the camera is much blurrier than the map (motion blur,
     defocus), and flow on it is unreliable. Clean frames gave at least 0.61 (terrain), 0.77 (room) and 1.26 (LLFF
-    fern) over the evaluation's tests (benchmarks/detail_gate.py); 40 px of motion blur 0.19-0.56, 15 px 0.32-0.86,
+    fern) over the evaluation's tests (benchmarks/studies/detail_gate.py); 40 px of motion blur 0.19-0.56, 15 px 0.32-0.86,
     so the gate catches heavy blur, not all of it. None: no check (for a map much sharper than its camera)."""
 
     def __post_init__(self) -> None:

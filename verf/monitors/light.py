@@ -6,7 +6,7 @@
    Beyond the paper, by default R comes from the map's depth instead (the PnP pose from a
    rendered stereo pair, ``stereo.map_depth_pose``) and t is fitted for that R: over a
    small baseline an essential matrix trades a rotation for a sideways translation, and
-   that rotation was nearly all of VERF-Light's error on LLFF (benchmarks/essential_study.py).
+   that rotation was nearly all of VERF-Light's error on LLFF (benchmarks/studies/essential_study.py).
 2. Render I_test epsilon along that direction. Beyond the paper, I_test gets the
    rotation R (world_from_est * R^T), so that I_test and I_gt share one orientation and
    their points lie on the same epipolar line.
@@ -75,14 +75,14 @@ class LightConfig:
     map-depth: the PnP pose from a rendered stereo pair (``stereo``; one more render and render-to-render flow,
     solved once per frame when VERF-PnP runs too), then the direction fitted for that rotation; when PnP finds no
     pose, the essential matrix. essential: the essential matrix alone (cheaper; LLFF fern held-out, 200 tests:
-    95.0 % against 98.5 %, benchmarks/essential_study.py --depth-rotation)."""
+    95.0 % against 98.5 %, benchmarks/studies/essential_study.py --depth-rotation)."""
     stereo: StereoPnPConfig = field(default_factory=StereoPnPConfig)
     """The stereo pair and PnP solve behind rotation_from=map-depth (the same defaults as VERF-PnP's)."""
     rotation_significance: float | None = None
     """With rotation_from=essential: when set, keep the rotation of the estimated essential matrix only when it explains the points significantly
     better than no rotation, at this level (a chi-square test, ``geometry.prefer_no_rotation``); otherwise use R = I
     and the best pure translation. Over a small baseline a rotation and a sideways translation look alike, and the
-    estimated rotation is then VERF-Light's main error (benchmarks/essential_study.py). The test treats flow errors as
+    estimated rotation is then VERF-Light's main error (benchmarks/studies/essential_study.py). The test treats flow errors as
     independent; they are spatially correlated, so it still finds small spurious rotations significant (measured: 95.5
     against 95.0 % on LLFF fern held-out, no change on room), hence off by default. None: always keep it."""
     min_epsilon_shift_sigma: float = 1.0
@@ -137,7 +137,7 @@ class VerfLight(ObservingMonitor):
 
     def essential_relative_pose(self, p1: np.ndarray, p2: np.ndarray, intr: Intrinsics) -> RelativePose | None:
         """gt_from_est from the essential matrix alone, on bare points: what ``relative_pose`` gives with
-        rotation_from=essential (as an estimator for benchmarks/essential_study.py)."""
+        rotation_from=essential (as an estimator for benchmarks/studies/essential_study.py)."""
         return self._rotation_test(estimate_relative_pose(p1, p2, intr, intr, self.config.essential), p1, p2, intr)
 
     def _rotation_test(self, rel: RelativePose | None, p1: np.ndarray, p2: np.ndarray,

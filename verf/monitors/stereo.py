@@ -8,7 +8,7 @@ explains part of a vertical or forward offset with a rotation and shortens the o
 held-out, 100 tests a variant: median -2.9 % translation, -3.1 % rotation variant). With the partner
 along the offset, the stereo flow and the sensor flow are distorted alike and most of the bias
 cancels (2 epsilon away, the default: -1.3 % and -1.5 %; 1 epsilon away: -0.6 % and -0.7 %, with the
-same median absolute error of about 1.5 %; benchmarks/pnp_bias.py, with --partner right for the
+same median absolute error of about 1.5 %; benchmarks/studies/pnp_bias.py, with --partner right for the
 paper's pair).
 """
 
@@ -42,7 +42,7 @@ class StereoPnPConfig:
     (200 tests a table, every table within 0.5 points), and 2 triangulates more precisely where an epsilon move
     shifts the image by under a pixel (room-far: VERF-PnP 95.0 against 92.5 %). The two were also compared on the
     LLFF held-out views (97.9 % with 1), so that choice saw held-out data (docs/design.md); on LLFF fern's offset bias
-    alone, 1 was slightly better (benchmarks/pnp_bias.py --baseline-factor 1)."""
+    alone, 1 was slightly better (benchmarks/studies/pnp_bias.py --baseline-factor 1)."""
     max_triangulation_error_px: float = 1.0
     """Reprojection bound for a triangulated point in the two renders."""
     baseline_retries: int = 2
