@@ -637,6 +637,9 @@ def main() -> None:
         print(f"all {len(MUTATIONS)} mutations apply once and compile at {commit[:10]}: {by_area}")
         return
 
+    if (work / SCRIPT).read_text() != Path(__file__).read_text():
+        sys.exit(f"{SCRIPT} differs from its version at {commit[:10]}: commit it first, so that the results record "
+                 "the mutations that were run")
     # the code under test is the clean export of the ref, hashed before any mutation or test run touches it
     prov = {**provenance(ALL_CODE + TESTS + (SCRIPT,), root=work),
             "commit": commit, "commit_short": commit[:10], "dirty": False, "sources_dirty": False}
