@@ -96,8 +96,11 @@ class RGBDFusionConfig:
     """Standard deviation along the normal over the in-plane one (flat disks)."""
     opacity: float = 0.95
     """Opacity of every splat."""
-    fit_views: int = 40
+    fit_views: int = 24
     """Training photos the colours are fitted to (evenly spread; 0: keep the voxels' mean colours)."""
+    fit_scale: float = 1.0
+    """The colours are fitted at this fraction of the photos' size (area-filtered; 1: full size, which the room
+    measured best: 24 views at full size 17.7 dB held-out, 48 at half size 17.5 dB)."""
     fit_iterations: int = 60
     """Conjugate-gradient iterations of the colour least squares."""
     fit_damp: float = 0.1
@@ -119,6 +122,8 @@ class RGBDFusionConfig:
             raise InvalidInputError(f"sh_degree must be 0 or 1, got {self.sh_degree}")
         if not 0 < self.opacity <= 1:
             raise InvalidInputError(f"opacity must lie in (0, 1], got {self.opacity}")
+        if not 0 < self.fit_scale <= 1:
+            raise InvalidInputError(f"fit_scale must lie in (0, 1], got {self.fit_scale}")
         for name in ("sigma_factor", "thickness", "min_voxel_pixels", "depth_tolerance", "keyframe_translation",
                      "keyframe_rotation_deg"):
             if not getattr(self, name) > 0:
@@ -496,14 +501,19 @@ def fuse_rgbd(dataset: PosedImages, config: RGBDFusionConfig | None = None, out_
     colour_info: dict = {"views": [int(i) for i in fit_idx]}
     if len(fit_idx):
         # One camera per fit: the photos of the fit views, looked up by pose.
+        from verf.datasets.base import resize_image
+
         poses = dataset.world_from_cam[fit_idx]
         K = dataset.intrinsics[int(fit_idx[0])]
         if any(dataset.intrinsics[int(i)] != K for i in fit_idx):
             raise InvalidInputError("fuse_rgbd's colour fit needs one camera for all frames")
+        if cfg.fit_scale != 1.0:
+            K = K.scaled(max(8, round(K.width * cfg.fit_scale)), max(8, round(K.height * cfg.fit_scale)))
+        photos = [resize_image(dataset.images[int(i)], K.width, K.height) for i in fit_idx]
 
         def target(T):
             j = int(np.argmin(np.abs(poses - np.asarray(T)[None]).reshape(len(poses), -1).sum(1)))
-            return dataset.images[int(fit_idx[j])]
+            return photos[j]
 
         t = time.perf_counter()
         fitted, fi = fit_colours(gm, poses, target, K, cfg.fit_iterations, cfg.fit_damp, log=log)

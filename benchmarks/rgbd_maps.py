@@ -1,0 +1,122 @@
+"""A Gaussian map fused from an RGB-D run, and how well verf verifies against it: results/rgbd_maps.json.
+
+    .venv/bin/python benchmarks/rgbd_maps.py [--folder runs/rgbd_maps/room] [--n-tests 100] [--workers 1]
+
+1. Exports the built-in room as a TUM RGB-D folder (``verf scene-export room FOLDER --format tum-rgbd``: all
+   120 frames, Kinect-like noisy depth with holes, motion blur and exposure drift, exact poses), unless FOLDER
+   already holds one.
+2. Fuses the map as ``verf map-fit FOLDER map.ply`` does (``verf.maps.rgbd_fusion.fuse_rgbd``, default settings,
+   every 8th frame held out), timed, and checks it (``verf.evaluation.map_check.check_map``: held-out PSNR).
+3. Runs ``verf evaluate --dataset FOLDER --map map.ply --sensor-views held-out --n-tests N --variants translation
+   --methods disparity verf-pnp verf-light verf-fused verf-fused-safe`` through the Python API.
+
+The fusion's time on a 700-frame run is extrapolated from the stages' times here: loading grows with the frames,
+the fusion and the colour fit are bounded by the keyframe and fit-view counts (and grow with the pixel count).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+RESULTS = Path(__file__).parent / "results"
+METHODS = ("disparity", "verf-pnp", "verf-light", "verf-fused", "verf-fused-safe")
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--folder", type=Path, default=ROOT / "runs" / "rgbd_maps" / "room")
+    ap.add_argument("--n-tests", type=int, default=100)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--epsilon", type=float, default=0.05)
+    ap.add_argument("--seed", type=int, default=0)
+    args = ap.parse_args(argv)
+
+    from verf.datasets import load_dataset
+    from verf.datasets.evaluation import photo_source
+    from verf.datasets.tum_rgbd import is_tum_rgbd_dir
+    from verf.evaluation import EvaluateConfig, evaluate
+    from verf.evaluation.map_check import check_map
+    from verf.evaluation.provenance import EVALUATION, write_results
+    from verf.evaluation.runner import MonitorSet
+    from verf.maps.rgbd_fusion import RGBDFusionConfig, fuse_rgbd
+    from verf.scenes import build_scene
+    from verf.scenes.export import export_tum_rgbd
+
+    folder = args.folder
+    t = time.perf_counter()
+    if not is_tum_rgbd_dir(folder):
+        export_tum_rgbd(build_scene("room"), folder)
+    export_s = time.perf_counter() - t
+    run = folder.parent
+    map_path = run / "map.ply"
+
+    t0 = time.perf_counter()
+    ds = load_dataset(folder)
+    load_s = time.perf_counter() - t0
+    cfg = RGBDFusionConfig()
+    report = fuse_rgbd(ds, cfg, map_path)
+    fit_s = time.perf_counter() - t0
+    t = time.perf_counter()
+    check = check_map(map_path, folder, out=run / "map_check", epsilon=args.epsilon)
+    check_s = time.perf_counter() - t
+    psnr = [q["psnr"] for q in check["per_view"]]
+
+    # a 700-frame run at 640x480: loading x700/N, fusion and fit x(pixels), both bounded in frames
+    h, w = ds.image_size
+    px = 640 * 480 / (h * w)
+    sec = report.seconds
+    fusion_s = sum(sec.get(k, 0.0) for k in ("keyframes", "fuse", "filter", "splats"))
+    fit_colour_s = sec.get("colour_fit", 0.0) + sec.get("view_dependent", 0.0)
+    est_700 = load_s * 700 / len(ds) * px + fusion_s * px + fit_colour_s * px + sec.get("write", 0.0)
+
+    src, views = photo_source(folder, map_path, "held-out", args.epsilon)
+    config = EvaluateConfig(n_tests=args.n_tests, seed=args.seed, variants=("translation",), workers=args.workers,
+                            monitors=MonitorSet(methods=METHODS))
+    t = time.perf_counter()
+    res = evaluate(src, config, run / "evaluate", command="benchmarks/rgbd_maps.py (verf evaluate --dataset "
+                   f"{folder} --map {map_path} --sensor-views held-out --n-tests {args.n_tests} --variants "
+                   f"translation --methods {' '.join(METHODS)})", overwrite=True, view_indices=views)
+    eval_s = time.perf_counter() - t
+    variant = res["variants"]["translation"]
+
+    out = {
+        "what": "the exported room as a TUM RGB-D run (120 frames, 504x378, Kinect-like depth): a Gaussian map fused "
+                "from its depth and poses by verf map-fit (rgbd-fusion), its held-out PSNR, and verf evaluate on the "
+                "held-out frames against it",
+        "dataset": {"folder": str(folder), "frames": len(ds), "size": [w, h], "held_out": [int(i) for i in
+                                                                                            ds.held_out_indices()],
+                    "export_seconds": export_s},
+        "machine": {"cpus": os.cpu_count(), "note": "2 cores shared with other jobs"},
+        "map_fit": {
+            "config": dataclasses.asdict(cfg),
+            "seconds_total": fit_s, "seconds_load": load_s, "seconds_stages": sec,
+            "n_gaussians": report.n_gaussians, "voxel_size_m": report.voxel_size, "keyframes": len(report.keyframes),
+            "voxels": report.voxels,
+            "heldout_psnr_db": report.heldout_psnr,
+            "estimated_seconds_700_frames_640x480": est_700,
+        },
+        "map_check": {"seconds": check_s, "heldout_psnr_db_mean": float(np.mean(psnr)),
+                      "heldout_psnr_db": psnr, "ssim_mean": float(np.mean([q["ssim"] for q in check["per_view"]])),
+                      "reliability_pass_fraction": check["reliability_pass_fraction"],
+                      "sentence": check["sentence"]},
+        "evaluate": {"seconds": eval_s, "n_tests": args.n_tests, "epsilon_m": args.epsilon,
+                     "workers": args.workers, "methods": list(METHODS), "summary": variant["summary"],
+                     "table_markdown": variant["table_markdown"], "run_folder": str(run / "evaluate")},
+    }
+    written = write_results(RESULTS / "rgbd_maps.json", out, EVALUATION, script=__file__)
+    print(variant["table_markdown"])
+    print(json.dumps({k: written["map_fit"][k] for k in ("seconds_total", "n_gaussians", "heldout_psnr_db",
+                                                         "estimated_seconds_700_frames_640x480")}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
