@@ -155,3 +155,24 @@ def test_map_fit_command_fits_gaussians_when_auto_sees_a_capture_that_is_not_for
     err = capsys.readouterr().err
     assert rc == 0 and "representation: gaussians" in err
     assert load_fit_info(out)["steps"] == 12 and len(load_map(str(out))) == 300
+
+
+def _cuda() -> bool:
+    from verf.maps.gaussians import gsplat_cuda_available
+
+    return gsplat_cuda_available()
+
+
+@pytest.mark.skipif(not _cuda(), reason="needs torch with CUDA and gsplat")
+def test_gsplat_backend_fits_and_writes_the_same_kind_of_ply(tiny, tmp_path):
+    from verf.io import load_map
+
+    out = tmp_path / "cuda.ply"
+    cfg = small_config(steps=300, backend="gsplat", densify_from=0.1, densify_until=0.6, densify_every=50)
+    rep = fit_gaussians(tiny, cfg, out, progress=False)
+    assert rep.steps == 300 and load_fit_info(out)["steps"] == 300
+    m = load_map(str(out))
+    train = tiny.train_indices()
+    start = splats_from_params(init_params(*random_points(tiny, train, cfg.init_gaussians, np.random.default_rng(0)),
+                                           cfg))
+    assert heldout_psnr(m.splats, tiny, train) > heldout_psnr(start, tiny, train) + 3.0

@@ -37,8 +37,9 @@ import math
 import os
 import time
 from dataclasses import asdict, dataclass, field
+from dataclasses import replace as dataclasses_replace
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import cv2
 import numpy as np
@@ -125,6 +126,10 @@ class GaussianFitConfig:
     """Gaussians nearer than this camera depth are culled."""
     threads: int = 2
     """CPU threads of the numba kernels."""
+    backend: Literal["numba", "gsplat", "auto"] = "numba"
+    """numba: the CPU rasteriser and this module's schedule. gsplat: gsplat's CUDA rasterisation and its
+    DefaultStrategy (clone/split/prune, the same .ply out; needs torch with CUDA and gsplat). auto: gsplat
+    when CUDA and gsplat are there, else numba."""
     seed: int = 0
     """Seed of the initialisation, the view order and the splits."""
     checkpoint_every_s: float = 60.0
@@ -480,6 +485,8 @@ def fit_gaussians(dataset: PosedImages, config: GaussianFitConfig, out_path: str
     try:
         adam, steps0, seconds0, extent, init, stats = _start(dataset, idx, config, out_path, resume, points,
                                                              point_colors, rng)
+        if _use_gsplat(config):
+            return _fit_gsplat(dataset, config, out_path, idx, progress, adam, steps0, seconds0, extent, init)
         rng = np.random.default_rng([config.seed, steps0])
         views = _Views(dataset, idx, config)
         budget = _Budget(config, steps0, seconds0)
@@ -677,3 +684,132 @@ def choose_representation(dataset: PosedImages, train_indices=None) -> tuple[str
                              "has no near/far bounds for an MPI's planes, so 3D Gaussians")
     return "mpi", (f"forward-facing: the training cameras' optical axes lie within {spread:.0f} deg of their mean "
                    f"(at most {FORWARD_FACING_DEG:.0f}), so a multiplane image")
+
+
+# --------------------------------------------------------------------------- CUDA: gsplat's rasteriser and strategy
+
+
+def _use_gsplat(config: GaussianFitConfig) -> bool:
+    if config.backend == "numba":
+        return False
+    from verf.maps.gaussians import gsplat_cuda_available
+
+    if gsplat_cuda_available():
+        return True
+    if config.backend == "gsplat":
+        from verf.errors import BackendUnavailableError
+
+        raise BackendUnavailableError("backend='gsplat' needs torch with CUDA and gsplat installed; use 'numba' on a CPU")
+    return False
+
+
+def _torch_ssim(a, b):
+    """Mean SSIM of (H, W, 3) torch images (the reference's 11x11 Gaussian window, zero padding)."""
+    import torch
+
+    x = torch.arange(11, dtype=a.dtype, device=a.device) - 5
+    g = torch.exp(-x * x / (2 * 1.5 ** 2))
+    g = g / g.sum()
+    win = (g[:, None] * g[None, :]).expand(3, 1, 11, 11).contiguous()
+    xa, xb = a.permute(2, 0, 1)[None], b.permute(2, 0, 1)[None]
+    f = lambda t: torch.nn.functional.conv2d(t, win, padding=5, groups=3)  # noqa: E731
+    mx, my = f(xa), f(xb)
+    sxx, syy, sxy = f(xa * xa) - mx * mx, f(xb * xb) - my * my, f(xa * xb) - mx * my
+    S = ((2 * mx * my + SSIM_C1) * (2 * sxy + SSIM_C2)) / ((mx * mx + my * my + SSIM_C1) * (sxx + syy + SSIM_C2))
+    return S.mean()
+
+
+def _fit_gsplat(dataset, config: GaussianFitConfig, out_path: Path, idx, progress, adam: _Adam, steps0: int,
+                seconds0: float, extent: float, init: str) -> GaussianFitReport:
+    """The same fit on CUDA: gsplat's rasterization and DefaultStrategy, on a step schedule (``steps``, or the
+    reference's 30000 when only ``minutes`` is set; ``minutes`` still stops it). The Adam moments of a resumed
+    CPU checkpoint are not carried over."""
+    import torch
+    from gsplat import rasterization
+    from gsplat.strategy import DefaultStrategy
+    from tqdm.auto import tqdm
+
+    dev = torch.device("cuda")
+    horizon = int(config.steps or 30_000)
+    t = lambda a: torch.nn.Parameter(torch.as_tensor(np.asarray(a), dtype=torch.float32, device=dev))  # noqa: E731
+    p = adam.p
+    params = torch.nn.ParameterDict({"means": t(p["means"]), "scales": t(p["log_scales"]), "quats": t(p["quats"]),
+                                     "opacities": t(p["logits"]), "sh0": t(p["sh"][:, :1]), "shN": t(p["sh"][:, 1:])})
+    lrs = {"means": config.lr_means * extent, "scales": config.lr_scales, "quats": config.lr_quats,
+           "opacities": config.lr_opacity, "sh0": config.lr_sh_dc, "shN": config.lr_sh_rest}
+    optimizers = {k: torch.optim.Adam([{"params": params[k], "lr": lr, "name": k}], eps=1e-15) for k, lr in lrs.items()}
+    resets = [f for f in config.opacity_reset_at if 0 < f < 1]
+    strategy = DefaultStrategy(prune_opa=config.prune_opacity, grow_grad2d=config.grad_threshold,
+                               grow_scale3d=config.percent_dense, prune_scale3d=config.prune_scale,
+                               refine_start_iter=int(config.densify_from * horizon),
+                               refine_stop_iter=int(config.densify_until * horizon),
+                               reset_every=int(resets[0] * horizon) if resets else horizon + 1,
+                               refine_every=config.densify_every)
+    strategy.check_sanity(params, optimizers)
+    state = strategy.initialize_state(scene_scale=extent)
+    views = _Views(dataset, idx, config)
+    level = len(config.downscales) - 1  # a GPU trains at the training resolution from the start
+    bg = torch.tensor(config.background, dtype=torch.float32, device=dev)
+    budget = _Budget(dataclasses_replace(config, steps=horizon), steps0, seconds0)
+    rng = np.random.default_rng([config.seed, steps0])
+    order: list[int] = []
+    mses: list[float] = []
+    history: list[float] = []
+    step = steps0
+    bar = tqdm(total=horizon, initial=steps0, disable=not progress, desc=f"3DGS (gsplat) {dataset.name}", unit="step")
+    last_save = time.perf_counter()
+
+    def snapshot() -> _Adam:
+        c = lambda x: x.detach().double().cpu().numpy()  # noqa: E731
+        return _Adam({"means": c(params["means"]), "quats": c(params["quats"]), "log_scales": c(params["scales"]),
+                      "logits": c(params["opacities"]), "sh": c(torch.cat([params["sh0"], params["shN"]], 1))})
+
+    def save():
+        a = snapshot()
+        n = a.p["means"].shape[0]
+        _save(out_path, a, step, budget.seconds(), config, dataset, idx, extent, init, (np.zeros(n), np.zeros(n)))
+
+    try:
+        while budget.fraction(step) < 1.0:
+            if not order:
+                order = list(rng.permutation(idx))
+            k = int(order.pop())
+            K, target = views.get(k, level)
+            target = torch.as_tensor(target, dtype=torch.float32, device=dev)
+            Km = torch.tensor([[K.fx, 0, K.cx + 0.5], [0, K.fy, K.cy + 0.5], [0, 0, 1]], dtype=torch.float32, device=dev)
+            view = torch.as_tensor(invert(dataset.world_from_cam[k]), dtype=torch.float32, device=dev)
+            degree = min(config.sh_degree, step // max(1, horizon // 30))  # one degree per 1000 of 30000 steps
+            colors = torch.cat([params["sh0"], params["shN"]], 1)
+            img, _, info = rasterization(params["means"], params["quats"], torch.exp(params["scales"]),
+                                         torch.sigmoid(params["opacities"]), colors, view[None], Km[None],
+                                         int(K.width), int(K.height), near_plane=config.near, sh_degree=degree,
+                                         backgrounds=bg[None], packed=False)
+            img = img[0]
+            strategy.step_pre_backward(params, optimizers, state, step, info)
+            l1 = (img - target).abs().mean()
+            loss = (1 - config.ssim_weight) * l1 + config.ssim_weight * (1 - _torch_ssim(img, target))
+            loss.backward()
+            frac = budget.fraction(step)
+            for g in optimizers["means"].param_groups:
+                g["lr"] = extent * config.lr_means * (config.lr_means_final / config.lr_means) ** min(frac, 1.0)
+            for opt in optimizers.values():
+                opt.step()
+                opt.zero_grad(set_to_none=True)
+            strategy.step_post_backward(params, optimizers, state, step, info, packed=False)
+            step += 1
+            history.append(float(loss.detach()))
+            mses.append(float(((img.detach() - target) ** 2).mean()))
+            bar.update(1)
+            if time.perf_counter() - last_save > config.checkpoint_every_s:
+                save()
+                last_save = time.perf_counter()
+    except KeyboardInterrupt:
+        save()
+        raise KeyboardInterrupt(f"fit_gaussians interrupted at step {step}; state saved to {out_path}") from None
+    finally:
+        bar.close()
+    save()
+    recent = float(np.mean(mses[-100:])) if mses else float("nan")
+    return GaussianFitReport(path=out_path, steps=step, seconds=budget.seconds(), n_gaussians=int(params["means"].shape[0]),
+                             train_psnr=-10 * math.log10(max(recent, 1e-12)) if mses else float("nan"), init=init,
+                             history=history, resumed_from_step=steps0)
