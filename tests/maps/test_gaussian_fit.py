@@ -176,3 +176,52 @@ def test_gsplat_backend_fits_and_writes_the_same_kind_of_ply(tiny, tmp_path):
     start = splats_from_params(init_params(*random_points(tiny, train, cfg.init_gaussians, np.random.default_rng(0)),
                                            cfg))
     assert heldout_psnr(m.splats, tiny, train) > heldout_psnr(start, tiny, train) + 3.0
+
+
+def test_gsplat_path_glue_runs_on_the_cpu_with_a_torch_stand_in_for_the_cuda_rasteriser(tiny, tmp_path, monkeypatch):
+    """The CUDA path's parameters, optimisers, DefaultStrategy calls and output, with gsplat.rasterization
+    replaced by gsplat's pure-torch projection and SH and a dense compositor (no tiles, no early stop)."""
+    import gsplat
+    import torch
+
+    from verf.maps import gaussian_fit as gf
+
+    ti = pytest.importorskip("gsplat.cuda._torch_impl")
+
+    def fake_rasterization(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near_plane=0.01,
+                           sh_degree=None, backgrounds=None, packed=False, **kw):
+        covars, _ = ti._quat_scale_to_covar_preci(quats, scales, compute_preci=False)
+        radii, means2d, depths, conics, _ = ti._fully_fused_projection(means, covars, viewmats, Ks, width, height)
+        centre = torch.linalg.inv(viewmats[0])[:3, 3]
+        rgb = torch.clamp_min(ti._spherical_harmonics(sh_degree, means - centre, colors) + 0.5, 0.0)
+        u, v = torch.meshgrid(torch.arange(width) + 0.5, torch.arange(height) + 0.5, indexing="xy")
+        T = torch.ones(u.shape)
+        img = torch.zeros(u.shape + (3,))
+        for g in torch.argsort(depths[0].detach()).tolist():
+            if not (radii[0, g] > 0).all():
+                continue
+            dx, dy = means2d[0, g, 0] - u, means2d[0, g, 1] - v
+            c = conics[0, g]
+            a = torch.clamp_max(opacities[g] * torch.exp(-0.5 * (c[0] * dx * dx + 2 * c[1] * dx * dy + c[2] * dy * dy)),
+                                0.99)
+            img = img + (a * T)[..., None] * rgb[g]
+            T = T * (1 - a)
+        img = img + T[..., None] * backgrounds[0]
+        info = {"means2d": means2d, "radii": radii, "width": width, "height": height, "n_cameras": 1,
+                "gaussian_ids": None}
+        return img[None], (1 - T)[None, ..., None], info
+
+    monkeypatch.setattr(gsplat, "rasterization", fake_rasterization)
+    monkeypatch.setattr(gf, "_use_gsplat", lambda config: True)
+    real = gf._fit_gsplat
+    monkeypatch.setattr(gf, "_fit_gsplat", lambda *a, **k: real(*a, **k, device="cpu"))
+    out = tmp_path / "glue.ply"
+    cfg = small_config(steps=25, init_gaussians=80, max_side=24, backend="gsplat", densify_from=0.2,
+                       densify_until=0.9, densify_every=10, grad_threshold=1e-5)
+    rep = fit_gaussians(tiny, cfg, out, progress=False)
+    assert rep.steps == 25 and np.isfinite(rep.train_psnr)
+    assert rep.n_gaussians != 80  # the strategy cloned, split or pruned
+    from verf.io import load_map
+
+    assert len(load_map(str(out))) == rep.n_gaussians == len(np.load(state_path(out))["p_means"])
+    assert load_fit_info(out)["steps"] == 25

@@ -720,7 +720,7 @@ def _torch_ssim(a, b):
 
 
 def _fit_gsplat(dataset, config: GaussianFitConfig, out_path: Path, idx, progress, adam: _Adam, steps0: int,
-                seconds0: float, extent: float, init: str) -> GaussianFitReport:
+                seconds0: float, extent: float, init: str, device: str = "cuda") -> GaussianFitReport:
     """The same fit on CUDA: gsplat's rasterization and DefaultStrategy, on a step schedule (``steps``, or the
     reference's 30000 when only ``minutes`` is set; ``minutes`` still stops it). The Adam moments of a resumed
     CPU checkpoint are not carried over."""
@@ -729,7 +729,7 @@ def _fit_gsplat(dataset, config: GaussianFitConfig, out_path: Path, idx, progres
     from gsplat.strategy import DefaultStrategy
     from tqdm.auto import tqdm
 
-    dev = torch.device("cuda")
+    dev = torch.device(device)
     horizon = int(config.steps or 30_000)
     t = lambda a: torch.nn.Parameter(torch.as_tensor(np.asarray(a), dtype=torch.float32, device=dev))  # noqa: E731
     p = adam.p
