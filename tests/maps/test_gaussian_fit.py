@@ -181,12 +181,11 @@ def test_gsplat_backend_fits_and_writes_the_same_kind_of_ply(tiny, tmp_path):
 def test_gsplat_path_glue_runs_on_the_cpu_with_a_torch_stand_in_for_the_cuda_rasteriser(tiny, tmp_path, monkeypatch):
     """The CUDA path's parameters, optimisers, DefaultStrategy calls and output, with gsplat.rasterization
     replaced by gsplat's pure-torch projection and SH and a dense compositor (no tiles, no early stop)."""
-    import gsplat
+    gsplat = pytest.importorskip("gsplat")  # a dev extra
+    ti = pytest.importorskip("gsplat.cuda._torch_impl")
     import torch
 
     from verf.maps import gaussian_fit as gf
-
-    ti = pytest.importorskip("gsplat.cuda._torch_impl")
 
     def fake_rasterization(means, quats, scales, opacities, colors, viewmats, Ks, width, height, near_plane=0.01,
                            sh_degree=None, backgrounds=None, packed=False, **kw):
