@@ -11,10 +11,10 @@ The map is an INRIA 3DGS ``.ply``, the same map type a GPU-trained scene is, bui
    incidence) and a weight ``cos / z^2`` (structured-light noise grows with z^2).
 3. **Voxel fusion**: per voxel (``voxel_size``, by default chosen from the data so that the surface needs about
    ``max_gaussians`` voxels) the weighted mean position, the mean normal, the mean colour and the smallest pixel
-   footprint ``z / f`` of the points that fell in it. Outliers go: a voxel needs points from ``min_keyframes``
-   keyframes; a voxel that keyframes see *through* (their measured depth lies well beyond it, free space) more
-   often than they see it at its depth is dropped; so is a voxel with fewer than ``min_neighbours`` occupied
-   neighbours among its 26.
+   footprint ``z / f`` of the points that fell in it. Outliers go: a voxel needs ``min_keyframes`` keyframes
+   whose (smoothed) depth at its projection agrees with its depth; a voxel that keyframes see *through* (their
+   depth lies well beyond it: free space) more often than they see it at its depth is dropped; so is a voxel
+   with fewer than ``min_neighbours`` occupied neighbours among its 26.
 4. **Splats**: one flat Gaussian per voxel, its thin axis along the voxel's normal, its in-plane axes and
    standard deviations ``sigma_factor`` times those of the voxel's points (so a voxel at an object's edge gets a
    splat over its filled part only; at least ``footprint_factor`` pixel footprints), opacity ``opacity``.
