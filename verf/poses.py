@@ -139,3 +139,15 @@ def project(K: np.ndarray, world_from_cam: np.ndarray, points_world: np.ndarray)
     z = Xc[:, 2]
     uv = (Xc[:, :2] / z[:, None]) * np.array([K[0, 0], K[1, 1]]) + np.array([K[0, 2], K[1, 2]])
     return uv, z
+
+
+def view_spread_deg(world_from_cam: np.ndarray) -> float:
+    """How far a set of cameras' viewing directions spread: the largest angle, degrees, between a camera's optical axis
+    (OpenCV +z) and their mean direction; 180 when the directions cancel (cameras all round)."""
+    axes = np.asarray(world_from_cam, dtype=np.float64)[:, :3, 2]
+    axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
+    mean = axes.sum(0)
+    norm = np.linalg.norm(mean)
+    if norm < 1e-9:
+        return 180.0
+    return float(np.degrees(np.arccos(np.clip(axes @ (mean / norm), -1.0, 1.0))).max())

@@ -4,9 +4,10 @@ A run-time monitor is deployed on maps of every quality. These sources keep the 
 and true poses and swap its map for a poor one, so that false accepts caused by the map can be counted
 exactly (``verf evaluate --scene room --map BAD``):
 
-- ``mesh-degraded``: the scene's own mesh with every vertex jittered (``jitter`` world units, 1 sigma) and its
-  detail texture blurred (``blur_texels``): wrong geometry and wrong appearance, the way a coarse
-  reconstruction is wrong.
+- ``mesh-degraded``: the scene's own mesh with every vertex jittered by epsilon (1 sigma per axis) and its
+  detail texture blurred by 4 texels: wrong geometry and wrong appearance, the way a coarse reconstruction
+  is wrong. ``mesh-jitter``: the same by 0.3 epsilon and 1 texel, a map wrong by less than the tolerance,
+  which biases the measured offset instead of breaking the match.
 - ``mpi``: a multiplane image fitted with verf's own MPI fit to the map's renders at every view. The room's
   camera circles a table, which one MPI cannot represent, so it renders ghosted, doubled layers everywhere
   away from its reference view.
@@ -34,7 +35,9 @@ from verf.maps.mesh import MeshMap
 from verf.scenes.base import Scene
 
 BAD_MAPS = {
-    "mesh-degraded": "the scene's mesh, vertices jittered and texture blurred",
+    "mesh-degraded": "the scene's mesh, vertices jittered by epsilon and texture blurred by 4 texels",
+    "mesh-jitter": "the scene's mesh, vertices jittered by 0.3 epsilon and texture blurred by 1 texel: a map wrong by "
+                   "less than the tolerance, which biases the measured offset rather than breaking the match",
     "mpi": "an MPI fitted to the map's renders at every view (the room circles a table: one MPI cannot hold it)",
     "mpi-arc": "an MPI fitted to one 45-degree arc of the views, checked on that arc",
 }
@@ -111,6 +114,8 @@ def bad_map(scene: Scene, bad: str, progress: bool = True):
     """(the scene to check at, the bad map) for a name of BAD_MAPS."""
     if bad == "mesh-degraded":
         return scene, degraded_mesh_map(scene)
+    if bad == "mesh-jitter":
+        return scene, degraded_mesh_map(scene, jitter=0.3 * scene.epsilon, blur_texels=1.0)
     if bad in ("mpi", "mpi-arc"):
         return scene_for_bad_map(scene, bad), fitted_mpi_map(scene, bad, progress)
     raise InvalidInputError(f"unknown bad map {bad!r}; choose from {', '.join(BAD_MAPS)}")

@@ -24,9 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-MAX_FORWARD_FACING_DEG = 45.0
-"""A capture is forward-facing when every camera looks within this angle of the mean viewing direction (LLFF
-scenes: at most 12 degrees; the room's circling camera and the fox: up to 180)."""
+from verf.maps.gaussian_fit import FORWARD_FACING_DEG as MAX_FORWARD_FACING_DEG  # the one bound map-fit's auto uses
 SUPPORT_FRACTION = 0.9
 """The map 'supports verification' at a distance where at least this fraction of checks pass its gate."""
 
@@ -47,13 +45,9 @@ class CaptureGeometry:
 
 def capture_geometry(world_from_cam: np.ndarray) -> CaptureGeometry:
     """How far the viewing directions of a capture spread (OpenCV cameras: the optical axis is +z)."""
-    z = np.asarray(world_from_cam, float)[:, :3, 2]
-    mean = z.mean(axis=0)
-    norm = np.linalg.norm(mean)
-    if norm < 1e-6:  # directions that cancel: all round
-        return CaptureGeometry(180.0, False)
-    cos = np.clip(z @ (mean / norm), -1.0, 1.0)
-    worst = float(np.degrees(np.arccos(cos.min())))
+    from verf.poses import view_spread_deg
+
+    worst = view_spread_deg(world_from_cam)
     return CaptureGeometry(worst, worst <= MAX_FORWARD_FACING_DEG)
 
 

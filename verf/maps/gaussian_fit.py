@@ -671,11 +671,9 @@ def choose_representation(dataset: PosedImages, train_indices=None) -> tuple[str
     capture with near/far bounds (the cameras' optical axes within ``FORWARD_FACING_DEG`` of their mean),
     3D Gaussians otherwise (an MPI only represents what lies in front of its reference camera)."""
     idx = np.asarray(dataset.train_indices() if train_indices is None else train_indices, dtype=np.int64)
-    axes = dataset.world_from_cam[idx, :3, 2]
-    axes = axes / np.linalg.norm(axes, axis=1, keepdims=True)
-    mean = axes.sum(0)
-    norm = np.linalg.norm(mean)
-    spread = 180.0 if norm < 1e-9 else float(np.degrees(np.arccos(np.clip(axes @ (mean / norm), -1, 1))).max())
+    from verf.poses import view_spread_deg
+
+    spread = view_spread_deg(dataset.world_from_cam[idx])
     if spread > FORWARD_FACING_DEG:
         return "gaussians", (f"the training cameras' optical axes spread up to {spread:.0f} deg from their mean "
                              f"(more than {FORWARD_FACING_DEG:.0f}): not forward-facing, so 3D Gaussians")
