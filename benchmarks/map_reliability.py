@@ -38,6 +38,9 @@ KEYS = ("ncc", "support", "spread", "pnp_support")
 GRID = {"ncc": [None, 0.3, 0.4, 0.5, 0.6, 0.7], "support": [None, 0.1, 0.15, 0.2, 0.3, 0.4],
         "spread": [None, 0.3, 0.5], "pnp_support": [None, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4]}
 GATED = ("verf-pnp", "verf-light", "verf-fused")
+SELECTION = ("benchmarks/map_reliability.py", "verf/evaluation/metrics.py", "verf/evaluation/fit_fusion.py",
+             "verf/evaluation/runner.py", "verf/monitors/fused.py", "verf/monitors/fused_calibration.json")
+"""What a choice recorded in map_reliability.json depends on: this script, the metrics and fusion it applies."""
 
 
 def _source(spec: str):
@@ -161,11 +164,15 @@ def choose(args) -> None:
            "good_map_verified_tests": None if best is None else best[2],
            "bad_map_false_accepts_left": None if best is None else best[3],
            "bad_map_tests_refused": None if best is None else best[4], "sources": table}
-    from verf.evaluation.provenance import EVALUATION, input_provenance, write_results
+    from verf.evaluation.provenance import input_provenance, write_results
 
     # current while this code and the code of the run folders it was chosen on are
-    out = write_results(RESULTS / "map_reliability.json", out, EVALUATION, script=__file__,
-                        inputs=[input_provenance(p) for p in sorted(args.runs.iterdir()) if (p / "results.json").is_file()])
+    # A record of a choice: it depends on this script and the metrics it used; the runs it chose on were measured
+    # before the bounds were set (the gate off), so their code is recorded, not required to be today's.
+    out["selection_runs"] = [{"run": p.name, **{k: (input_provenance(p) or {}).get(k) for k in ("commit_short",
+                                                                                                  "source_sha256")}}
+                             for p in sorted(args.runs.iterdir()) if (p / "results.json").is_file()]
+    out = write_results(RESULTS / "map_reliability.json", out, SELECTION, script=__file__)
     print(json.dumps({"chosen": bounds, "lost": out["good_map_verified_tests_lost"],
                       "of": out["good_map_verified_tests"]}))
     for row in table:
@@ -242,13 +249,21 @@ def safe(args) -> None:
             chosen = c
     path = RESULTS / "map_reliability.json"
     d = json.loads(path.read_text())
-    d["safe_operating_point"] = {"chosen_safe_pnp_confidence": chosen, "calibration": cal.to_json(),
+    from verf.monitors.fused import FusedConfig
+
+    d["safe_operating_point"] = {"chosen_safe_pnp_confidence": chosen,
+                                 "kept_safe_pnp_confidence": FusedConfig().safe_pnp_confidence,
+                                 "why_kept": "where the rule leaves a choice (the same false-accept rate over a range), "
+                                             "the default keeps a margin against offsets measured short on scenes "
+                                             "the settings were not chosen on (issue 19: 1.5-3 % short, accepts at "
+                                             "1.0-1.1 epsilon); its cost on these runs is in the grid",
+                                 "calibration": cal.to_json(),
                                  "rule": "smallest value with pooled false-accept rate <= 1 % and no accept at >= 1.25 "
                                          "epsilon, on the gated seed-1 development runs", "grid": table}
-    from verf.evaluation.provenance import EVALUATION, write_results
+    from verf.evaluation.provenance import write_results
 
-    prov = d.pop("provenance", {})
-    write_results(path, d, EVALUATION, script=__file__, inputs=prov.get("inputs"))
+    d.pop("provenance", None)
+    write_results(path, d, SELECTION, script=__file__)
     print(json.dumps({"chosen": chosen, "grid": [(r["safe_pnp_confidence"], round(r["pooled_accuracy"], 4),
                                                   round(r["pooled_false_accept_rate"], 4), r["accepted_at_1.25"])
                                                  for r in table]}))

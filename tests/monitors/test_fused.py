@@ -22,7 +22,9 @@ def _verdict(method, q, verified=True, offset=None):
 def test_shipped_calibration_is_fitted_on_built_in_scenes_only():
     cal = FusionCalibration.load()
     assert len(cal.weights) == len(FEATURES) and all(math.isfinite(w) for w in cal.weights)
-    assert set(cal.fitted_on) <= {"room", "room-far", "terrain", "tiny"}, cal.fitted_on  # never a photo dataset
+    # built-in scenes and their bad maps only: never a photo dataset
+    assert all(s.split("-mesh")[0].split("-mpi")[0] in {"room", "room-far", "terrain", "tiny"} for s in cal.fitted_on)
+    assert any("mesh" in s or "mpi" in s for s in cal.fitted_on), cal.fitted_on  # over map quality (issue 19)
     assert 0.0 < cal.conformal_threshold <= 1.0 and cal.alpha == 0.01
 
 

@@ -55,7 +55,7 @@ def test_the_gate_off_reports_but_never_refuses():
 
     signals, why = assess(Obs(), None, ReliabilityConfig(gate=False))
     assert signals["support"] == 0.0 and why is None
-    assert assess(Obs(), None, ReliabilityConfig())[1] is not None
+    assert assess(Obs(), None, ReliabilityConfig(min_support=0.1))[1] is not None
 
 
 def test_config_checks_its_bounds():

@@ -82,7 +82,11 @@ def fit(folders: list[Path], alpha: float, seed: int = 0) -> FusionCalibration:
     cal = FusionCalibration(tuple(float(w) for w in model.coef_[0]), float(model.intercept_[0]), 1.0, alpha,
                             tuple(_scene_of(f) for f in folders), len(y))
     scores = np.array([cal.probability(x) for x in X[cal_idx]])
-    threshold = conformal_threshold(scores[~y[cal_idx]], alpha)
+    # Conditional on a monitor having verified (features 1 and 3 are the verified flags): frames that neither could
+    # verify are never accepted, and a bad map gives many of them, which would otherwise lower the threshold and
+    # bound the false-accept rate only on average over frames it never had to decide.
+    contested = (X[cal_idx, 1] > 0) | (X[cal_idx, 3] > 0)
+    threshold = conformal_threshold(scores[~y[cal_idx] & contested], alpha)
     return FusionCalibration(cal.weights, cal.bias, threshold, alpha, cal.fitted_on, len(y))
 
 

@@ -98,8 +98,10 @@ class FusedConfig:
     safe_pnp_confidence: float = 0.8
     """With operating_point=safe, accept only when the fused probability is above the conformal threshold, both
     monitors verified and accepted, and VERF-PnP's P(|offset| < epsilon) is at least this (its one-sided bound: with
-    its sigma of 0.1 epsilon, 0.8 asks for an offset of at most 0.92 epsilon). Chosen on the development sources,
-    good and bad maps (benchmarks/map_reliability.py)."""
+    its sigma of 0.1 epsilon, 0.8 asks for an offset of at most 0.92 epsilon). On the development sources, good and
+    bad maps, every value from 0.5 to 0.95 left the same pooled false-accept rate (0.2 %; benchmarks/
+    map_reliability.py safe, results/map_reliability.json); 0.8 keeps a margin against offsets measured a few
+    percent short on scenes the settings were not chosen on, at 1.25 points of pooled accuracy there."""
     calibration: str | None = None
     """A calibration file from `python -m verf.evaluation.fit_fusion` (None: the one shipped with verf)."""
     light: LightConfig = field(default_factory=LightConfig)

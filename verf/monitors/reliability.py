@@ -19,14 +19,15 @@ them with confidence. This module measures, on every frame, how well the map sup
   fraction of the render the map vouches for. The MPI gives its distance from the reference view and from
   its training cameras in baselines; the Gaussians the fraction of pixels covered by opaque splats and of
   holes. ``verf map-check`` reports them. The monitors do not call the hook on every check: the Gaussians'
-  costs a second render, and on the development sources the map-agnostic signals alone kept every bad map
-  from accepting an estimate 1.25 epsilon off (benchmarks/results/map_reliability.json), so no bound on
-  them could be chosen from data. A caller that wants it passes the figures to ``map_failure``.
+  costs a second render, and on the development sources the signals every map gives (the PnP support) kept
+  every bad map from accepting an estimate 1.25 epsilon off (benchmarks/results/map_reliability.json), so no
+  bound on the hook's figures could be chosen from data. A caller that wants it passes them to ``map_failure``.
 
 ``map_failure`` turns them into "cannot verify: the map is unreliable here (...)" with the figure that
-failed. Every threshold was chosen on the development sources with known truth (the built-in scenes,
-their bad-map variants and LLFF fern and fortress; ``benchmarks/map_reliability.py``), never on the
-tables they are scored on.
+failed. Every bound was chosen on development sources with known truth (the built-in room and terrain,
+the room's bad maps, LLFF fern with a full and a short fit; ``benchmarks/map_reliability.py``, seed 1),
+never on the tables they are scored on (seed 0). Only the PnP support binds by default; the others are
+measured and reported in every verdict's ``extras["reliability"]``, and a caller may bound them.
 """
 
 from __future__ import annotations
@@ -53,14 +54,21 @@ AGREE_NCC = 0.5
 class ReliabilityConfig:
     """When the map cannot support a verdict at the estimate (each bound None: not checked)."""
 
-    min_median_ncc: float | None = 0.35
-    """Fewest median ZNCC of the render's and the photo's patches over the consistent matches."""
-    min_support: float | None = 0.15
-    """Fewest good features that are consistent and agree in appearance, as a fraction of all good features."""
-    min_spread: float | None = 0.3
-    """Fewest grid cells holding an agreeing match, as a fraction of the cells holding a good feature."""
+    min_median_ncc: float | None = None
+    """Fewest median ZNCC of the render's and the photo's patches over the consistent matches. Not checked by default:
+    on the development sources no bound on it refused a bad-map test that ``min_pnp_support`` let through without
+    costing the good maps more than 1 % of their verified tests (benchmarks/results/map_reliability.json)."""
+    min_support: float | None = None
+    """Fewest good features that are consistent and agree in appearance, as a fraction of all good features (not
+    checked by default, as ``min_median_ncc``)."""
+    min_spread: float | None = None
+    """Fewest grid cells holding an agreeing match, as a fraction of the cells holding a good feature (not checked by
+    default, as ``min_median_ncc``)."""
     min_pnp_support: float | None = 0.25
-    """Fewest good features that are inliers of the pose solved from the map's depth, as a fraction."""
+    """Fewest good features that are inliers of the pose solved from the map's depth, as a fraction. 0.25: the
+    strictest bound on a grid that cost the development sources' good maps at most 1 % of their verified tests (1 of
+    592) and left no bad-map estimate 1.25 epsilon off accepted (benchmarks/map_reliability.py choose, seed 1). Good
+    maps give a median of 0.67-0.97; the ghosted real capture of issue 19 gave 0.09-0.20."""
     min_map_score: float | None = 0.5
     """Fewest of the render the map itself vouches for (its ``reliability`` hook's ``score``), when a caller
     measured it (``verf map-check``)."""
