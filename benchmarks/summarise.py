@@ -641,7 +641,7 @@ def readme_table() -> list[str]:
         return ["(no current results: run benchmarks/bad_maps.py)"]
     rows = []
     for src in sorted(bm["sources"], key=lambda x: (x["kind"] != "good", x["source"])):
-        for variant in ("translation", "rotation"):
+        for variant in ("translation",):  # the rotation variant: benchmarks/RESULTS.md
             q = src["variants"].get(variant)
             if not q:
                 continue
@@ -655,8 +655,9 @@ def readme_table() -> list[str]:
                          f"{100 * safe['false_accept_rate']:.1f} {_ci(safe['false_accept_rate_ci'])}",
                          f"{100 * safe['coverage']:.0f}", f"{max(worst):.2f}" if worst else "none"])
     n = bm["sources"][0]["variants"]["translation"]["verf-pnp"]["tests"] if bm["sources"] else 0
-    return ([f"Accuracy in %, [Wilson 95 % interval], {n} tests per row, seed 0 (benchmarks/bad_maps.py; every "
-             "other metric in [benchmarks/RESULTS.md](benchmarks/RESULTS.md)):", ""]
+    return ([f"Accuracy in %, [Wilson 95 % interval], {n} tests per row, translation variant, seed 0 "
+             "(`benchmarks/bad_maps.py`; the rotation variant and every other metric in "
+             "[benchmarks/RESULTS.md](benchmarks/RESULTS.md)):", ""]
             + table(["source (map, its PSNR against the photos)", "variant", "VERF-PnP", "VERF-Light", "verf-fused",
                      "verf-fused-safe", "safe: false accepts %", "safe: coverage %",
                      "largest error accepted (epsilon)"], rows))
