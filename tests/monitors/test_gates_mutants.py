@@ -142,5 +142,7 @@ def test_reliability_signals_count_agreement_over_the_features_and_the_grid():
 
 
 def test_a_nan_signal_refuses():
-    why = map_failure({"ncc_median": float("nan"), "support": 0.9, "spread": 1.0}, ReliabilityConfig())
+    nan = float("nan")
+    why = map_failure({"ncc_median": 0.9, "support": 0.9, "spread": 1.0, "pnp_support": nan}, ReliabilityConfig())
     assert why is not None and "unreliable" in why
+    assert map_failure({"ncc_median": nan}, ReliabilityConfig(min_median_ncc=0.35)) is not None
