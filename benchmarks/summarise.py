@@ -649,7 +649,8 @@ def readme_table() -> list[str]:
             worst = [q[m]["worst_accepted"] for m in ("verf-pnp", "verf-light", "verf-fused", "verf-fused-safe")
                      if q[m]["worst_accepted"] is not None]
             name = src["source"] + (" *test*" if src["source"] in TEST_SCENES else "")
-            rows.append([f"{name}, {src['kind']} map ({src['heldout_psnr']:.1f} dB)", variant,
+            kind = "short-fit" if src["source"].endswith("-short") else src["kind"]  # meant as bad; see its row
+            rows.append([f"{name}, {kind} map ({src['heldout_psnr']:.1f} dB)",
                          *(f"{100 * q[m]['accuracy']:.1f} {_ci(q[m]['accuracy_ci'])}" for m in
                            ("verf-pnp", "verf-light", "verf-fused", "verf-fused-safe")),
                          f"{100 * safe['false_accept_rate']:.1f} {_ci(safe['false_accept_rate_ci'])}",
@@ -658,9 +659,9 @@ def readme_table() -> list[str]:
     return ([f"Accuracy in %, [Wilson 95 % interval], {n} tests per row, translation variant, seed 0 "
              "(`benchmarks/bad_maps.py`; the rotation variant and every other metric in "
              "[benchmarks/RESULTS.md](benchmarks/RESULTS.md)):", ""]
-            + table(["source (map, its PSNR against the photos)", "variant", "VERF-PnP", "VERF-Light", "verf-fused",
+            + table(["source (map, its PSNR against the photos)", "VERF-PnP", "VERF-Light", "verf-fused",
                      "verf-fused-safe", "safe: false accepts %", "safe: coverage %",
-                     "largest error accepted (epsilon)"], rows))
+                     "largest error any of the four accepted (epsilon)"], rows))
 
 
 def write_readme_table(readme: Path = README) -> None:
