@@ -74,7 +74,7 @@ def main() -> None:
     args = ap.parse_args()
     from verf.evaluation.machine import machine_info
     from verf.evaluation.metrics import latency_stats
-    from verf.evaluation.provenance import EVALUATION, write_results
+    from verf.evaluation.provenance import loaded_sources, write_results
     from verf.flow.classical import to_gray_u8
     from verf.monitors import VerfLight, VerfPnP, check_frame
     from verf.monitors.fused import FusedConfig, VerfFused
@@ -120,7 +120,7 @@ def main() -> None:
            "load_after": os.getloadavg(), "repeats": args.repeats, "dis_medium_flow_ms": latency_stats(flows),
            "maps": results,
            "note": "wall time around each call, both cores available; in_flows = median / median DIS-medium flow"}
-    write_results(args.out, out, EVALUATION, script=__file__)
+    write_results(args.out, out, loaded_sources(), script=__file__)  # the verf code this run imported
     print(f"one DIS-medium flow: {flow_ms:.1f} ms")
     for name, r in results.items():
         for k, st in r.items():

@@ -44,7 +44,7 @@ def main(argv=None) -> int:
     from verf.datasets.tum_rgbd import is_tum_rgbd_dir
     from verf.evaluation import EvaluateConfig, evaluate
     from verf.evaluation.map_check import check_map
-    from verf.evaluation.provenance import EVALUATION, write_results
+    from verf.evaluation.provenance import loaded_sources, write_results
     from verf.evaluation.runner import MonitorSet
     from verf.maps.rgbd_fusion import RGBDFusionConfig, fuse_rgbd
     from verf.scenes import build_scene
@@ -111,7 +111,7 @@ def main(argv=None) -> int:
                      "workers": args.workers, "methods": list(METHODS), "summary": variant["summary"],
                      "table_markdown": variant["table_markdown"], "run_folder": str(run / "evaluate")},
     }
-    written = write_results(RESULTS / "rgbd_maps.json", out, EVALUATION, script=__file__)
+    written = write_results(RESULTS / "rgbd_maps.json", out, loaded_sources(), script=__file__)  # the verf code it ran
     print(variant["table_markdown"])
     print(json.dumps({k: written["map_fit"][k] for k in ("seconds_total", "n_gaussians", "heldout_psnr_db",
                                                          "estimated_seconds_700_frames_640x480")}, indent=1))

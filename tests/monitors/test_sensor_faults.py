@@ -132,15 +132,23 @@ def test_epipolar_geometry_that_fits_the_image_but_not_the_map_is_cannot_verify(
     Without this rule, view 10 below is verified and accepted (confidence 0.57) on the broken map,
     with only 25 of 103 inliers left.
     """
+    from verf.monitors import LightConfig
+    from verf.monitors.reliability import ReliabilityConfig
+
     rng = np.random.default_rng(5)
     K = tiny.intrinsics
+    ungated = VerfLight(LightConfig(reliability=ReliabilityConfig(gate=False)))  # this rule alone, not the map gate
     for view in (1, 4, 7, 10):
         T = tiny.views[view]
-        v = VerfLight().check(tiny.sensor_image(T, rng), _far_estimate(T, 0.6 * EPS), K, EPS,
-                              _LaterRendersShifted(tiny.map))
+        photo, est = tiny.sensor_image(T, rng), _far_estimate(T, 0.6 * EPS)
+        v = ungated.check(photo, est, K, EPS, _LaterRendersShifted(tiny.map))
         if view in (1, 10):
             assert not v.verified and "fits the image but not the map" in v.reason, (view, v.reason)
         assert not (v.verified and v.n_final < 0.5 * v.n_inliers)
+        gated = VerfLight().check(photo, est, K, EPS, _LaterRendersShifted(tiny.map))  # the default: never an accept
+        assert not (gated.verified and gated.n_final < 0.5 * gated.n_inliers)
+        if view in (1, 10):
+            assert not gated.verified, (view, gated.reason)
 
 
 def test_a_frame_much_blurrier_than_the_map_cannot_verify():

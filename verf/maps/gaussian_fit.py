@@ -46,6 +46,7 @@ import numpy as np
 import tyro
 from numba import njit
 
+from verf.config_checks import check_types
 from verf.camera import Intrinsics
 from verf.datasets.base import PosedImages, resize_image
 from verf.errors import InvalidInputError
@@ -136,6 +137,7 @@ class GaussianFitConfig:
     """Seconds between checkpoints (each written atomically)."""
 
     def __post_init__(self) -> None:
+        check_types(self)
         if self.steps is None and self.minutes is None:
             raise InvalidInputError("GaussianFitConfig needs a budget: set steps, minutes or both")
         if not 0 <= self.sh_degree <= 3:
