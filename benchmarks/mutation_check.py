@@ -109,6 +109,9 @@ N_ALERTS = "tests/monitoring/test_alerts_mutants.py"
 N_POSES = "tests/test_poses_mutants.py"
 N_METRICS = "tests/evaluation/test_metrics_mutants.py"
 N_SPLAT = "tests/maps/test_splat_kernel_mutants.py"
+N_READERS = "tests/datasets/test_readers_mutants.py"
+N_RELIABILITY = "tests/monitors/test_reliability_mutants.py"
+N_HYSTERESIS = "tests/monitoring/test_hysteresis_mutants.py"
 
 MUTATIONS = [
     # ---- metrics (issue 8)
@@ -190,7 +193,7 @@ MUTATIONS = [
       "fx, fy, cx, cy, dist[0], dist[1], dist[3], dist[2] = p", "OPENCV model's tangential terms swapped", COLMAP),
     M("colmap-near-far-along-y", "datasets", CM, "z = (xyz - T[:3, 3]) @ T[:3, 2]\n        z = z[z > 0]\n        if len(z)",
       "z = (xyz - T[:3, 3]) @ T[:3, 1]\n        z = z[z > 0]\n        if len(z)", "depth bounds along the camera's y axis",
-      COLMAP),
+      COLMAP, (N_READERS,)),
     M("colmap-aspect-unchecked", "datasets", CM, "if abs(w / K.width - h / K.height) > 0.01 * (w / K.width):",
       "if False:", "images of another aspect ratio accepted", COLMAP),
     M("colmap-write-pixel-sign", "datasets", CM,
@@ -317,7 +320,8 @@ MUTATIONS = [
       "a bound of None is compared", RELIABILITY),
     M("reliability-gate-off-refuses", "reliability", RL,
       "(map_failure(signals, config) if config.gate and signals else None)",
-      "(map_failure(signals, config) if signals else None)", "gate=False still refuses", RELIABILITY),
+      "(map_failure(signals, config) if signals else None)", "gate=False still refuses", RELIABILITY,
+      (N_RELIABILITY,)),
     M("light-reliability-gate-skipped", "reliability", L,
       "        if why is not None:\n            verdict = unverified(self.name, obs.epsilon, why, cfg.cutoff",
       "        if False:\n            verdict = unverified(self.name, obs.epsilon, why, cfg.cutoff",
@@ -330,7 +334,7 @@ MUTATIONS = [
     M("alert-clear-m-strict", "alerts", AL, "self.clean_run >= cfg.m", "self.clean_run > cfg.m", "m+1 clean frames clear",
       ALERTS),
     M("alert-window-kept-after-clear", "alerts", AL, "self.window.clear()", "pass",
-      "old rejections survive the clear", ALERTS),
+      "old rejections survive the clear", ALERTS, (N_HYSTERESIS,)),
     M("alert-reject-keeps-clean-run", "alerts", AL, "self.clean_run = 0 if rejected else self.clean_run + 1",
       "self.clean_run = self.clean_run if rejected else self.clean_run + 1", "a rejection does not reset the clean run",
       ALERTS),
