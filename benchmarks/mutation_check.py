@@ -686,6 +686,8 @@ def main() -> None:
             "command": " ".join([Path(sys.executable).name, *sys.argv]),
             "commit": commit,
             "rows_from_earlier_runs": sorted({r["commit"][:10] for r in kept}),
+            "earlier_runs": [] if previous is None else previous.get("earlier_runs", []) + [
+                {k: previous.get(k) for k in ("command", "commit", "wall_s", "summary")}],
             "machine": machine_info(),
             "complete": done,
             "wall_s": round(time.perf_counter() - t_start, 1),
