@@ -593,12 +593,17 @@ def map_reliability_sections() -> list[str]:
         for r in mr["sources"]:
             for m in ("verf-pnp", "verf-light", "verf-fused"):
                 be, af = r[f"{m}.before"], r[f"{m}.after"]
+                from verf.evaluation.metrics import wilson
+
+                n = r["tests"]
+                acc_ci = [_ci(wilson(round(q["accuracy"] * n), n)) for q in (be, af)]
                 rows.append([f"{r['source']} ({r['kind']} map), {r['variant']}", m, r["refused_by_gate"],
-                             f"{pct(be['accuracy'])} -> {pct(af['accuracy'])}",
-                             f"{pct(be['false_accept_rate'])} -> {pct(af['false_accept_rate'])}",
+                             f"{pct(be['accuracy'])} {acc_ci[0]} -> {pct(af['accuracy'])} {acc_ci[1]}",
+                             f"{pct(be['false_accept_rate'])} {_ci(be['false_accept_rate_ci'])} -> "
+                             f"{pct(af['false_accept_rate'])} {_ci(af['false_accept_rate_ci'])}",
                              f"{be['accepted_at_1.25']} -> {af['accepted_at_1.25']}",
                              f"{pct(be['coverage'])} -> {pct(af['coverage'])}"])
-        out += table(["source, variant", "method", "refused by the gate", "accuracy", "false-accept rate",
+        out += table(["source, variant", "method", "refused by the gate", "accuracy [95 %]", "false-accept rate [95 %]",
                       "accepted at >= 1.25 epsilon", "coverage"], rows) + [""]
     bm = load("bad_maps.json")
     if bm:
