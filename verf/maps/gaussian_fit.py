@@ -414,6 +414,22 @@ class _Views:
         return self.cache[key]
 
 
+class _Budget:
+    def __init__(self, config: GaussianFitConfig, steps0: int, seconds0: float):
+        self.config, self.seconds0, self.t0 = config, seconds0, time.perf_counter()
+
+    def seconds(self) -> float:
+        return self.seconds0 + time.perf_counter() - self.t0
+
+    def fraction(self, step: int) -> float:
+        f = 0.0
+        if self.config.steps is not None:
+            f = max(f, step / max(self.config.steps, 1))
+        if self.config.minutes is not None:
+            f = max(f, self.seconds() / (60.0 * self.config.minutes))
+        return f
+
+
 def state_path(out: Path) -> Path:
     """The optimiser checkpoint beside the map: ``OUT.fit.npz``."""
     return out.with_name(out.name + ".fit.npz")
@@ -475,8 +491,6 @@ def fit_gaussians(dataset: PosedImages, config: GaussianFitConfig, out_path: str
             return _fit_gsplat(dataset, config, out_path, idx, progress, adam, steps0, seconds0, extent, init)
         rng = np.random.default_rng([config.seed, steps0])
         views = _Views(dataset, idx, config)
-        from verf.maps.mpi_fit import _Budget  # the MPI fit's: steps or minutes, resumed files included
-
         budget = _Budget(config, steps0, seconds0)
         history: list[float] = []
         mses: list[float] = []
@@ -736,8 +750,6 @@ def _fit_gsplat(dataset, config: GaussianFitConfig, out_path: Path, idx, progres
     views = _Views(dataset, idx, config)
     level = len(config.downscales) - 1  # a GPU trains at the training resolution from the start
     bg = torch.tensor(config.background, dtype=torch.float32, device=dev)
-    from verf.maps.mpi_fit import _Budget  # the MPI fit's: steps or minutes, resumed files included
-
     budget = _Budget(dataclasses_replace(config, steps=horizon), steps0, seconds0)
     rng = np.random.default_rng([config.seed, steps0])
     order: list[int] = []
