@@ -92,6 +92,7 @@ def evaluate(
     map: Path | None = None,
     sensor_views: Literal["train", "held-out"] = "held-out",
     epsilon: float = 0.05,
+    max_side: int | None = None,
     config: Annotated[EvaluateConfig, tyro.conf.arg(name="")] = EvaluateConfig(),
     overwrite: bool = False,
 ) -> int:
@@ -109,6 +110,7 @@ def evaluate(
         map: The learned map of the dataset (from `verf map-fit`); required with --dataset. With a built-in scene: a map file to check against instead of the scene's mesh map, `gaussians` for the scene's mesh converted to a Gaussian-splat map, or a bad map to test the map-reliability check on: `mesh-degraded` (vertices jittered by epsilon, texture blurred), `mesh-jitter` (by 0.3 epsilon), `mpi` (an MPI fitted to renders at every view), `mpi-arc` (an MPI fitted to one 45-degree arc, checked on it).
         sensor_views: With --dataset: draw sensor images from the views the map was trained on (train) or from the held-out views (every 8th).
         epsilon: With --dataset: position tolerance in the dataset's units (0.05 is the paper's 5 cm in LLFF's NeRF units). Built-in scenes use their own.
+        max_side: With --dataset: shrink the photos (and their intrinsics) so that their long side is at most this many pixels before the tests run (e.g. 480 for a 1920x1080 capture: flow and renders cost about the pixel count). None: as loaded.
         config: The tests, how they run, and the monitors.
         overwrite: Replace an existing run folder.
     """
@@ -121,7 +123,7 @@ def evaluate(
 
         if map is None:
             raise VerfError("--dataset needs --map (a learned map made with `verf map-fit`)")
-        source, view_indices = photo_source(dataset, map, sensor_views, epsilon)
+        source, view_indices = photo_source(dataset, map, sensor_views, epsilon, max_side)
     else:
         from verf.scenes import build_scene
 

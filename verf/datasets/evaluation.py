@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import sys
+from dataclasses import replace
 from pathlib import Path
 from typing import Literal
 
+import cv2
 import numpy as np
 
-from verf.errors import DatasetError
+from verf.datasets.base import PosedImages, resize_image
+from verf.errors import DatasetError, InvalidInputError
 
 
 def file_sha256(path: str | Path) -> str:
@@ -22,17 +25,36 @@ def file_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def shrink(ds: PosedImages, max_side: int | None) -> PosedImages:
+    """``ds`` with images (and depths) shrunk so that their long side is at most ``max_side`` pixels, intrinsics
+    scaled with them (``Intrinsics.scaled``); ``ds`` itself when they already fit or max_side is None."""
+    if max_side is None:
+        return ds
+    if isinstance(max_side, bool) or not isinstance(max_side, (int, np.integer)) or max_side < 8:
+        raise InvalidInputError(f"max_side must be a whole number of pixels >= 8, got {max_side!r}")
+    h, w = ds.image_size
+    s = max_side / max(h, w)
+    if s >= 1.0:
+        return ds
+    nw, nh = max(8, round(w * s)), max(8, round(h * s))
+    depths = None if ds.depths is None else [
+        cv2.resize(d, (nw, nh), interpolation=cv2.INTER_NEAREST) for d in ds.depths]  # no mixing across edges
+    return replace(ds, images=[resize_image(im, nw, nh) for im in ds.images],
+                   intrinsics=[K.scaled(nw, nh) for K in ds.intrinsics], depths=depths)
+
+
 def photo_source(dataset: str | Path, map_path: str | Path, sensor_views: Literal["train", "held-out"] = "held-out",
-                 epsilon: float = 0.05):
+                 epsilon: float = 0.05, max_side: int | None = None):
     """(PhotoSource, sensor view indices) for ``verf evaluate --dataset``.
 
-    epsilon is in the dataset's units (LLFF: the NeRF normalisation, where 0.05 is the paper's 5 cm).
+    epsilon is in the dataset's units (LLFF: the NeRF normalisation, where 0.05 is the paper's 5 cm). max_side: the
+    photos are shrunk so that their long side is at most this many pixels (None: as loaded).
     """
     from verf.datasets import load_dataset
     from verf.evaluation.sources import PhotoSource
     from verf.io import load_map
 
-    ds = load_dataset(dataset)
+    ds = shrink(load_dataset(dataset), max_side)
     scene_map = load_map(str(map_path))
     views = ds.held_out_indices() if sensor_views == "held-out" else ds.train_indices()
     if len(views) == 0:
@@ -50,6 +72,6 @@ def photo_source(dataset: str | Path, map_path: str | Path, sensor_views: Litera
         name=ds.name, epsilon=float(epsilon), units=ds.units, views=np.asarray(ds.world_from_cam), map=scene_map,
         images=list(ds.images), intrinsics=list(ds.intrinsics), sensor_indices=[int(i) for i in views],
         notes=f"{len(ds)} posed photos from {dataset}, map {map_path} (sha256 {file_sha256(map_path)[:16]}), "
-              f"{sensor_views} sensor views",
+              f"{sensor_views} sensor views" + ("" if max_side is None else f", long side at most {max_side} px"),
     )
     return src, [int(i) for i in views]

@@ -473,7 +473,7 @@ def fit_gaussians(dataset: PosedImages, config: GaussianFitConfig, out_path: str
     state is saved atomically and the interrupt re-raised.
     """
     import numba
-    from tqdm.auto import tqdm
+    from verf.progress import progress_bar
 
     from verf.maps import _splat_backward as sb
 
@@ -496,7 +496,8 @@ def fit_gaussians(dataset: PosedImages, config: GaussianFitConfig, out_path: str
         mses: list[float] = []
         step = steps0
         grad_acc, grad_cnt = stats
-        bar = tqdm(total=config.steps, initial=steps0, disable=not progress, desc=f"3DGS {dataset.name}", unit="step")
+        bar = progress_bar(total=config.steps, initial=steps0, disable=not progress, desc=f"3DGS {dataset.name}",
+                           unit="step")
         order: list[int] = []
         last_save = time.perf_counter()
         done_resets = {f for f in config.opacity_reset_at if budget.fraction(step) > f}
@@ -553,7 +554,7 @@ def fit_gaussians(dataset: PosedImages, config: GaussianFitConfig, out_path: str
                 if step % 10 == 0:
                     recent = float(np.mean(mses[-100:]))
                     bar.set_postfix(psnr=f"{-10 * math.log10(max(recent, 1e-12)):.2f}", n=adam.p["means"].shape[0],
-                                    res=f"{K.width}x{K.height}", sh=degree)
+                                    res=f"{K.width}x{K.height}", sh=degree, refresh=False)  # shown at the next update
                 bar.update(1)
                 if time.perf_counter() - last_save > config.checkpoint_every_s:
                     save()
@@ -727,7 +728,7 @@ def _fit_gsplat(dataset, config: GaussianFitConfig, out_path: Path, idx, progres
     import torch
     from gsplat import rasterization
     from gsplat.strategy import DefaultStrategy
-    from tqdm.auto import tqdm
+    from verf.progress import progress_bar
 
     dev = torch.device(device)
     horizon = int(config.steps or 30_000)
@@ -756,7 +757,8 @@ def _fit_gsplat(dataset, config: GaussianFitConfig, out_path: Path, idx, progres
     mses: list[float] = []
     history: list[float] = []
     step = steps0
-    bar = tqdm(total=horizon, initial=steps0, disable=not progress, desc=f"3DGS (gsplat) {dataset.name}", unit="step")
+    bar = progress_bar(total=horizon, initial=steps0, disable=not progress, desc=f"3DGS (gsplat) {dataset.name}",
+                       unit="step")
     last_save = time.perf_counter()
 
     def snapshot() -> _Adam:

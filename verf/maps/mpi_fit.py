@@ -391,7 +391,8 @@ def _optimise(mpi: MPIMap, config: MPIFitConfig, rays: _TrainingRays, budget: "_
         step += 1
         if step % 10 == 0:
             recent = float(np.mean(history[-100:]))
-            bar.set_postfix(loss=f"{recent:.5f}", psnr=f"{-10 * math.log10(max(recent, 1e-12)):.2f}", lr=f"{lr:.3g}")
+            bar.set_postfix(loss=f"{recent:.5f}", psnr=f"{-10 * math.log10(max(recent, 1e-12)):.2f}", lr=f"{lr:.3g}",
+                            refresh=False)  # shown at the next update
         bar.update(1)
         if time.perf_counter() - last_save > config.checkpoint_every_s:
             save(step)
