@@ -76,7 +76,7 @@ def main() -> None:
     from verf.evaluation.metrics import latency_stats
     from verf.evaluation.provenance import loaded_sources, write_results
     from verf.flow.classical import to_gray_u8
-    from verf.monitors import VerfLight, VerfPnP, check_frame
+    from verf.monitors import FlowSettings, LightConfig, PnPMonitorConfig, VerfLight, VerfPnP, check_frame
     from verf.monitors.fused import FusedConfig, VerfFused
 
     load_before = os.getloadavg()
@@ -84,10 +84,14 @@ def main() -> None:
     dis = cv2.DISOpticalFlow_create(cv2.DISOPTICAL_FLOW_PRESET_MEDIUM)
     light, pnp = VerfLight(), VerfPnP()
     safe = VerfFused(FusedConfig(operating_point="safe"), flow=light.flow)
+    fused = VerfFused(FusedConfig(), flow=light.flow)
+    # the paper's way between two renders (render the test image and the stereo partner, then dense flow), beside
+    fs = FlowSettings(between_renders="flow")
+    light_f, pnp_f = VerfLight(LightConfig(flow=fs), flow=light.flow), VerfPnP(PnPMonitorConfig(flow=fs), flow=light.flow)
     maps = [_room(), _mpi(args.mpi, args.data), _gaussians(args.gaussians)]
     flows, results = [], {}
     for name, scene_map, eps, frames in maps:
-        t_pair, t_safe, outcomes = [], [], []
+        t_pair, t_safe, t_fused, t_flow, outcomes, stages = [], [], [], [], [], []
         for i in range(args.repeats + 1):  # the first round warms up (numba, caches) and is not counted
             K, T, photo = frames[i % len(frames)]
             u = rng.normal(size=3)
@@ -103,18 +107,32 @@ def main() -> None:
             s = time.perf_counter()
             v = safe.check(photo, est, K, eps, scene_map)
             b = time.perf_counter() - s
+            s = time.perf_counter()
+            fused.check(photo, est, K, eps, scene_map)
+            c = time.perf_counter() - s
+            s = time.perf_counter()
+            check_frame([light_f, pnp_f], photo, est, K, eps, scene_map)
+            d = time.perf_counter() - s
             if i:
                 flows.append(f)
                 t_pair.append(a)
                 t_safe.append(b)
+                t_fused.append(c)
+                t_flow.append(d)
+                stages.append(v.times)
                 outcomes.append("unverified" if not v.verified else "accepted" if v.accepted else "rejected")
         results[name] = {"verf-light + verf-pnp (check_frame)": latency_stats(t_pair),
+                         "verf-fused": latency_stats(t_fused),
                          "verf-fused-safe": latency_stats(t_safe),
+                         "verf-light + verf-pnp, between renders by flow (the paper's; not the default)":
+                             latency_stats(t_flow),
+                         "verf-fused-safe stages, median ms": {k: 1e3 * float(np.median([getattr(t, k) for t in stages]))
+                                                              for k in ("render", "flow", "geometry", "total")},
                          "outcomes": {o: outcomes.count(o) for o in set(outcomes)}}
     flow_ms = float(np.median(flows) * 1e3)
     for r in results.values():
         for k, st in r.items():
-            if k != "outcomes":
+            if "median_ms" in st:
                 st["in_flows"] = st["median_ms"] / flow_ms
     out = {"command": "python " + " ".join(sys.argv), "machine": machine_info(), "load_before": load_before,
            "load_after": os.getloadavg(), "repeats": args.repeats, "dis_medium_flow_ms": latency_stats(flows),
@@ -124,7 +142,7 @@ def main() -> None:
     print(f"one DIS-medium flow: {flow_ms:.1f} ms")
     for name, r in results.items():
         for k, st in r.items():
-            if k != "outcomes":
+            if "median_ms" in st:
                 print(f"{name:>16} {k:>36}: {st['median_ms']:.0f} ms median, {st['p95_ms']:.0f} ms p95, "
                       f"{st['in_flows']:.1f} flows")
 

@@ -31,7 +31,6 @@ import json
 import os
 import shlex
 import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -75,9 +74,8 @@ def fit(name: str) -> None:
     cmd, data = fit_spec(name)
     folder = RUNS / name
     folder.mkdir(parents=True, exist_ok=True)
-    if name == "room" and not (data / "sparse").exists() and not data.exists():
-        subprocess.run([sys.executable, "-m", "verf", "scene-export", "room", str(data), "--format", "colmap"],
-                       check=True)
+    if name == "room" and not data.exists():
+        subprocess.run(["verf", "scene-export", "room", str(data), "--format", "colmap"], check=True)
     record = {"command": shlex.join(cmd), "provenance_at_start": provenance(FIT_CODE)}
     t0 = time.perf_counter()
     with open(folder / "fit.log", "w") as log:

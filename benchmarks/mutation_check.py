@@ -470,6 +470,17 @@ MUTATIONS = [
       (GEO + "test_disparity_check_separates_at_room_scale",)),
     M("disparity-sigma-x10", "monitors", D, "sigma_px: float = 4.0", "sigma_px: float = 40.0", "sigma 4 px -> 40 px",
       (GEO + "test_scene_scale_changes_the_disparity_check_only",)),
+    # ---- the map's depth between two renders (issue 22)
+    M("map-depth-fx-fy-swapped", "map-depth", C, "X = np.stack([(pts[:, 0] - K.cx) / K.fx * z, (pts[:, 1] - K.cy) / K.fy * z, z]",
+      "X = np.stack([(pts[:, 0] - K.cx) / K.fy * z, (pts[:, 1] - K.cy) / K.fx * z, z]",
+      "render points back-projected with the focal lengths swapped", ("tests/monitors/test_map_depth.py",)),
+    M("map-depth-behind-kept", "map-depth", C, "front = valid & (Y[:, 2] > 1e-9)", "front = valid",
+      "points behind the other camera are projected as if in front", ("tests/monitors/test_map_depth.py",)),
+    M("mpi-depth-unweighted", "map-depth", "verf/maps/mpi.py", "depth[v, u] += r[u - u0, 0] * (num / den - depth[v, u])",
+      "depth[v, u] = num / den", "each plane overwrites the depth instead of compositing it by its alpha",
+      k("tests/maps/test_mpi.py", "depth")),
+    M("map-depth-nan-kept", "map-depth", "verf/maps/base.py", "depth[~(np.isfinite(depth) & (depth > 0))] = np.inf",
+      "depth[depth <= 0] = np.inf", "NaN depth from a map is taken as a surface", ("tests/monitors/test_map_depth.py",)),
 ]
 
 
@@ -762,7 +773,8 @@ def main() -> None:
             break
         failing_clean |= bad
         for i, r in enumerate(results):
-            if any(r[w].get("first_failure", [None])[0] in bad for w in ("existing", "new") if r[w].get("killed")):
+            if any((r.get(w, {}).get("first_failure") or [None])[0] in bad for w in ("existing", "new")
+                   if r.get(w, {}).get("killed")):  # a kill by a timeout or a crash names no test
                 results[i] = run_one(known[r["name"]], sorted(failing_clean))
                 results[i]["deselected_failing_on_clean_copy"] = sorted(failing_clean)
                 print(f"  {r['name']} again without them: existing {results[i]['existing']['killed']}, "

@@ -639,6 +639,79 @@ README_START = "<!-- RESULTS TABLE: written by benchmarks/summarise.py from benc
 README_END = "<!-- END RESULTS TABLE -->"
 
 
+def speed_sections() -> list[str]:
+    """The time of a whole check against one DIS flow (check_time.json), and the A/B of each speed lever."""
+    out = []
+    ct = load("check_time.json")
+    if ct:
+        flow = ct["dis_medium_flow_ms"]["median_ms"]
+        out += ["## Time of one check, renders included (504x378, both cores)", "",
+                f"Command: `{ct['command']}`  ", f"Machine: {machine_line(ct['machine'])}; one DIS-medium flow: "
+                f"{flow:.1f} ms median in the same run; load average before {ct['load_before'][0]:.2f}", ""]
+        rows = []
+        for name, r in ct["maps"].items():
+            for k, st in r.items():
+                if isinstance(st, dict) and "median_ms" in st:
+                    rows.append([name, k, f"{st['median_ms']:.0f}", f"{st['p95_ms']:.0f}", f"{st['in_flows']:.1f}"])
+        out += table(["map", "what", "median (ms)", "p95 (ms)", "in DIS flows"], rows) + [""]
+        stages = [[name, *(f"{r[k][x]:.0f}" for x in ("render", "flow", "geometry", "total"))]
+                  for name, r in ct["maps"].items() for k in r if k.endswith("stages, median ms")]
+        if stages:
+            out += ["verf-fused-safe's own stage times (median ms):", ""]
+            out += table(["map", "render", "flow", "geometry", "total"], stages) + [""]
+    ab = load("lever_map_depth_ab.json")
+    if ab:
+        out += ["## Speed lever A/B: the map's depth between two renders", "", f"Lever: {ab['lever']}  ",
+                f"Rule: {ab['rule']}  ", f"Result: **{'kept' if ab['kept'] else 'not kept'}** "
+                f"({len(ab['failing_cells'])} of {len(ab['cells'])} cells fail)", ""]
+        out += table(["source", "variant", "method", "flow", "map-depth", "difference (points)", "McNemar p",
+                      "false accepts (flow, map-depth)"],
+                     [[c["source"], c["variant"], c["method"], pct(c["accuracy_flow"]), pct(c["accuracy_map_depth"]),
+                       f"{c['difference_points']:+.1f}", f"{c['p_value']:.3f}",
+                       f"{c['false_accepts_flow']}, {c['false_accepts_map_depth']}"] for c in ab["cells"]]) + [""]
+        bias = ab.get("pnp_offset_bias") or {}
+
+        def b(x):
+            return "-" if x is None else f"{100 * x:+.1f} %"
+
+        rows = [[src, k, b(v["median"]), b(v["median_near_epsilon"])] for src, d in bias.items() for k, v in d.items()]
+        if rows:
+            out += [f"VERF-PnP offset bias: {ab['pnp_offset_bias_definition']}", ""]
+            out += table(["source", "variant, arm", "median", "median within 0.8-1.2 epsilon"], rows) + [""]
+    return out
+
+
+def map_fit_sections() -> list[str]:
+    """The Gaussian maps fitted on the CPU (gaussian_fit.json) and the map fused from an RGB-D run (rgbd_maps.json)."""
+    out = []
+    g = load("gaussian_fit.json")
+    if g:
+        out += ["## 3D Gaussian maps fitted on the CPU (`verf map-fit`)", "", f"Command: `{g['command']}`  ",
+                f"Machine: {machine_line(g['machine'])}", ""]
+        out += table(["capture", "command", "wall time", "steps", "Gaussians", "held-out PSNR (mean)", "image size"],
+                     [[n, f"`{f['command']}`", f"{f['wall_s'] / 60:.1f} min", str(f["steps"]), f"{f['n_gaussians']:,}",
+                       f"{f['heldout_psnr_db_mean']:.2f} dB" + (f" (MPI: {f['mpi']['heldout_psnr_db_mean']:.2f} dB)"
+                                                               if "mpi" in f else ""),
+                       "x".join(map(str, f["image_size"]))] for n, f in g["fits"].items()]) + [""]
+        for n, f in g["fits"].items():
+            for variant, v in (f.get("evaluate") or {}).items():
+                if v.get("table_markdown"):
+                    out += [f"### {n}, {variant}: `verf evaluate` with the Gaussian map, held-out views", "",
+                            v["table_markdown"], ""]
+            for variant, ms in ((f.get("vs_mpi") or {}).get("tables") or {}).items():
+                out += [f"### {n}, {variant}: Gaussian map against the MPI on the same tests", ""]
+                out += table(["method", "Gaussians", "MPI", "difference (points)", "McNemar p"],
+                             [[m, pct(c["gaussians_accuracy"]), pct(c["mpi_accuracy"]), f"{c['difference_points']:+.1f}",
+                               f"{c['p_value']:.3f}"] for m, c in ms.items()]) + [""]
+    r = load("rgbd_maps.json")
+    if r:
+        mf = r["map_fit"]
+        out += ["## A map fused from an RGB-D run (`verf map-fit` on a TUM RGB-D folder)", "", f"What: {r['what']}  ",
+                f"Fused in {mf['seconds_total']:.0f} s, {mf['n_gaussians']:,} Gaussians, held-out PSNR "
+                f"{r['map_check']['heldout_psnr_db_mean']:.1f} dB", "", r["evaluate"]["table_markdown"], ""]
+    return out
+
+
 def readme_table() -> list[str]:
     """The README's one table: every verf monitor's accuracy and verf-fused-safe's false accepts, per source."""
     bm = load("bad_maps.json")
@@ -684,6 +757,8 @@ def main() -> None:
            "that produced its file and the machine it ran on.", ""]
     out += provenance_section()
     out += map_reliability_sections()
+    out += speed_sections()
+    out += map_fit_sections()
     for scene in ("room", "room-far", "terrain"):
         r = load(f"scene_{scene}.json")
         if r is None:

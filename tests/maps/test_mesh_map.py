@@ -159,3 +159,9 @@ def test_ray_cache_is_bounded_lru():
     assert cams[0] in m._ray_cache and cams[1] not in m._ray_cache
     # A cached ray grid gives the same render as a fresh one.
     np.testing.assert_array_equal(m.render(cams[-1], EYE), MeshMap(plane_mesh()).render(cams[-1], EYE))
+
+
+def test_render_with_depth_is_render_and_render_depth_from_one_cast():
+    m = MeshMap(plane_mesh())
+    rgb, depth = m.render_with_depth(CAM, EYE)
+    assert np.array_equal(rgb, m.render(CAM, EYE)) and np.array_equal(depth, m.render_depth(CAM, EYE))

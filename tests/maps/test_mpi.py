@@ -375,3 +375,46 @@ def test_cpu_render_equals_the_torch_path_at_extreme_poses():
         z = rng.choice([3.5 - 1e-9, 3.5 + 1e-7, 2.5 - 1e-6, 1.2 + 1e-5, rng.uniform(-5.0, 9.0)])
         T = REF_POSE @ make_pose(axis_angle(rng.normal(size=3), rng.uniform(0.0, 3.1)), [*rng.normal(size=2) * 2.0, z])
         np.testing.assert_allclose(mpi.render(K, T), mpi.render_reference(K, T), atol=1e-4, rtol=0)
+
+
+# --------------------------------------------------------------------------- depth
+
+
+def _plane_map(front_alpha_logit: float) -> MPIMap:
+    return blob_map(front_alpha_logit)
+
+
+def _moved_pose() -> np.ndarray:
+    return REF_POSE @ make_pose(axis_angle(np.array([0.1, -0.2, 0.05]) / np.linalg.norm([0.1, -0.2, 0.05]), math.radians(4.0)), np.array([0.3, -0.2, 0.5]))
+
+
+@pytest.mark.parametrize("pose", ["ref", "moved"])
+def test_render_with_depth_gives_the_render_and_the_depth_of_the_opaque_plane(pose):
+    """An opaque front plane: every pixel's depth, back-projected, lies on that plane (reference z = FRONT)."""
+    mpi = _plane_map(30.0)
+    T = REF_POSE if pose == "ref" else _moved_pose()
+    K = Intrinsics(58.0, 58.0, 39.0, 29.0, 80, 60)
+    rgb, depth = mpi.render_with_depth(K, T)
+    assert np.array_equal(rgb, mpi.render(K, T))  # the same composite, bit for bit
+    assert depth.shape == (60, 80) and depth.dtype == np.float32
+    u, v = np.meshgrid(np.arange(80.0), np.arange(60.0))
+    on_front = np.isfinite(depth) & (np.abs(depth - FRONT) < 3.0)
+    assert on_front.mean() > 0.5
+    X_cam = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], -1) * depth[..., None]
+    X_ref = (invert(REF_POSE) @ T)[:3, :3] @ X_cam[on_front].T + (invert(REF_POSE) @ T)[:3, 3:4]
+    assert np.allclose(X_ref[2], FRONT, atol=1e-3)
+
+
+def test_render_with_depth_weights_plane_depths_like_colours():
+    """Front alpha 1/2 at the reference camera: depth = FRONT / 2 + BACK / 2 where both planes cover the pixel."""
+    _, depth = _plane_map(0.0).render_with_depth(REF_K, REF_POSE)
+    assert np.allclose(depth[5:-5, 5:-5], 0.5 * FRONT + 0.5 * BACK, atol=1e-3)
+    _, back = _plane_map(-40.0).render_with_depth(REF_K, REF_POSE)
+    assert np.allclose(back[5:-5, 5:-5], BACK, atol=1e-3)
+
+
+def test_render_with_depth_beyond_the_farthest_plane_gives_no_depth():
+    mpi = _plane_map(30.0)
+    T = REF_POSE @ make_pose(np.eye(3), np.array([0.0, 0.0, BACK + 1.0]))
+    rgb, depth = mpi.render_with_depth(REF_K, T)
+    assert depth is None and rgb.shape == (REF_K.height, REF_K.width, 3)

@@ -23,9 +23,11 @@ class SceneMap(Protocol):
     """Renders the scene. Implementations: ``MeshMap`` (textured mesh), ``MPIMap`` (learned), ``GaussianMap`` (3DGS).
 
     Maps that also give depth along the camera z axis have ``render_depth(intrinsics, world_from_cam)`` (the mesh and
-    Gaussian maps; used by diagnostics and benchmarks). Maps may also say how far to trust themselves at a pose with
-    ``reliability(intrinsics, world_from_cam) -> dict`` of finite figures (``"score"`` in [0, 1]: the fraction of the
-    render the map vouches for), which ``verf map-check`` reports (verf.monitors.reliability)."""
+    Gaussian maps), and may give both at once with ``render_with_depth(intrinsics, world_from_cam) -> (rgb, depth or
+    None)`` (the mesh and the MPI: one ray cast, one pass over the planes). The monitors then place the render's
+    points in 3-D from that depth instead of from a rendered stereo pair (``render_with_depth_checked``). Maps may
+    also say how far to trust themselves at a pose with ``reliability(intrinsics, world_from_cam) -> dict`` of finite
+    figures (``"score"`` in [0, 1]: the fraction of the render the map vouches for), which ``verf map-check`` reports (verf.monitors.reliability)."""
 
     def render(self, intrinsics: Intrinsics, world_from_cam: np.ndarray) -> np.ndarray:
         """RGB float32 image of shape (intrinsics.height, intrinsics.width, 3), values in [0, 1]."""
@@ -90,10 +92,7 @@ def render_checked(scene_map: SceneMap, intrinsics: Intrinsics, world_from_cam: 
     A render that raises (anything but a VerfError, which is already typed) or returns something else becomes a
     MapRenderError naming the map, the render and the pose.
     """
-    def fail(why: str, cause: BaseException | None = None) -> MapRenderError:
-        err = MapRenderError(f"{map_name(scene_map)}: the map {why} for the {what} render at {pose_text(world_from_cam)}")
-        err.__cause__ = cause
-        return err
+    fail = _failure(scene_map, world_from_cam, what)
 
     try:
         img = scene_map.render(intrinsics, world_from_cam)
@@ -101,6 +100,54 @@ def render_checked(scene_map: SceneMap, intrinsics: Intrinsics, world_from_cam: 
         raise
     except Exception as e:
         raise fail(f"raised {type(e).__name__}: {str(e)[:300]}", e) from e
+    return _checked_rgb(img, intrinsics, fail)
+
+
+def render_with_depth_checked(scene_map: SceneMap, intrinsics: Intrinsics, world_from_cam: np.ndarray,
+                              what: str) -> tuple[np.ndarray, np.ndarray | None]:
+    """(RGB as ``render_checked`` gives it, z-depth (H, W) float32 or None) of a map at a pose.
+
+    From ``render_with_depth`` when the map has it, else ``render`` and ``render_depth``, else no depth. The depth is
+    along the camera's optical axis in the map's units; a pixel without a surface (NaN, infinite, zero or negative
+    in what the map returned) is +inf. A map that returns no depth, or depth of the wrong shape, gives None: the caller
+    then measures depth another way.
+    """
+    fail = _failure(scene_map, world_from_cam, what)
+
+    both = getattr(scene_map, "render_with_depth", None)
+    only_depth = getattr(scene_map, "render_depth", None)
+    if not callable(both) and not callable(only_depth):
+        return render_checked(scene_map, intrinsics, world_from_cam, what), None
+    try:
+        if callable(both):
+            img, depth = both(intrinsics, world_from_cam)
+        else:
+            img = scene_map.render(intrinsics, world_from_cam)
+            depth = only_depth(intrinsics, world_from_cam)
+    except VerfError:
+        raise
+    except Exception as e:
+        raise fail(f"raised {type(e).__name__}: {str(e)[:300]}", e) from e
+    img = _checked_rgb(img, intrinsics, fail)
+    if not isinstance(depth, np.ndarray) or depth.shape != intrinsics.shape or depth.dtype.kind != "f":
+        return img, None
+    depth = depth.astype(np.float32, copy=True)
+    depth[~(np.isfinite(depth) & (depth > 0))] = np.inf
+    return img, depth
+
+
+def _failure(scene_map: object, world_from_cam: object, what: str):
+    """fail(why, cause) -> a MapRenderError naming the map, the render and the pose."""
+    def fail(why: str, cause: BaseException | None = None) -> MapRenderError:
+        err = MapRenderError(f"{map_name(scene_map)}: the map {why} for the {what} render at {pose_text(world_from_cam)}")
+        err.__cause__ = cause
+        return err
+
+    return fail
+
+
+def _checked_rgb(img: object, intrinsics: Intrinsics, fail) -> np.ndarray:
+    """The render contract: float RGB (H, W, 3), finite, in [0, 1] (clipped within RENDER_RANGE_TOLERANCE)."""
     h, w = intrinsics.height, intrinsics.width
     if not isinstance(img, np.ndarray):
         raise fail(f"returned {type(img).__name__}; a map must return a numpy array ({h}, {w}, 3)")

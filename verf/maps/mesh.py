@@ -228,7 +228,15 @@ class MeshMap:
         return depth.reshape(intrinsics.shape).astype(np.float32)
 
     def render(self, intrinsics: Intrinsics, world_from_cam: np.ndarray) -> np.ndarray:
-        T, d, prim, depth, hit = self._cast(intrinsics, world_from_cam)
+        return self._colour(intrinsics, *self._cast(intrinsics, world_from_cam))
+
+    def render_with_depth(self, intrinsics: Intrinsics, world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``render`` and ``render_depth`` from one ray cast."""
+        cast = self._cast(intrinsics, world_from_cam)
+        return self._colour(intrinsics, *cast), cast[3].reshape(intrinsics.shape).astype(np.float32)
+
+    def _colour(self, intrinsics: Intrinsics, T, d, prim, depth, hit) -> np.ndarray:
+        """The render from a ray cast (``_cast``)."""
         m = self.mesh
         out = np.empty((d.shape[0], 3), dtype=np.float32)
         out[~hit] = np.asarray(m.background, dtype=np.float32)

@@ -273,24 +273,44 @@ class MPIMap:
         compiled loop over exactly the pixels the torch path counts as on the plane (:func:`_plane_spans`). On a GPU
         the torch path (:meth:`render_reference`) runs. The two agree to 1e-4 (tests/maps/test_mpi.py; at most 5e-5
         on the fern map, from float32 rounding of the sampling coordinates in either path)."""
+        return self._render(intrinsics, world_from_cam, with_depth=False)[0]
+
+    def render_with_depth(self, intrinsics: Intrinsics, world_from_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """``render`` and the expected z-depth (H, W) float32 of the same composite: every pixel's plane depths (along
+        the camera's own optical axis) weighted as its colours are. None where the CPU path does not run (a GPU, or a
+        camera beyond the farthest plane)."""
+        return self._render(intrinsics, world_from_cam, with_depth=True)
+
+    def _render(self, intrinsics: Intrinsics, world_from_cam: np.ndarray,
+                with_depth: bool) -> tuple[np.ndarray, np.ndarray | None]:
         if not isinstance(intrinsics, Intrinsics):
             raise InvalidInputError(f"intrinsics must be an Intrinsics, got {type(intrinsics).__name__}")
         T = check_pose(world_from_cam, "world_from_cam")
         if self.device.type != "cpu":
-            return self.render_reference(intrinsics, T)
+            return self.render_reference(intrinsics, T), None
         h, w = intrinsics.shape
         Hinv = self.geometry.homographies_to_ref(intrinsics, T)
         if np.any(Hinv[0]) and not _in_front(Hinv[0], w, h):
             # The camera is beyond the farthest plane, which the torch path samples at the pixels' raw (not
             # projected) coordinates there; such a pose is far outside any map, so the slow path is fine.
-            return self.render_reference(intrinsics, T)
+            return self.render_reference(intrinsics, T), None
         tex, far_mean = self._cpu_textures()
         ref = self.geometry.ref_intrinsics
         # reference pixels -> texels (the textures span the reference image and may be coarser while a fit runs)
         to_texel = np.diag([(tex.shape[2] - 1) / (ref.width - 1), (tex.shape[1] - 1) / (ref.height - 1), 1.0])
+        depth, ray_z, centre_z = None, None, 0.0
+        if with_depth:
+            # a pixel's ray K^-1 [u, v, 1] (unit camera z) has reference z  a u + b v + c; it meets the plane at
+            # reference depth d at camera z (d - centre_z) / (a u + b v + c)
+            ref_from_cam = invert(self.geometry.ref_world_from_cam) @ T
+            ray_z = np.ascontiguousarray((ref_from_cam[:3, :3] @ np.linalg.inv(intrinsics.K))[2])
+            centre_z = float(ref_from_cam[2, 3])
         if np.any(Hinv[0]):
             far = _warp(tex[0], to_texel @ Hinv[0], 0, 0, w, h)
             out = np.ascontiguousarray(torch.from_numpy(far[..., 1:]).sigmoid().numpy())
+            if with_depth:
+                depth = np.empty((h, w), np.float32)
+                _plane_z(depth, ray_z, float(self.geometry.depths[0]) - centre_z)
         else:  # the camera sits on the farthest plane: its mean colour
             out = np.ascontiguousarray(np.broadcast_to(far_mean, (h, w, 3)))
         lo, hi = np.empty(h, np.int64), np.empty(h, np.int64)
@@ -303,7 +323,9 @@ class MPIMap:
             rgba = _warp(tex[i], to_texel @ Hinv[i], u0, v0, u1 - u0, v1 - v0)
             torch.from_numpy(rgba).sigmoid_()
             _over(out, rgba, lo, hi, u0, v0, v1)
-        return np.clip(out, 0.0, 1.0, out=out)
+            if depth is not None:
+                _over_z(depth, rgba, lo, hi, u0, v0, v1, ray_z, float(self.geometry.depths[i]) - centre_z)
+        return np.clip(out, 0.0, 1.0, out=out), depth
 
     def reliability(self, intrinsics: Intrinsics, world_from_cam: np.ndarray) -> dict:
         """The map's own view of itself at a pose (the optional hook of verf.monitors.reliability): how far the camera
@@ -574,6 +596,29 @@ def _over(out, rgba, lo, hi, u0, v0, v1):  # pragma: no cover (compiled)
             o[u, 0] += a * (p[1] - o[u, 0])
             o[u, 1] += a * (p[2] - o[u, 1])
             o[u, 2] += a * (p[3] - o[u, 2])
+
+
+@njit(cache=True)
+def _plane_z(depth, ray_z, num):  # pragma: no cover (compiled)
+    """depth[v, u] = the camera z at which pixel (u, v)'s ray meets a plane: num / (ray_z . [u, v, 1]) (inf when
+    the plane is behind it)."""
+    for v in range(depth.shape[0]):
+        for u in range(depth.shape[1]):
+            den = ray_z[0] * u + ray_z[1] * v + ray_z[2]
+            z = num / den if den != 0.0 else math.inf
+            depth[v, u] = z if z > 0.0 else math.inf
+
+
+@njit(cache=True)
+def _over_z(depth, rgba, lo, hi, u0, v0, v1, ray_z, num):  # pragma: no cover (compiled)
+    """Composite one plane's depth over ``depth`` as :func:`_over` does its colour: ``d += a (z - d)``, z the camera
+    z at which the pixel's ray meets the plane (``_plane_z``)."""
+    for v in range(v0, v1):
+        r = rgba[v - v0]
+        for u in range(lo[v], hi[v]):
+            den = ray_z[0] * u + ray_z[1] * v + ray_z[2]
+            if den > 0.0 and num / den > 0.0 and math.isfinite(depth[v, u]):
+                depth[v, u] += r[u - u0, 0] * (num / den - depth[v, u])
 
 
 # --------------------------------------------------------------------------- loading

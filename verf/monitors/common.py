@@ -12,17 +12,20 @@ computes it once per frame and hands it to every monitor that shares its setting
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any, Callable, Literal
 
 import cv2
 import numpy as np
 
 from verf.config_checks import check_types
 from verf.camera import Intrinsics
+from verf.errors import InvalidInputError
 from verf.flow import DISConfig, FeatureConfig, FlowBackend, FlowConfig, good_features, sample_flow
 from verf.flow.classical import to_gray_u8
+from verf.maps.base import render_with_depth_checked
 from verf.monitors.base import StageTimes, Stopwatch, Verdict, render_checked, unverified
 from verf.monitors.reliability import appearance_signals
+from verf.poses import invert
 
 
 @dataclass(frozen=True)
@@ -34,6 +37,12 @@ class FlowSettings:
     file); each is its own config, whose ``setup()`` makes the backend."""
     render_backend: FlowConfig = DISConfig()
     """Dense flow between two renders of the map (VERF-Light's test image, VERF-PnP's stereo pair)."""
+    between_renders: Literal["map-depth", "flow"] = "map-depth"
+    """How a point of the render at the estimate is found in another render of the map (VERF-Light's test image,
+    VERF-PnP's stereo partner). map-depth: where the map renders depth (``render_with_depth`` or ``render_depth``:
+    the mesh, the MPI, the Gaussians), the point is placed in 3-D by that depth and projected, exactly, and the other
+    render is not made; a map without depth falls back to flow. flow: the other render is made and the point tracked
+    into it by ``render_backend`` (the paper)."""
     features: FeatureConfig = field(default_factory=FeatureConfig)
     forward_backward_px: float | None = 0.7
     """Forward-backward consistency (Sundaram, Brox and Keutzer 2010): drop a point whose flow w (render ->
@@ -46,6 +55,8 @@ class FlowSettings:
 
     def __post_init__(self) -> None:
         check_types(self)
+        if self.between_renders not in ("map-depth", "flow"):
+            raise InvalidInputError(f"FlowSettings.between_renders must be map-depth or flow, got {self.between_renders!r}")
 
     def setup(self) -> FlowBackend:
         """The dense flow backend between the render and the sensor image."""
@@ -180,6 +191,9 @@ class Observation:
     """(N,) ZNCC of the render's and the photo's patches at each consistent point (``reliability.patch_ncc``)."""
     shared: dict = field(default_factory=dict)
     """Later per-frame work that monitors sharing this observation reuse (``shared_work``), by key."""
+    depth: np.ndarray | None = None
+    """(H, W) z-depth of the map at the estimate (+inf where no surface), when ``FlowSettings.between_renders`` is
+    map-depth and the map renders depth; else None."""
 
     def fail(self, method: str, cutoff: float) -> Verdict:
         assert self.failure is not None
@@ -233,6 +247,35 @@ def track(flow: FlowBackend, image0: np.ndarray, image1: np.ndarray, points: np.
     return p1, inside
 
 
+def points_in_3d(obs: Observation, pts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Render points placed in 3-D by the map's depth at the estimate: (X (N, 3) in the estimate's camera frame,
+    valid (N,): a surface at the point's nearest pixel). Needs ``obs.depth``."""
+    assert obs.depth is not None
+    h, w = obs.depth.shape
+    u = np.clip(np.rint(pts[:, 0]).astype(np.int64), 0, w - 1)
+    v = np.clip(np.rint(pts[:, 1]).astype(np.int64), 0, h - 1)
+    z = obs.depth[v, u].astype(np.float64)
+    valid = np.isfinite(z)
+    z = np.where(valid, z, 0.0)
+    K = obs.intrinsics
+    X = np.stack([(pts[:, 0] - K.cx) / K.fx * z, (pts[:, 1] - K.cy) / K.fy * z, z], axis=1)
+    return X, valid
+
+
+def project_from_estimate(obs: Observation, X: np.ndarray, valid: np.ndarray,
+                          world_from_other: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where 3-D points of the estimate's camera frame appear in a camera at ``world_from_other``: (points (N, 2),
+    inside (N,): valid, in front of it and inside its image). What ``track`` between two renders measures, exactly."""
+    other_from_est = invert(world_from_other) @ obs.world_from_est
+    Y = X @ other_from_est[:3, :3].T + other_from_est[:3, 3]
+    K = obs.intrinsics
+    front = valid & (Y[:, 2] > 1e-9)
+    z = np.where(front, Y[:, 2], 1.0)
+    p = np.stack([K.fx * Y[:, 0] / z + K.cx, K.fy * Y[:, 1] / z + K.cy], axis=1)
+    inside = front & (p[:, 0] >= 0) & (p[:, 0] <= K.width - 1) & (p[:, 1] >= 0) & (p[:, 1] <= K.height - 1)
+    return p, inside
+
+
 def observe(scene_map, sensor_image: np.ndarray, world_from_est: np.ndarray, intrinsics: Intrinsics, epsilon: float,
             flow: FlowBackend, settings: FlowSettings, gate: SensorGateConfig, min_features: int) -> Observation:
     """Render at the estimate, gate the sensor image, and track good features into it.
@@ -249,7 +292,10 @@ def observe(scene_map, sensor_image: np.ndarray, world_from_est: np.ndarray, int
         why = sensor_gate(sensor_image, gate, gray)
     if why is None:
         with sw.stage("render"):
-            obs.render = render_checked(scene_map, intrinsics, world_from_est, "estimate")
+            if settings.between_renders == "map-depth":
+                obs.render, obs.depth = render_with_depth_checked(scene_map, intrinsics, world_from_est, "estimate")
+            else:
+                obs.render = render_checked(scene_map, intrinsics, world_from_est, "estimate")
         with sw.stage("geometry"):
             why = detail_gate(sensor_image, obs.render, gate, gray)
     if why is not None:

@@ -9,7 +9,10 @@
    that rotation was nearly all of VERF-Light's error on LLFF (benchmarks/studies/essential_study.py).
 2. Render I_test epsilon along that direction. Beyond the paper, I_test gets the
    rotation R (world_from_est * R^T), so that I_test and I_gt share one orientation and
-   their points lie on the same epipolar line.
+   their points lie on the same epipolar line. Where the map renders depth (the mesh, the MPI,
+   the Gaussians; ``FlowSettings.between_renders``, the default) I_test is not rendered at all:
+   the points are placed in 3-D by the map's depth at the estimate and projected into the test
+   camera, which is where dense flow between the two renders would find them, without its error.
 3. Filter the test pairs by Sampson distance and cheirality, project both
    correspondences onto the epipolar lines of E_est,gt, and compare how far each
    moved from the point at infinity pi(K R K^-1 r) (with R = I this is the
@@ -37,7 +40,9 @@ from verf.geometry import (
 )
 from verf.errors import InvalidInputError
 from verf.monitors.base import Stopwatch, Verdict, check_config, decided, render_checked, unverified
-from verf.monitors.common import FlowSettings, ObservingMonitor, Observation, SensorGateConfig, track
+from verf.monitors.common import (
+    FlowSettings, ObservingMonitor, Observation, SensorGateConfig, points_in_3d, project_from_estimate, track,
+)
 from verf.monitors.reliability import ReliabilityConfig, assess
 from verf.monitors.stereo import StereoPnPConfig, essential_pose, map_depth_pose
 from verf.poses import invert, make_pose, rotation_angle_deg
@@ -203,10 +208,14 @@ class VerfLight(ObservingMonitor):
         pts, p_gt = obs.points[rel.inliers], obs.points_sensor[rel.inliers]
         R_rel = rel.R if cfg.compensate_rotation else np.eye(3)
         world_from_test = make_pose(T_est[:3, :3] @ R_rel.T, T_est[:3, 3] + eps * dir_world)
-        with sw.stage("render"):
-            I_test = render_checked(scene_map, obs.intrinsics, world_from_test, "test")
-        with sw.stage("flow"):
-            p_test, inside = track(self.render_flow, obs.render, I_test, pts, obs.intrinsics)
+        if obs.depth is not None:  # the map's depth places the points: their exact motion, no test render
+            with sw.stage("geometry"):
+                p_test, inside = project_from_estimate(obs, *points_in_3d(obs, pts), world_from_test)
+        else:
+            with sw.stage("render"):
+                I_test = render_checked(scene_map, obs.intrinsics, world_from_test, "test")
+            with sw.stage("flow"):
+                p_test, inside = track(self.render_flow, obs.render, I_test, pts, obs.intrinsics)
         with sw.stage("geometry"):
             test_from_est = invert(world_from_test) @ T_est
             R_t, t_t = test_from_est[:3, :3], test_from_est[:3, 3]

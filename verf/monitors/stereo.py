@@ -1,4 +1,8 @@
-"""The pose of the sensor camera from the map's depth: a rendered stereo pair, then PnP.
+"""The pose of the sensor camera from the map's depth: the depth the map renders, or a rendered stereo pair; then PnP.
+
+Where the map renders depth at the estimate (``FlowSettings.between_renders = "map-depth"``, the default; the mesh,
+the MPI, the Gaussians), the render's points are placed in 3-D by it and no stereo pair is rendered. Otherwise, as in
+the paper:
 
 The stereo partner is rendered along the direction to the sensor camera that the essential matrix
 between the render and the sensor image gives, not to the camera's right as in the paper. Dense flow
@@ -26,7 +30,7 @@ from verf.geometry import (
 )
 from verf.errors import InvalidInputError
 from verf.monitors.base import Stopwatch, check_config, render_checked
-from verf.monitors.common import Observation, shared_work, track
+from verf.monitors.common import Observation, points_in_3d, project_from_estimate, shared_work, track
 
 
 @dataclass(frozen=True)
@@ -123,7 +127,8 @@ def essential_pose(obs: Observation, config: EssentialConfig, sw: Stopwatch) -> 
 def _triangulate(obs: Observation, scene_map, render_flow: FlowBackend, cfg: StereoPnPConfig, direction: np.ndarray,
                  sw: Stopwatch) -> tuple[np.ndarray, np.ndarray, float, float]:
     """3-D points in the estimate's frame from a rendered stereo pair; (X (N, 3), valid (N,), baseline, median
-    shift of the points between the pair in pixels).
+    shift of the points between the pair in pixels). With the map's depth at the estimate (``obs.depth``) the points
+    are placed by it, and the shift is that of their exact projections into the partner, which is not rendered.
 
     The partner is ``baseline_factor`` epsilon along ``direction`` (estimate's frame). When the scene
     is so close that the stereo flow fails (hundreds of pixels of disparity, e.g. 80 m of baseline
@@ -132,6 +137,15 @@ def _triangulate(obs: Observation, scene_map, render_flow: FlowBackend, cfg: Ste
     """
     T_est, K = obs.world_from_est, obs.intrinsics.K
     baseline = cfg.baseline_factor * obs.epsilon
+    if obs.depth is not None:  # the map's own depth: no partner render, no flow, no triangulation error
+        with sw.stage("geometry"):
+            X, valid = points_in_3d(obs, obs.points)
+            world_from_partner = T_est.copy()
+            world_from_partner[:3, 3] += baseline * (T_est[:3, :3] @ direction)
+            p_partner, inside = project_from_estimate(obs, X, valid, world_from_partner)
+            moved = np.linalg.norm(p_partner - obs.points, axis=1)[inside]
+            X[~valid] = 0.0
+            return X, valid, baseline, float(np.median(moved)) if moved.size else 0.0
     for attempt in range(cfg.baseline_retries + 1):
         world_from_partner = T_est.copy()
         world_from_partner[:3, 3] += baseline * (T_est[:3, :3] @ direction)
