@@ -41,3 +41,36 @@ def test_held_out_evaluation_refuses_a_map_fitted_on_held_out_views(fern, tmp_pa
     _quick_fit(ds, clean, ds.train_indices())
     src, views = photo_source(folder, clean, "held-out")
     assert views == list(ds.held_out_indices()) and "sha256" in src.notes
+
+
+def test_a_gaussian_map_is_checked_against_the_views_its_fit_json_records(tmp_path, capsys):
+    """``verf map-fit`` writes a Gaussian map's training views to MAP.fit.json, not into the .ply: the held-out
+    evaluation reads them there, refuses a map fitted on its held-out views, and warns when there is no record."""
+    import json
+
+    import numpy as np
+
+    from verf.datasets import load_dataset
+    from verf.datasets.evaluation import photo_source
+    from verf.maps.gaussians import GaussianSplats, save_ply
+    from verf.scenes import build_scene
+    from verf.scenes.export import export_colmap
+
+    folder = export_colmap(build_scene("tiny"), tmp_path / "tiny_colmap", n_images=9, n_points=300)
+    ds = load_dataset(folder)
+    rng = np.random.default_rng(0)
+    n = 50
+    q = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+    splats = GaussianSplats(rng.normal(size=(n, 3)), q, np.full((n, 3), 0.05), np.full(n, 0.5), rng.normal(size=(n, 1, 3)))
+    map_path = tmp_path / "map.ply"
+    save_ply(splats, map_path)
+    info = tmp_path / "map.ply.fit.json"
+
+    photo_source(folder, map_path, "held-out")
+    assert "does not record the views" in capsys.readouterr().err
+    info.write_text(json.dumps({"train_indices": list(range(len(ds)))}))
+    with pytest.raises(DatasetError, match="was fitted on views \\[0, 8\\]"):
+        photo_source(folder, map_path, "held-out")
+    info.write_text(json.dumps({"train_indices": [int(i) for i in ds.train_indices()]}))
+    _, views = photo_source(folder, map_path, "held-out")
+    assert views == [0, 8] and "does not record" not in capsys.readouterr().err

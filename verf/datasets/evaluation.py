@@ -60,6 +60,8 @@ def photo_source(dataset: str | Path, map_path: str | Path, sensor_views: Litera
     if len(views) == 0:
         raise DatasetError(f"{ds.name}: no {sensor_views} views to use as sensor images")
     fitted_on = (getattr(scene_map, "meta", None) or {}).get("train_indices")
+    if fitted_on is None:  # a .ply from verf map-fit records its views beside it, in MAP.fit.json
+        fitted_on = _fit_record_views(map_path)
     if sensor_views == "held-out":
         if fitted_on is None:
             print(f"verf: warning: map {map_path} does not record the views it was fitted on, so it cannot be checked "
@@ -75,3 +77,14 @@ def photo_source(dataset: str | Path, map_path: str | Path, sensor_views: Litera
               f"{sensor_views} sensor views" + ("" if max_side is None else f", long side at most {max_side} px"),
     )
     return src, [int(i) for i in views]
+
+
+def _fit_record_views(map_path: str | Path) -> list[int] | None:
+    """The training views in the ``MAP.fit.json`` that ``verf map-fit`` writes beside a Gaussian map, or None."""
+    from verf.maps.gaussian_fit import load_fit_info
+
+    try:
+        views = (load_fit_info(map_path) or {}).get("train_indices")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return [int(i) for i in views] if isinstance(views, list) else None
