@@ -119,6 +119,8 @@ def test_bad_map_stretch_renders_the_degraded_map_there_only(tiny_scene):
         T = run.world_from_est[i]  # the monitors render at the estimate
         same = np.array_equal(m.render(K, T), tiny_scene.map.render(K, T))
         assert same == (not a <= i < b), i
+        rgb, depth = m.render_with_depth(K, T)  # the monitors ask for both at once
+        assert np.array_equal(rgb, m.render(K, T)) and np.array_equal(depth, m.render_depth(K, T))
     e = rel_errors(run)
     assert e[a:b].max() < 0.45  # the estimate stays good on the bad stretch
     assert e[b:].max() >= 1.0 and e[:a].max() < 0.45  # a drift past epsilon after it

@@ -285,6 +285,12 @@ class RegionalMap:
     def render_depth(self, intrinsics, world_from_cam):
         return self._pick(world_from_cam).render_depth(intrinsics, world_from_cam)
 
+    def render_with_depth(self, intrinsics, world_from_cam):
+        m = self._pick(world_from_cam)
+        if callable(getattr(m, "render_with_depth", None)):
+            return m.render_with_depth(intrinsics, world_from_cam)
+        return m.render(intrinsics, world_from_cam), m.render_depth(intrinsics, world_from_cam)
+
 
 def interpolate_path(keyframes: np.ndarray, per_gap: int) -> np.ndarray:
     """world_from_cam keyframes (K, 4, 4) -> (per_gap * (K - 1) + 1) poses: positions linear, rotations slerp."""
