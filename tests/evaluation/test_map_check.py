@@ -71,3 +71,6 @@ def test_map_check_on_a_quick_fern_map(tmp_path):
     assert set(saved["reliability_pass_fraction"]) == {"0", "2"}
     assert result["sentence"].startswith("this map")
     assert all("train_distance_baselines" in c for c in saved["checks"] if c["why"] is None)
+    small = check_map(path, fern, tmp_path / "small", epsilon=0.05, distances=(0.0,), per_view=1, max_side=252)
+    assert small["image_size"] == [252, 189] and small["views"] == [0, 8, 16] and small["max_side"] == 252
+    assert abs(small["heldout_psnr"] - result["heldout_psnr"]) < 3.0  # the same map, seen smaller

@@ -61,7 +61,7 @@ def photo_source(dataset: str | Path, map_path: str | Path, sensor_views: Litera
         raise DatasetError(f"{ds.name}: no {sensor_views} views to use as sensor images")
     fitted_on = (getattr(scene_map, "meta", None) or {}).get("train_indices")
     if fitted_on is None:  # a .ply from verf map-fit records its views beside it, in MAP.fit.json
-        fitted_on = _fit_record_views(map_path)
+        fitted_on = fit_record_views(map_path)
     if sensor_views == "held-out":
         if fitted_on is None:
             print(f"verf: warning: map {map_path} does not record the views it was fitted on, so it cannot be checked "
@@ -79,7 +79,7 @@ def photo_source(dataset: str | Path, map_path: str | Path, sensor_views: Litera
     return src, [int(i) for i in views]
 
 
-def _fit_record_views(map_path: str | Path) -> list[int] | None:
+def fit_record_views(map_path: str | Path) -> list[int] | None:
     """The training views in the ``MAP.fit.json`` that ``verf map-fit`` writes beside a Gaussian map, or None."""
     from verf.maps.gaussian_fit import load_fit_info
 

@@ -93,15 +93,19 @@ def reliability_around(scene_map, dataset, views, epsilon: float, distances=(0.0
 
 
 def check_map(map_path: str | Path, dataset_path: str | Path, out: str | Path | None = None,
-              epsilon: float = 0.05, distances=(0.0, 1.0, 2.0), per_view: int = 2) -> dict:
+              epsilon: float = 0.05, distances=(0.0, 1.0, 2.0), per_view: int = 2, max_side: int | None = None) -> dict:
     """Run the three checks; write ``map_check.json`` and ``map_check.png`` into ``out`` (default: beside the map).
-    ``distances`` (epsilon) and ``per_view`` (random directions at each distance) set the poses around each view."""
+    ``distances`` (epsilon) and ``per_view`` (random directions at each distance) set the poses around each view;
+    ``max_side``: the photos are shrunk so that their long side is at most this (None: as loaded)."""
     from verf.datasets import load_dataset
+    from verf.datasets.evaluation import fit_record_views, shrink
     from verf.io import load_map
 
-    ds = load_dataset(dataset_path)
+    ds = shrink(load_dataset(dataset_path), max_side)
     scene_map = load_map(str(map_path))
     fitted_on = (getattr(scene_map, "meta", None) or {}).get("train_indices")
+    if fitted_on is None:
+        fitted_on = fit_record_views(map_path)
     held = [int(i) for i in ds.held_out_indices()]
     if fitted_on is not None and set(held) & set(int(i) for i in fitted_on):
         held = [i for i in range(len(ds.images)) if i not in set(int(j) for j in fitted_on)] or held
@@ -127,7 +131,8 @@ def check_map(map_path: str | Path, dataset_path: str | Path, out: str | Path | 
     else:
         sentence = (f"this map supports verification within {reach:g} epsilon ({reach * epsilon:g} "
                     f"{ds.units.split(' (')[0]}) of these views (held-out PSNR {psnr:.1f} dB)")
-    result = {"map": str(map_path), "dataset": str(dataset_path), "epsilon": epsilon, "views": views,
+    result = {"map": str(map_path), "dataset": str(dataset_path), "epsilon": epsilon, "max_side": max_side,
+              "image_size": list(ds.image_size[::-1]), "views": views,
               "heldout_psnr": psnr, "heldout_ssim": float(np.mean([q["ssim"] for q in quality])),
               "per_view": quality, "reliability_pass_fraction": by_distance,
               "capture": {"max_view_angle_deg": geometry.max_view_angle_deg,
@@ -136,8 +141,8 @@ def check_map(map_path: str | Path, dataset_path: str | Path, out: str | Path | 
     out.mkdir(parents=True, exist_ok=True)
     from verf.monitors.base import strict_jsonable
 
+    _plot(result, out / "map_check.png")  # first: a failed plot leaves no JSON that claims a finished check
     (out / "map_check.json").write_text(json.dumps(strict_jsonable(result), indent=2))
-    _plot(result, out / "map_check.png")
     return result
 
 
