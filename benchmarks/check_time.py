@@ -85,8 +85,8 @@ def main() -> None:
     light, pnp = VerfLight(), VerfPnP()
     safe = VerfFused(FusedConfig(operating_point="safe"), flow=light.flow)
     fused = VerfFused(FusedConfig(), flow=light.flow)
-    # the paper's way between two renders (render the test image and the stereo partner, then dense flow), beside
-    fs = FlowSettings(between_renders="flow")
+    # the option that skips the test image and the stereo partner (their points placed by the map's depth), beside
+    fs = FlowSettings(between_renders="map-depth")
     light_f, pnp_f = VerfLight(LightConfig(flow=fs), flow=light.flow), VerfPnP(PnPMonitorConfig(flow=fs), flow=light.flow)
     maps = [_room(), _mpi(args.mpi, args.data), _gaussians(args.gaussians)]
     flows, results = [], {}
@@ -124,7 +124,7 @@ def main() -> None:
         results[name] = {"verf-light + verf-pnp (check_frame)": latency_stats(t_pair),
                          "verf-fused": latency_stats(t_fused),
                          "verf-fused-safe": latency_stats(t_safe),
-                         "verf-light + verf-pnp, between renders by flow (the paper's; not the default)":
+                         "verf-light + verf-pnp, between renders by the map's depth (an option; lever_map_depth_ab.json)":
                              latency_stats(t_flow),
                          "verf-fused-safe stages, median ms": {k: 1e3 * float(np.median([getattr(t, k) for t in stages]))
                                                               for k in ("render", "flow", "geometry", "total")},

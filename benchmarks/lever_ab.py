@@ -1,7 +1,7 @@
 """Paired A/B of a speed lever of issue 22: the same seeded protocol tests with the lever off (A) and on (B).
 
     .venv/bin/python benchmarks/lever_ab.py run ARM SOURCE... [--n-tests 200]    (ARM: flow or map-depth)
-    .venv/bin/python benchmarks/lever_ab.py collect [--b-runs runs/bad-maps]      (writes results/lever_map_depth_ab.json)
+    .venv/bin/python benchmarks/lever_ab.py collect [--a-runs runs/bad-maps]      (writes results/lever_map_depth_ab.json)
 
 The lever: ``FlowSettings.between_renders``. ``flow`` renders VERF-Light's test image and VERF-PnP's stereo partner
 and tracks the render's points into them by dense flow (the paper, and verf before this lever); ``map-depth`` places
@@ -12,8 +12,8 @@ SOURCEs: ``room``, ``terrain``, ``room-far`` (built-in scenes, exact truth), the
 (``room:mesh-degraded``, ``room:mesh-jitter``, ``room:mpi``, ``room:mpi-arc``), ``llff:fern:runs/maps/fern.pt``
 (held-out views), ``llff:fern:runs/maps/fern-short.pt:fern-short`` (a 300-step fit: bad) and
 ``llff-train:fern:runs/maps/fern.pt`` (the views the MPI was fitted on). Seed 0, 200 tests per variant, both
-variants, the methods of benchmarks/bad_maps.py, so a ``map-depth`` run of a source that bad_maps.py also runs is
-the same run: ``collect`` takes B from ``--b-runs`` where ``runs/lever_ab/map-depth`` lacks the source.
+variants, the methods of benchmarks/bad_maps.py, so a ``flow`` run (the default) of a source that bad_maps.py also
+runs is the same run: ``collect`` takes A from ``--a-runs`` where ``runs/lever_ab/flow`` lacks the source.
 
 Kept (the issue's rule) only if, in every cell (source x variant x method), McNemar's exact test finds no
 difference at the 5 % level and B loses at most 1 point of accuracy.
@@ -84,17 +84,17 @@ def _offset_bias(rows) -> dict:
             "median_near_epsilon": float(np.median(near)) if near else None, "n_near": len(near)}
 
 
-def collect(b_runs: Path) -> dict:
+def collect(a_runs: Path) -> dict:
     from verf.evaluation.metrics import mcnemar, wilson
     from verf.evaluation.provenance import input_provenance, loaded_sources, write_results
 
     cells, inputs, times, bias = [], [], {}, {}
-    for a_dir in sorted(p for p in (RUNS / "flow").iterdir() if (p / "results.json").is_file()):
-        b_dir = RUNS / "map-depth" / a_dir.name
-        if not (b_dir / "results.json").is_file():
-            b_dir = b_runs / a_dir.name
-        if not (b_dir / "results.json").is_file():
-            print(f"{a_dir.name}: no map-depth run; skipped")
+    for b_dir in sorted(p for p in (RUNS / "map-depth").iterdir() if (p / "results.json").is_file()):
+        a_dir = RUNS / "flow" / b_dir.name
+        if not (a_dir / "results.json").is_file():
+            a_dir = a_runs / b_dir.name
+        if not (a_dir / "results.json").is_file():
+            print(f"{b_dir.name}: no flow run; skipped")
             continue
         inputs += [input_provenance(a_dir), input_provenance(b_dir)]
         A, B = _rows(a_dir), _rows(b_dir)
@@ -121,7 +121,7 @@ def collect(b_runs: Path) -> dict:
                 bias.setdefault(a_dir.name, {})[f"{variant} {arm}"] = _offset_bias(rows)
     failing = [c for c in cells if not c["passes"]]
     out = {"lever": "FlowSettings.between_renders: map-depth (B) against flow (A)",
-           "command": "python benchmarks/lever_ab.py run flow SOURCE... && python benchmarks/lever_ab.py run map-depth "
+           "command": "python benchmarks/lever_ab.py run map-depth SOURCE... && python benchmarks/lever_ab.py run flow "
                       "SOURCE (those bad_maps.py does not run) && python benchmarks/lever_ab.py collect",
            "rule": "kept only if every cell has McNemar p >= 0.05 and B loses at most 1 point",
            "kept": not failing and bool(cells), "cells": cells, "failing_cells": failing,
@@ -150,12 +150,12 @@ def main(argv=None) -> int:
     r.add_argument("sources", nargs="+")
     r.add_argument("--n-tests", type=int, default=200)
     c = sub.add_parser("collect")
-    c.add_argument("--b-runs", type=Path, default=ROOT / "runs" / "bad-maps")
+    c.add_argument("--a-runs", type=Path, default=ROOT / "runs" / "bad-maps")
     args = ap.parse_args(argv)
     if args.cmd == "run":
         run(args.arm, args.sources, args.n_tests)
     else:
-        collect(args.b_runs)
+        collect(args.a_runs)
     return 0
 
 

@@ -37,12 +37,14 @@ class FlowSettings:
     file); each is its own config, whose ``setup()`` makes the backend."""
     render_backend: FlowConfig = DISConfig()
     """Dense flow between two renders of the map (VERF-Light's test image, VERF-PnP's stereo pair)."""
-    between_renders: Literal["map-depth", "flow"] = "map-depth"
+    between_renders: Literal["flow", "map-depth"] = "flow"
     """How a point of the render at the estimate is found in another render of the map (VERF-Light's test image,
-    VERF-PnP's stereo partner). map-depth: where the map renders depth (``render_with_depth`` or ``render_depth``:
-    the mesh, the MPI, the Gaussians), the point is placed in 3-D by that depth and projected, exactly, and the other
-    render is not made; a map without depth falls back to flow. flow: the other render is made and the point tracked
-    into it by ``render_backend`` (the paper)."""
+    VERF-PnP's stereo partner). flow: the other render is made and the point tracked into it by ``render_backend``
+    (the paper). map-depth: where the map renders depth (``render_with_depth`` or ``render_depth``: the mesh, the
+    MPI, the Gaussians), the point is placed in 3-D by that depth and projected, exactly, and the other render is
+    not made (two renders and two flows fewer per check; a map without depth falls back to flow). The photo's own
+    flow then no longer errs like the flow between the renders, so verdicts near epsilon move: it is an option, and
+    benchmarks/results/lever_map_depth_ab.json pairs it test by test against flow."""
     features: FeatureConfig = field(default_factory=FeatureConfig)
     forward_backward_px: float | None = 0.7
     """Forward-backward consistency (Sundaram, Brox and Keutzer 2010): drop a point whose flow w (render ->
@@ -55,8 +57,8 @@ class FlowSettings:
 
     def __post_init__(self) -> None:
         check_types(self)
-        if self.between_renders not in ("map-depth", "flow"):
-            raise InvalidInputError(f"FlowSettings.between_renders must be map-depth or flow, got {self.between_renders!r}")
+        if self.between_renders not in ("flow", "map-depth"):
+            raise InvalidInputError(f"FlowSettings.between_renders must be flow or map-depth, got {self.between_renders!r}")
 
     def setup(self) -> FlowBackend:
         """The dense flow backend between the render and the sensor image."""

@@ -9,10 +9,10 @@
    that rotation was nearly all of VERF-Light's error on LLFF (benchmarks/studies/essential_study.py).
 2. Render I_test epsilon along that direction. Beyond the paper, I_test gets the
    rotation R (world_from_est * R^T), so that I_test and I_gt share one orientation and
-   their points lie on the same epipolar line. Where the map renders depth (the mesh, the MPI,
-   the Gaussians; ``FlowSettings.between_renders``, the default) I_test is not rendered at all:
-   the points are placed in 3-D by the map's depth at the estimate and projected into the test
-   camera, which is where dense flow between the two renders would find them, without its error.
+   their points lie on the same epipolar line. With ``FlowSettings.between_renders = "map-depth"``
+   (an option) and a map that renders depth, I_test is not rendered at all: the points are placed
+   in 3-D by the map's depth at the estimate and projected into the test camera, which is where
+   dense flow between the two renders would find them, without its error.
 3. Filter the test pairs by Sampson distance and cheirality, project both
    correspondences onto the epipolar lines of E_est,gt, and compare how far each
    moved from the point at infinity pi(K R K^-1 r) (with R = I this is the

@@ -1,8 +1,8 @@
 """The pose of the sensor camera from the map's depth: the depth the map renders, or a rendered stereo pair; then PnP.
 
-Where the map renders depth at the estimate (``FlowSettings.between_renders = "map-depth"``, the default; the mesh,
-the MPI, the Gaussians), the render's points are placed in 3-D by it and no stereo pair is rendered. Otherwise, as in
-the paper:
+With ``FlowSettings.between_renders = "map-depth"`` (an option) and a map that renders depth at the estimate (the
+mesh, the MPI, the Gaussians), the render's points are placed in 3-D by it and no stereo pair is rendered. By
+default, as in the paper:
 
 The stereo partner is rendered along the direction to the sensor camera that the essential matrix
 between the render and the sensor image gives, not to the camera's right as in the paper. Dense flow
