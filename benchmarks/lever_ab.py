@@ -114,7 +114,7 @@ def collect(a_runs: Path) -> dict:
                               "accuracy_flow": float(ok_a.mean()), "accuracy_map_depth": float(ok_b.mean()),
                               "accuracy_ci_map_depth": wilson(int(ok_b.sum()), len(ok_b)),
                               "difference_points": diff, "false_accepts_flow": fa_a, "false_accepts_map_depth": fa_b,
-                              **test, "passes": test["p_value"] >= 0.05 and diff >= -1.0})
+                              **test, "passes": test["p_value"] >= 0.05 and diff >= -1.0 - 1e-9})  # -1.0: 2 of 200
             for arm, rows in (("flow", ta), ("map-depth", tb)):
                 t = [r.methods["verf-light"].t_total + r.methods["verf-pnp"].t_total for r in rows]
                 times.setdefault(a_dir.name, {})[f"{variant} {arm}"] = float(np.median(t))
