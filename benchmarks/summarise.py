@@ -461,6 +461,10 @@ ARCHIVE_NOTES = {  # file stem (prefix) -> what it measured, one line
     "altitude": "altitude experiment on terrain: accept rate at a fixed 15 m error, by altitude",
     "detail_gate": "the detail gate's statistic on the evaluation's clean frames",
     "drift_runs": "built-in drift runs (room-drift, terrain-drift), one seed",
+    "drift_runs_r8": "round 8's drift runs, 6 profiles x 3 seeds, no false alarm; not rerun in round 9 (whose default "
+                     "path gave bad_maps.json's figures unchanged)",
+    "mutation_check_r8": "round 8's mutation check, 145 of 145 mutants killed; not rerun in round 9 (4 mutants of its "
+                         "new code are listed in benchmarks/mutation_check.py)",
     "essential_study": "VERF-Light's essential matrix estimated several ways",
     "faults": "fault injection: false accepts on faulted frames against clean ones",
     "flow_backends": "dense flow backends: accuracy and time",
