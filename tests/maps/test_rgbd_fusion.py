@@ -101,9 +101,9 @@ def test_map_fit_cli_fuses_an_rgbd_folder(room_run, tmp_path, monkeypatch):
     from verf import cli
 
     calls = []
-    monkeypatch.setattr(cli, "map_check", lambda m, d: calls.append((m, d)))
+    monkeypatch.setattr(cli, "map_check", lambda m, d, **kw: calls.append((m, d, kw)))
     out = tmp_path / "map.ply"
     assert cli.main(["map-fit", str(room_run), str(out), "--rgbd.voxel-size", "0.08", "--rgbd.max-keyframes", "6",
                      "--rgbd.fit-views", "3", "--rgbd.fit-iterations", "10"]) == 0
     assert len(load_map(str(out)).splats) > 500
-    assert calls == [(str(out), room_run)]
+    assert calls == [(str(out), room_run, {"max_side": cli.FIT_CHECK_MAX_SIDE})]  # the closing check, shrunk
