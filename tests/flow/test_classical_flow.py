@@ -37,8 +37,8 @@ def test_sample_flow_is_bilinear():
 def test_backend_names_and_errors():
     assert DISConfig().setup().name == "dis" and FarnebackConfig().setup().name == "farneback"
     assert flow_preset("dis-fast") == DISConfig("fast") and flow_preset("farneback").setup().name == "farneback"
-    assert DISConfig(variational_iterations=2).setup()._dis.getVariationalRefinementIterations() == 2
-    dis = DISConfig(variational_alpha=10, variational_delta=4.5, variational_gamma=0).setup()._dis
+    assert DISConfig(variational_iterations=2).setup()._dis().getVariationalRefinementIterations() == 2
+    dis = DISConfig(variational_alpha=10, variational_delta=4.5, variational_gamma=0).setup()._dis()
     assert (dis.getVariationalRefinementAlpha(), dis.getVariationalRefinementDelta(),
             dis.getVariationalRefinementGamma()) == (10.0, 4.5, 0.0)
     for bad in (dict(variational_alpha=-1.0), dict(variational_gamma=float("nan")), dict(variational_delta="5"),

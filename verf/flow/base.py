@@ -14,6 +14,10 @@ import numpy as np
 
 @runtime_checkable
 class FlowBackend(Protocol):
+    """A dense flow. A backend with a true ``thread_safe`` attribute may be called from two threads at once, and a
+    check then runs its forward and backward flows together (``verf.monitors.parallel``); without it, one at a
+    time."""
+
     name: str
 
     def flow(self, image0: np.ndarray, image1: np.ndarray) -> np.ndarray:

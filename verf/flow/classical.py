@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from typing import Literal
 
@@ -82,26 +83,39 @@ class DISConfig:
 
 
 class DISFlow:
+    """OpenCV DIS flow. Safe to call from several threads at once: each thread gets its own DIS object (an OpenCV
+    DIS object keeps per-call buffers), so a check can run two flows at once on two cores."""
+
     name = "dis"
+    thread_safe = True
 
     def __init__(self, config: DISConfig = DISConfig()):
         self.config = config
-        self._dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[config.preset])
-        for value, setter in ((config.finest_scale, self._dis.setFinestScale), (config.patch_size, self._dis.setPatchSize),
-                              (config.patch_stride, self._dis.setPatchStride),
-                              (config.gradient_descent_iterations, self._dis.setGradientDescentIterations),
-                              (config.variational_iterations, self._dis.setVariationalRefinementIterations)):
-            if value is not None:
-                setter(int(value))
-        for value, setter in ((config.variational_alpha, self._dis.setVariationalRefinementAlpha),
-                              (config.variational_delta, self._dis.setVariationalRefinementDelta),
-                              (config.variational_gamma, self._dis.setVariationalRefinementGamma)):
-            if value is not None:
-                setter(float(value))
+        self._local = threading.local()
+        self._dis()  # build this thread's now: a setting OpenCV refuses fails here, not in the first check
+
+    def _dis(self):
+        """This thread's DIS object, made on its first call."""
+        dis = getattr(self._local, "dis", None)
+        if dis is None:
+            config = self.config
+            dis = self._local.dis = cv2.DISOpticalFlow_create(_DIS_PRESETS[config.preset])
+            for value, setter in ((config.finest_scale, dis.setFinestScale), (config.patch_size, dis.setPatchSize),
+                                  (config.patch_stride, dis.setPatchStride),
+                                  (config.gradient_descent_iterations, dis.setGradientDescentIterations),
+                                  (config.variational_iterations, dis.setVariationalRefinementIterations)):
+                if value is not None:
+                    setter(int(value))
+            for value, setter in ((config.variational_alpha, dis.setVariationalRefinementAlpha),
+                                  (config.variational_delta, dis.setVariationalRefinementDelta),
+                                  (config.variational_gamma, dis.setVariationalRefinementGamma)):
+                if value is not None:
+                    setter(float(value))
+        return dis
 
     def flow(self, image0: np.ndarray, image1: np.ndarray) -> np.ndarray:
         _check_pair(image0, image1)
-        return self._dis.calc(to_gray_u8(image0), to_gray_u8(image1), None).astype(np.float32)
+        return self._dis().calc(to_gray_u8(image0), to_gray_u8(image1), None).astype(np.float32)
 
     def __getstate__(self):
         return {"config": self.config}
@@ -137,6 +151,7 @@ class FarnebackConfig:
 
 class FarnebackFlow:
     name = "farneback"
+    thread_safe = True  # one stateless OpenCV call per flow
 
     def __init__(self, config: FarnebackConfig = FarnebackConfig()):
         self.config = config

@@ -507,7 +507,7 @@ def _warp(tex: np.ndarray, Hinv: np.ndarray, u0: int, v0: int, w: int, h: int) -
                                borderMode=cv2.BORDER_REPLICATE)
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _on_plane(H, u, v, sx, sy):  # pragma: no cover (compiled)
     """The torch path's test, to the same float64 operations: pixel (u, v) pulls back onto the texture."""
     z = H[2, 0] * u + H[2, 1] * v + H[2, 2]
@@ -518,7 +518,7 @@ def _on_plane(H, u, v, sx, sy):  # pragma: no cover (compiled)
     return abs(gx) <= 1.0 and abs(gy) <= 1.0
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _plane_spans(H, wr, hr, w, h, lo, hi):  # pragma: no cover (compiled)
     """Per row v, the pixels [lo[v], hi[v]) that plane homography H (target -> reference) puts on the texture.
 
@@ -580,12 +580,13 @@ def _plane_spans(H, wr, hr, w, h, lo, hi):  # pragma: no cover (compiled)
     return v0, v1, u0, u1
 
 
-@njit(cache=True, fastmath=True)
+@njit(cache=True, fastmath=True, nogil=True)
 def _over(out, rgba, lo, hi, u0, v0, v1):  # pragma: no cover (compiled)
     """Composite one plane over out (h, w, 3) on rows v0..v1-1, pixels lo[v]..hi[v]-1: ``out += a (rgb - out)``.
 
     rgba (v1 - v0, *, 4) holds the plane's sigmoid-ed samples of the box starting at pixel (u0, v0); all finite
-    and in [0, 1], so fastmath (fused multiply-adds, about 10 % faster here) changes only the last bit.
+    and in [0, 1], so fastmath (fused multiply-adds, about 10 % faster here) changes only the last bit. No numba
+    threads: their launch, 32 times a render, cost more than they gained once the other core was busy.
     """
     for v in range(v0, v1):
         r = rgba[v - v0]
@@ -598,7 +599,7 @@ def _over(out, rgba, lo, hi, u0, v0, v1):  # pragma: no cover (compiled)
             o[u, 2] += a * (p[3] - o[u, 2])
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _plane_z(depth, ray_z, num):  # pragma: no cover (compiled)
     """depth[v, u] = the camera z at which pixel (u, v)'s ray meets a plane: num / (ray_z . [u, v, 1]) (inf when
     the plane is behind it)."""
@@ -609,7 +610,7 @@ def _plane_z(depth, ray_z, num):  # pragma: no cover (compiled)
             depth[v, u] = z if z > 0.0 else math.inf
 
 
-@njit(cache=True)
+@njit(cache=True, nogil=True)
 def _over_z(depth, rgba, lo, hi, u0, v0, v1, ray_z, num):  # pragma: no cover (compiled)
     """Composite one plane's depth over ``depth`` as :func:`_over` does its colour: ``d += a (z - d)``, z the camera
     z at which the pixel's ray meets the plane (``_plane_z``)."""

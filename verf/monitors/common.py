@@ -24,6 +24,7 @@ from verf.flow import DISConfig, FeatureConfig, FlowBackend, FlowConfig, good_fe
 from verf.flow.classical import to_gray_u8
 from verf.maps.base import render_with_depth_checked
 from verf.monitors.base import StageTimes, Stopwatch, Verdict, render_checked, unverified
+from verf.monitors.parallel import both
 from verf.monitors.reliability import appearance_signals
 from verf.poses import invert
 
@@ -240,7 +241,12 @@ def shared_work(obs: Observation, key: tuple, compute: Callable[[Stopwatch], Any
 def track(flow: FlowBackend, image0: np.ndarray, image1: np.ndarray, points: np.ndarray,
           intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
     """Where points of image0 went in image1 by dense flow; (points1 (N, 2), inside-image mask (N,))."""
-    p1 = points + sample_flow(flow.flow(image0, image1), points)
+    return points_through(flow.flow(image0, image1), points, intr)
+
+
+def points_through(flow_field: np.ndarray, points: np.ndarray, intr: Intrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Where a flow field (H, W, 2) takes points (N, 2); (points1 (N, 2), inside-image mask (N,))."""
+    p1 = points + sample_flow(flow_field, points)
     inside = (
         np.all(np.isfinite(p1), axis=1)
         & (p1[:, 0] >= 0) & (p1[:, 0] <= intr.width - 1)
@@ -291,13 +297,19 @@ def observe(scene_map, sensor_image: np.ndarray, world_from_est: np.ndarray, int
                       points_sensor=empty, n_features=0, times=sw.times)
     with sw.stage("geometry"):
         gray = to_gray_u8(sensor_image)  # both gates look at it
-        why = sensor_gate(sensor_image, gate, gray)
+
+    def render():
+        if settings.between_renders == "map-depth":
+            return render_with_depth_checked(scene_map, intrinsics, world_from_est, "estimate")
+        return render_checked(scene_map, intrinsics, world_from_est, "estimate"), None
+
+    # The sensor gate looks at the photo only, so it runs beside the render (verf.monitors.parallel). A photo it
+    # refuses is refused whatever the render did, as when the gate ran first and nothing was rendered.
+    rendered, gated = both(render, lambda: sensor_gate(sensor_image, gate, gray))
+    sw.add(StageTimes(render=rendered.seconds, geometry=gated.seconds), elapsed=False)
+    why = gated.get()
     if why is None:
-        with sw.stage("render"):
-            if settings.between_renders == "map-depth":
-                obs.render, obs.depth = render_with_depth_checked(scene_map, intrinsics, world_from_est, "estimate")
-            else:
-                obs.render = render_checked(scene_map, intrinsics, world_from_est, "estimate")
+        obs.render, obs.depth = rendered.get()
         with sw.stage("geometry"):
             why = detail_gate(sensor_image, obs.render, gate, gray)
     if why is not None:
@@ -332,10 +344,19 @@ def _track_consistent(obs: Observation, pts: np.ndarray, flow: FlowBackend, sett
     The round trip's residual over all tracked points also measures the flow's noise on this frame
     (a robust per-axis sigma of one flow: the round trip adds two).
     """
-    p_sensor, keep = track(flow, obs.render, obs.sensor_image, pts, obs.intrinsics)
-    if settings.forward_backward_px is not None and keep.any():
+    check_round_trip = settings.forward_backward_px is not None
+    if check_round_trip and getattr(flow, "thread_safe", False):  # the two flows at once, on two cores
+        forward, backward = both(lambda: flow.flow(obs.render, obs.sensor_image),
+                                 lambda: flow.flow(obs.sensor_image, obs.render))
+        forward, backward = forward.get(), backward.get()
+    else:
+        forward, backward = flow.flow(obs.render, obs.sensor_image), None
+    p_sensor, keep = points_through(forward, pts, obs.intrinsics)
+    if check_round_trip and keep.any():
         w = p_sensor - pts
-        w_back = sample_flow(flow.flow(obs.sensor_image, obs.render), p_sensor)
+        if backward is None:
+            backward = flow.flow(obs.sensor_image, obs.render)
+        w_back = sample_flow(backward, p_sensor)
         round_trip = w + w_back
         obs.extras["flow_noise_px"] = float(1.4826 * np.median(np.abs(round_trip[keep])) / np.sqrt(2.0))
         keep &= (np.sum(round_trip**2, axis=1)
