@@ -7,6 +7,8 @@ On 504x378 frames, with both cores available (OpenCV, torch and numba use their 
 - one bare DIS-medium flow between a render and its photo (the machine-independent unit);
 - ``check_frame`` with VERF-Light and VERF-PnP together (what ``verf check`` and ``verf monitor`` run) and
   verf-fused-safe (the same two monitors fused: ``verf check``'s default), wall time around the call;
+- verf-fused-safe again with ``verf.monitors.parallel`` off (the sensor gate and the render, and the forward and
+  backward flows, one after the other): the two-cores lever's gain, on the same frames; its verdict must be the same;
 - each on three maps: the built-in room's mesh map, the fern MPI (``verf map-fit``; held-out views as photos) and a
   300k-Gaussian map (surface-like synthetic splats of a room, rendered by verf's numba rasteriser; its own renders
   with the sensor model as photos).
@@ -76,7 +78,7 @@ def main() -> None:
     from verf.evaluation.metrics import latency_stats
     from verf.evaluation.provenance import loaded_sources, write_results
     from verf.flow.classical import to_gray_u8
-    from verf.monitors import FlowSettings, LightConfig, PnPMonitorConfig, VerfLight, VerfPnP, check_frame
+    from verf.monitors import FlowSettings, LightConfig, PnPMonitorConfig, VerfLight, VerfPnP, check_frame, parallel
     from verf.monitors.fused import FusedConfig, VerfFused
 
     load_before = os.getloadavg()
@@ -91,7 +93,7 @@ def main() -> None:
     maps = [_room(), _mpi(args.mpi, args.data), _gaussians(args.gaussians)]
     flows, results = [], {}
     for name, scene_map, eps, frames in maps:
-        t_pair, t_safe, t_fused, t_flow, outcomes, stages = [], [], [], [], [], []
+        t_pair, t_safe, t_fused, t_flow, t_serial, outcomes, stages = [], [], [], [], [], [], []
         for i in range(args.repeats + 1):  # the first round warms up (numba, caches) and is not counted
             K, T, photo = frames[i % len(frames)]
             u = rng.normal(size=3)
@@ -113,18 +115,26 @@ def main() -> None:
             s = time.perf_counter()
             check_frame([light_f, pnp_f], photo, est, K, eps, scene_map)
             d = time.perf_counter() - s
+            parallel.ENABLED = False  # the same check with the two-cores lever off: its pieces one after the other
+            s = time.perf_counter()
+            v_serial = safe.check(photo, est, K, eps, scene_map)
+            e = time.perf_counter() - s
+            parallel.ENABLED = True
+            assert (v_serial.confidence, v_serial.accepted, v_serial.reason) == (v.confidence, v.accepted, v.reason)
             if i:
                 flows.append(f)
                 t_pair.append(a)
                 t_safe.append(b)
                 t_fused.append(c)
                 t_flow.append(d)
+                t_serial.append(e)
                 stages.append(v.times)
                 outcomes.append("unverified" if not v.verified else "accepted" if v.accepted else "rejected")
         results[name] = {"verf-light + verf-pnp (check_frame)": latency_stats(t_pair),
                          "verf-fused": latency_stats(t_fused),
                          "verf-fused-safe": latency_stats(t_safe),
-                         "verf-light + verf-pnp, between renders by the map's depth (an option; lever_map_depth_ab.json)":
+                         "verf-fused-safe, one piece at a time (verf.monitors.parallel off)": latency_stats(t_serial),
+                         "verf-light + verf-pnp, between renders by the map's depth (an option, not kept: archive/lever_map_depth_ab_r9.json)":
                              latency_stats(t_flow),
                          "verf-fused-safe stages, median ms": {k: 1e3 * float(np.median([getattr(t, k) for t in stages]))
                                                               for k in ("render", "flow", "geometry", "total")},

@@ -2,6 +2,13 @@
 
     .venv/bin/python benchmarks/lever_ab.py run ARM SOURCE... [--n-tests 200]    (ARM: flow or map-depth)
     .venv/bin/python benchmarks/lever_ab.py collect [--a-runs runs/bad-maps]      (writes results/lever_map_depth_ab.json)
+    .venv/bin/python benchmarks/lever_ab.py collect --lever threads --a-runs runs/bad-maps-r9 --b-runs runs/bad-maps
+                                                                            (writes results/lever_threads_ab.json)
+
+The threads lever (``verf.monitors.parallel``: the sensor gate beside the render, the forward and backward flows at
+once) cannot change a verdict by design, so its A arm is a bad_maps.py run made before it (the previous round's
+code, kept as runs/bad-maps-r9) and its B arm the same command's run after it; collect then also counts the tests
+whose verdicts differ in any field.
 
 The lever: ``FlowSettings.between_renders``. ``flow`` renders VERF-Light's test image and VERF-PnP's stereo partner
 and tracks the render's points into them by dense flow (the paper, and verf before this lever); ``map-depth`` places
@@ -84,14 +91,34 @@ def _offset_bias(rows) -> dict:
             "median_near_epsilon": float(np.median(near)) if near else None, "n_near": len(near)}
 
 
-def collect(a_runs: Path) -> dict:
+LEVERS = {
+    "map-depth": ("FlowSettings.between_renders: map-depth (B) against flow (A)", "lever_map_depth_ab.json",
+                  "python benchmarks/lever_ab.py run map-depth SOURCE... && python benchmarks/lever_ab.py run flow "
+                  "SOURCE (those bad_maps.py does not run) && python benchmarks/lever_ab.py collect"),
+    "threads": ("verf.monitors.parallel (the two-cores lever) on (B: this code) against the previous round's code (A)",
+                "lever_threads_ab.json",
+                "cp -r runs/bad-maps runs/bad-maps-r9 (before the lever) && python benchmarks/bad_maps.py run ... && "
+                "python benchmarks/lever_ab.py collect --lever threads --a-runs runs/bad-maps-r9 --b-runs runs/bad-maps"),
+}
+
+
+def _same_verdicts(ta, tb) -> int:
+    """Tests on which any scored method's verdict differs between the arms (acceptance, confidence or reason)."""
+    return sum(any((x.methods[m].accepted, x.methods[m].confidence, x.methods[m].reason)
+                   != (y.methods[m].accepted, y.methods[m].confidence, y.methods[m].reason) for m in SCORED)
+               for x, y in zip(ta, tb))
+
+
+def collect(a_runs: Path, lever: str = "map-depth", b_runs: Path | None = None) -> dict:
     from verf.evaluation.metrics import mcnemar, wilson
     from verf.evaluation.provenance import input_provenance, loaded_sources, write_results
 
-    cells, inputs, times, bias = [], [], {}, {}
-    for b_dir in sorted(p for p in (RUNS / "map-depth").iterdir() if (p / "results.json").is_file()):
+    what, out_name, command = LEVERS[lever]
+    b_runs = b_runs or RUNS / "map-depth"
+    cells, inputs, times, bias, differing = [], [], {}, {}, {}
+    for b_dir in sorted(p for p in b_runs.iterdir() if (p / "results.json").is_file()):
         a_dir = RUNS / "flow" / b_dir.name
-        if not (a_dir / "results.json").is_file():
+        if lever != "map-depth" or not (a_dir / "results.json").is_file():
             a_dir = a_runs / b_dir.name
         if not (a_dir / "results.json").is_file():
             print(f"{b_dir.name}: no flow run; skipped")
@@ -103,6 +130,7 @@ def collect(a_runs: Path) -> dict:
             assert [t.test for t in ta] == [t.test for t in tb] and all(
                 abs(x.position_error - y.position_error) < 1e-12 for x, y in zip(ta, tb)), "arms drew different tests"
             labels = np.array([t.label for t in ta])
+            differing.setdefault(a_dir.name, {})[variant] = _same_verdicts(ta, tb)
             for m in SCORED:
                 ok_a = np.array([t.methods[m].accepted for t in ta]) == labels
                 ok_b = np.array([t.methods[m].accepted for t in tb]) == labels
@@ -111,20 +139,19 @@ def collect(a_runs: Path) -> dict:
                 test = mcnemar(ok_a, ok_b)
                 diff = 100 * (ok_b.mean() - ok_a.mean())
                 cells.append({"source": a_dir.name, "variant": variant, "method": m, "tests": len(ta),
-                              "accuracy_flow": float(ok_a.mean()), "accuracy_map_depth": float(ok_b.mean()),
-                              "accuracy_ci_map_depth": wilson(int(ok_b.sum()), len(ok_b)),
-                              "difference_points": diff, "false_accepts_flow": fa_a, "false_accepts_map_depth": fa_b,
+                              "accuracy_a": float(ok_a.mean()), "accuracy_b": float(ok_b.mean()),
+                              "accuracy_ci_b": wilson(int(ok_b.sum()), len(ok_b)),
+                              "difference_points": diff, "false_accepts_a": fa_a, "false_accepts_b": fa_b,
                               **test, "passes": test["p_value"] >= 0.05 and diff >= -1.0 - 1e-9})  # -1.0: 2 of 200
-            for arm, rows in (("flow", ta), ("map-depth", tb)):
+            for arm, rows in (("A", ta), ("B", tb)):
                 t = [r.methods["verf-light"].t_total + r.methods["verf-pnp"].t_total for r in rows]
                 times.setdefault(a_dir.name, {})[f"{variant} {arm}"] = float(np.median(t))
                 bias.setdefault(a_dir.name, {})[f"{variant} {arm}"] = _offset_bias(rows)
     failing = [c for c in cells if not c["passes"]]
-    out = {"lever": "FlowSettings.between_renders: map-depth (B) against flow (A)",
-           "command": "python benchmarks/lever_ab.py run map-depth SOURCE... && python benchmarks/lever_ab.py run flow "
-                      "SOURCE (those bad_maps.py does not run) && python benchmarks/lever_ab.py collect",
+    out = {"lever": what, "command": command,
            "rule": "kept only if every cell has McNemar p >= 0.05 and B loses at most 1 point",
            "kept": not failing and bool(cells), "cells": cells, "failing_cells": failing,
+           "tests_with_a_different_verdict": differing,
            "median_seconds_light_plus_pnp_as_timed_in_the_workers": times,
            "pnp_offset_bias": bias,
            "pnp_offset_bias_definition": "VERF-PnP's (|offset| - true error) / true error: the median over the tests it "
@@ -132,13 +159,14 @@ def collect(a_runs: Path) -> dict:
                                          "photo flow's shortening still cancel without flow between the renders?)",
            "note": "times are each monitor's own stage times summed (the shared observation counted in both), under "
                    "the evaluation's worker processes: for the ratio between arms, not a latency (check_time.json)"}
-    write_results(RESULTS / "lever_map_depth_ab.json", out, (*loaded_sources(), "benchmarks/bad_maps.py",
+    write_results(RESULTS / out_name, out, (*loaded_sources(), "benchmarks/bad_maps.py",
                   "benchmarks/map_reliability.py"), script=__file__, inputs=inputs)
     for c in cells:
         flag = "" if c["passes"] else "   <-- fails"
-        print(f"{c['source']:>18} {c['variant']:>11} {c['method']:>16}: {100 * c['accuracy_flow']:5.1f} -> "
-              f"{100 * c['accuracy_map_depth']:5.1f}  p={c['p_value']:.3f}{flag}")
+        print(f"{c['source']:>18} {c['variant']:>11} {c['method']:>16}: {100 * c['accuracy_a']:5.1f} -> "
+              f"{100 * c['accuracy_b']:5.1f}  p={c['p_value']:.3f}{flag}")
     print("kept" if out["kept"] else f"not kept: {len(failing)} failing cell(s)")
+    print(f"tests with a different verdict: {sum(n for d in differing.values() for n in d.values())}")
     return out
 
 
@@ -150,12 +178,14 @@ def main(argv=None) -> int:
     r.add_argument("sources", nargs="+")
     r.add_argument("--n-tests", type=int, default=200)
     c = sub.add_parser("collect")
-    c.add_argument("--a-runs", type=Path, default=ROOT / "runs" / "bad-maps")
+    c.add_argument("--a-runs", type=Path, default=ROOT / "runs" / "bad-maps", help="where the A arms are")
+    c.add_argument("--b-runs", type=Path, default=None, help="where the B arms are (default: runs/lever_ab/map-depth)")
+    c.add_argument("--lever", choices=tuple(LEVERS), default="map-depth")
     args = ap.parse_args(argv)
     if args.cmd == "run":
         run(args.arm, args.sources, args.n_tests)
     else:
-        collect(args.a_runs)
+        collect(args.a_runs, args.lever, args.b_runs)
     return 0
 
 

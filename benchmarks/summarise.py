@@ -463,6 +463,8 @@ ARCHIVE_NOTES = {  # file stem (prefix) -> what it measured, one line
     "drift_runs": "built-in drift runs (room-drift, terrain-drift), one seed",
     "drift_runs_r8": "round 8's drift runs, 6 profiles x 3 seeds, no false alarm; not rerun in round 9 (whose default "
                      "path gave bad_maps.json's figures unchanged)",
+    "lever_map_depth_ab_r9": "round 9's paired A/B of the map's depth between renders (not kept: 34 of 80 cells "
+                             "fail); not rerun: the threads lever since leaves every verdict as it was (lever_threads_ab.json)",
     "mutation_check_r8": "round 8's mutation check, 145 of 145 mutants killed; not rerun in round 9 (4 mutants of its "
                          "new code are listed in benchmarks/mutation_check.py)",
     "essential_study": "VERF-Light's essential matrix estimated several ways",
@@ -663,25 +665,35 @@ def speed_sections() -> list[str]:
         if stages:
             out += ["verf-fused-safe's own stage times (median ms):", ""]
             out += table(["map", "render", "flow", "geometry", "total"], stages) + [""]
-    ab = load("lever_map_depth_ab.json")
+    ab = load("lever_threads_ab.json")  # the map-depth lever's A/B (not kept) is archived: lever_map_depth_ab_r9.json
     if ab:
-        out += ["## Speed lever A/B: the map's depth between two renders", "", f"Lever: {ab['lever']}  ",
-                f"Rule: {ab['rule']}  ", f"Result: **{'kept' if ab['kept'] else 'not kept'}** "
-                f"({len(ab['failing_cells'])} of {len(ab['cells'])} cells fail)", ""]
-        out += table(["source", "variant", "method", "flow", "map-depth", "difference (points)", "McNemar p",
-                      "false accepts (flow, map-depth)"],
-                     [[c["source"], c["variant"], c["method"], pct(c["accuracy_flow"]), pct(c["accuracy_map_depth"]),
-                       f"{c['difference_points']:+.1f}", f"{c['p_value']:.3f}",
-                       f"{c['false_accepts_flow']}, {c['false_accepts_map_depth']}"] for c in ab["cells"]]) + [""]
-        bias = ab.get("pnp_offset_bias") or {}
+        out += _lever_section(ab, "two cores: independent pieces of a check at once")
+    return out
 
-        def b(x):
-            return "-" if x is None else f"{100 * x:+.1f} %"
 
-        rows = [[src, k, b(v["median"]), b(v["median_near_epsilon"])] for src, d in bias.items() for k, v in d.items()]
-        if rows:
-            out += [f"VERF-PnP offset bias: {ab['pnp_offset_bias_definition']}", ""]
-            out += table(["source", "variant, arm", "median", "median within 0.8-1.2 epsilon"], rows) + [""]
+def _lever_section(ab: dict, title: str) -> list[str]:
+    """One speed lever's paired A/B (benchmarks/lever_ab.py collect); older files name the arms flow and map-depth."""
+    def field(c, stem, arm):
+        return c.get(f"{stem}_{arm}", c.get(f"{stem}_{'flow' if arm == 'a' else 'map_depth'}"))
+
+    differing = ab.get("tests_with_a_different_verdict")
+    n_diff = None if differing is None else sum(n for d in differing.values() for n in d.values())
+    out = [f"## Speed lever A/B: {title}", "", f"Lever: {ab['lever']}  ", f"Rule: {ab['rule']}  ",
+           f"Result: **{'kept' if ab['kept'] else 'not kept'}** ({len(ab['failing_cells'])} of {len(ab['cells'])} "
+           "cells fail)" + ("" if n_diff is None else f"; tests whose verdict differs in any field: {n_diff}"), ""]
+    out += table(["source", "variant", "method", "A", "B", "difference (points)", "McNemar p", "false accepts (A, B)"],
+                 [[c["source"], c["variant"], c["method"], pct(field(c, "accuracy", "a")), pct(field(c, "accuracy", "b")),
+                   f"{c['difference_points']:+.1f}", f"{c['p_value']:.3f}",
+                   f"{field(c, 'false_accepts', 'a')}, {field(c, 'false_accepts', 'b')}"] for c in ab["cells"]]) + [""]
+    bias = ab.get("pnp_offset_bias") or {}
+
+    def b(x):
+        return "-" if x is None else f"{100 * x:+.1f} %"
+
+    rows = [[src, k, b(v["median"]), b(v["median_near_epsilon"])] for src, d in bias.items() for k, v in d.items()]
+    if rows:
+        out += [f"VERF-PnP offset bias: {ab['pnp_offset_bias_definition']}", ""]
+        out += table(["source", "variant, arm", "median", "median within 0.8-1.2 epsilon"], rows) + [""]
     return out
 
 
