@@ -418,3 +418,22 @@ def test_render_with_depth_beyond_the_farthest_plane_gives_no_depth():
     T = REF_POSE @ make_pose(np.eye(3), np.array([0.0, 0.0, BACK + 1.0]))
     rgb, depth = mpi.render_with_depth(REF_K, T)
     assert depth is None and rgb.shape == (REF_K.height, REF_K.width, 3)
+
+
+@pytest.mark.parametrize("shape", [(378, 504, 4), (7, 9000, 4), (1, 3, 4), (513, 741, 4)])
+def test_sliced_sigmoid_is_torchs_sigmoid_bit_for_bit(shape):
+    """The render squashes in slices that torch runs on the calling thread: torch's values on one thread, exactly."""
+    import torch
+
+    from verf.maps.mpi import _sigmoid_in_place, _sigmoid_rgb
+
+    x = np.random.default_rng(1).normal(0.0, 4.0, shape).astype(np.float32)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        whole = torch.from_numpy(x.copy()).sigmoid_().numpy()
+        rgb = torch.from_numpy(x)[..., 1:].sigmoid().numpy()
+    finally:
+        torch.set_num_threads(threads)
+    assert np.array_equal(_sigmoid_in_place(x.copy()), whole)
+    assert np.array_equal(_sigmoid_rgb(x), rgb)

@@ -47,7 +47,9 @@ the float64 sampling grid):
    over only the bounding box of those pixels: one C++ pass samples all four channels with
    shared weights. OpenCV 5 interpolates float32 in floating point, not in 1/32-pixel fixed
    point, so it matches ``grid_sample`` to float32 rounding of the coordinates.
-3. torch's vectorised sigmoid in place (the logits are squashed after interpolation, as before).
+3. torch's vectorised sigmoid in place (the logits are squashed after interpolation, as before), in slices small
+   enough that torch runs each on the calling thread (:func:`_sigmoid_in_place`): its OpenMP threads, woken 32 times
+   a render, spin against whatever else the machine runs.
 4. ``_over``: a compiled loop applies ``out += a (rgb - out)`` on the interval of each row.
 
 Measured and not used: early termination (on fern fewer than 0.5 % of pixels are ever behind a
@@ -307,7 +309,7 @@ class MPIMap:
             centre_z = float(ref_from_cam[2, 3])
         if np.any(Hinv[0]):
             far = _warp(tex[0], to_texel @ Hinv[0], 0, 0, w, h)
-            out = np.ascontiguousarray(torch.from_numpy(far[..., 1:]).sigmoid().numpy())
+            out = _sigmoid_rgb(far)
             if with_depth:
                 depth = np.empty((h, w), np.float32)
                 _plane_z(depth, ray_z, float(self.geometry.depths[0]) - centre_z)
@@ -320,8 +322,7 @@ class MPIMap:
             v0, v1, u0, u1 = _plane_spans(Hinv[i], ref.width, ref.height, w, h, lo, hi)
             if v1 <= v0:
                 continue
-            rgba = _warp(tex[i], to_texel @ Hinv[i], u0, v0, u1 - u0, v1 - v0)
-            torch.from_numpy(rgba).sigmoid_()
+            rgba = _sigmoid_in_place(_warp(tex[i], to_texel @ Hinv[i], u0, v0, u1 - u0, v1 - v0))
             _over(out, rgba, lo, hi, u0, v0, v1)
             if depth is not None:
                 _over_z(depth, rgba, lo, hi, u0, v0, v1, ray_z, float(self.geometry.depths[i]) - centre_z)
@@ -494,6 +495,34 @@ def _in_front(Hinv: np.ndarray, w: int, h: int) -> bool:
     """
     z = Hinv[2, 0] * np.array([0.0, w - 1.0, 0.0, w - 1.0]) + Hinv[2, 1] * np.array([0.0, 0.0, h - 1.0, h - 1.0])
     return bool(np.all(z + Hinv[2, 2] > 1e-8))
+
+
+TORCH_GRAIN = 32768
+"""torch runs an element-wise op on one thread below this many elements (``at::internal::GRAIN_SIZE``)."""
+
+
+def _sigmoid_in_place(a: np.ndarray) -> np.ndarray:
+    """torch's sigmoid of a C-contiguous float32 array, in place, in slices of fewer than ``TORCH_GRAIN`` elements so
+    that each runs on the calling thread, without waking torch's OpenMP threads 32 times a render. On 2 cores with the
+    other one busy, one call on a 378x504x4 plane took 7.4 ms against 1.1 ms in slices (the threads' spin-wait);
+    0.7 ms with torch on one thread. The slices are whole multiples of 64 elements (torch's vector loop takes 16 or 32
+    at a time and the rest one by one), so the values are torch's on one thread, bit for bit."""
+    flat = torch.from_numpy(a.reshape(-1))
+    step = (TORCH_GRAIN - 1) // 64 * 64
+    for i in range(0, flat.shape[0], step):
+        flat[i:i + step].sigmoid_()
+    return a
+
+
+def _sigmoid_rgb(rgba: np.ndarray) -> np.ndarray:
+    """torch's sigmoid of the rgb channels of an (h, w, 4) float32 array into a new (h, w, 3) one, in slices as
+    :func:`_sigmoid_in_place` (torch's strided kernel, as the one call on ``rgba[..., 1:]`` was)."""
+    src = torch.from_numpy(rgba)[..., 1:]
+    out = np.empty((*rgba.shape[:2], 3), np.float32)
+    rows = max(1, (TORCH_GRAIN - 1) // max(1, 3 * rgba.shape[1]))
+    for r in range(0, rgba.shape[0], rows):
+        out[r:r + rows] = src[r:r + rows].sigmoid().numpy()
+    return out
 
 
 def _warp(tex: np.ndarray, Hinv: np.ndarray, u0: int, v0: int, w: int, h: int) -> np.ndarray:
