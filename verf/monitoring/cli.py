@@ -1,5 +1,6 @@
-"""`verf monitor OUT`: monitor a recorded run (an image folder + TUM trajectory, a ROS 1 / ROS 2 bag
-or an MCAP file, or a built-in drift run) and write its run folder."""
+"""`verf monitor OUT`: monitor a recorded run (an image folder + TUM trajectory, a posed dataset (TUM RGB-D
+folder, COLMAP model, ...) + TUM trajectory, a ROS 1 / ROS 2 bag or an MCAP file, or a built-in drift run) and
+write its run folder."""
 
 from __future__ import annotations
 
@@ -36,6 +37,7 @@ def monitor(
     scene: Literal["room-drift", "terrain-drift", "room-slow-drift", "room-hover", "room-intermittent",
                    "room-bad-map"] | None = None,
     images: Path | None = None,
+    dataset: Path | None = None,
     trajectory: Path | None = None,
     bag: Path | None = None,
     image_topic: str | None = None,
@@ -66,7 +68,9 @@ def monitor(
 ) -> int:
     """Monitor a whole run: a verdict per frame, alerts when the estimate has left epsilon, a timeline plot.
 
-    Give one source: --scene (a built-in drift run with known truth), --images with --trajectory, or --bag.
+    Give one source: --scene (a built-in drift run with known truth), --images with --trajectory, --dataset
+    with --trajectory (a TUM RGB-D folder or a COLMAP model: images undistorted, camera and truth from the
+    dataset), or --bag.
     Poses are world_from_cam in the OpenCV camera frame (x right, y down, z forward), which is the ROS
     optical frame. Writes OUT/frames.jsonl, frames.csv, summary.json, timeline.png and report.md.
     Exit code 0 when no alert was raised, 2 when one was.
@@ -75,16 +79,17 @@ def monitor(
         out: Run folder to create (refused if it exists and is not empty, unless --overwrite).
         scene: A built-in run with exact truth: room-drift (100 frames, about a minute on 2 cores) or terrain-drift (80 frames); the harder profiles (verf.monitoring.drift.PROFILES) room-slow-drift (0.02 epsilon per frame, 60 frames), room-hover (0.8-1.2 epsilon, 50), room-intermittent (blurred, occluded and black frames, 50) and room-bad-map (a stretch where the map is poor, 50).
         images: A folder of images named by their time stamp in seconds (1305031102.175304.png), or with an rgb.txt of 'timestamp filename' lines.
-        trajectory: With --images: the estimate, a TUM file of 'timestamp tx ty tz qx qy qz qw' lines (world_from_cam).
+        dataset: A posed dataset, read as `verf evaluate --dataset` reads it: a TUM RGB-D folder (rgb.txt, depth.txt, groundtruth.txt, intrinsics.json with optional OpenCV distortion k1 k2 p1 p2 k3), a COLMAP model (sparse/0 with images/), a transforms.json or an LLFF scene. The images are undistorted onto the dataset's pinhole camera, which replaces --intrinsics (refused with --dataset); the dataset's poses are the truth unless --ground-truth is given. Frame times: a TUM folder's rgb.txt time stamps; a dataset without time stamps (COLMAP, transforms.json, LLFF) times frame i at i s in its image order (sorted by image name for COLMAP), so the trajectory's first column is then the frame index. The whole dataset is loaded into memory.
+        trajectory: With --images or --dataset: the estimate, a TUM file of 'timestamp tx ty tz qx qy qz qw' lines (world_from_cam).
         bag: A ROS 1 .bag, a ROS 2 bag folder or an .mcap file with images, poses (PoseStamped, PoseWithCovarianceStamped or Odometry) and optionally CameraInfo.
         image_topic: With --bag: the sensor_msgs/Image or CompressedImage topic (found by type when there is one).
         pose_topic: With --bag: the estimate's topic (found by type when there is one).
         camera_info_topic: With --bag: the sensor_msgs/CameraInfo topic (found by type when there is one).
-        intrinsics: A JSON file {fx, fy, cx, cy, width, height} or 'fx,fy,cx,cy,width,height'; required with --images, overrides the bag's CameraInfo.
-        map: The scene map: a .npz mesh map, a .pt learned map, or builtin:NAME. Required with --images and --bag.
-        epsilon: Position tolerance in the map's units. Required with --images and --bag.
-        ground_truth: Optional TUM file of the true poses (same frame as the estimate), for scoring.
-        cam_from_body: Optional 4x4 (a file, or 16 numbers row-major) when the estimate and truth are body poses: world_from_cam = world_from_body @ inv(cam_from_body).
+        intrinsics: A JSON file {fx, fy, cx, cy, width, height} or 'fx,fy,cx,cy,width,height'; required with --images, overrides the bag's CameraInfo; not taken with --dataset (its own camera is used).
+        map: The scene map: a .npz mesh map, a .pt learned map, or builtin:NAME. Required with --images, --dataset and --bag.
+        epsilon: Position tolerance in the map's units. Required with --images, --dataset and --bag.
+        ground_truth: Optional TUM file of the true poses (same frame as the estimate), for scoring; with --dataset it replaces the dataset's poses as the truth.
+        cam_from_body: Optional 4x4 (a file, or 16 numbers row-major) when the estimate and truth are body poses: world_from_cam = world_from_body @ inv(cam_from_body) (with --dataset: applied to the estimate and --ground-truth, not to the dataset's own camera poses).
         tolerance: Most seconds between an image and the pose paired with it; an image without one is reported as 'no-estimate'.
         methods: Monitors run on every frame.
         decide_by: Frame decision: safe (default: verf-fused's safe operating point, which accepts only when VERF-Light and VERF-PnP both verified and are confident the error is under epsilon; a call too close to make is a reject), any (reject if any verified monitor rejects), all (reject if all do), or one monitor. Cannot-verify when none verified.
@@ -98,7 +103,7 @@ def monitor(
         budget_ms: With --realtime: per-frame budget; a frame that waited longer than this for its check is skipped.
         max_queue: With --realtime: most frames waiting for a check (the oldest is dropped for a new one).
         speed: With --realtime: replay speed (2 plays the run twice as fast).
-        frames: With --scene: number of frames (default 100 for room-drift, 80 for terrain-drift, 60 for room-slow-drift, 50 for the other profiles).
+        frames: With --scene: number of frames (default 100 for room-drift, 80 for terrain-drift, 60 for room-slow-drift, 50 for the other profiles). With --dataset: monitor only its first N frames (default all).
         seed: With --scene: seed of the drift and the sensor noise.
         overwrite: Replace an existing run folder.
         rerun: Also write a Rerun recording (.rrd, e.g. OUT/run.rrd) of the run: per frame the photo, the render at the estimate, the consistent matches and the verdict; over time the confidences, alerts and blind spans; in 3D the estimate, VERF-PnP's corrected pose and the truth beside the map as a point cloud. Open it with `rerun FILE.rrd`.
@@ -108,9 +113,18 @@ def monitor(
     from verf.monitoring.frames import MonitoringConfig
     from verf.monitoring.runner import monitor_to_folder
 
-    sources = [x for x in (scene, images, bag) if x is not None]
+    if dataset is not None:
+        others = [f"--{o}" for o, v in (("scene", scene), ("images", images), ("bag", bag)) if v is not None]
+        if others:
+            raise InvalidInputError(f"--dataset cannot be combined with {' or '.join(others)}: give one source, "
+                                    "--dataset with --trajectory (the images, camera and truth come from the dataset)")
+        if intrinsics is not None:
+            raise InvalidInputError("--dataset takes its camera from the dataset (intrinsics.json of a TUM folder, the "
+                                    "COLMAP cameras) and undistorts the images onto it: drop --intrinsics")
+    sources = [x for x in (scene, images, dataset, bag) if x is not None]
     if len(sources) != 1:
-        raise InvalidInputError("give exactly one of --scene, --images (with --trajectory) or --bag")
+        raise InvalidInputError("give exactly one of --scene, --images (with --trajectory), --dataset (with "
+                                "--trajectory) or --bag")
     if rerun is not None:
         from verf.monitoring.rerun_log import require_rerun
 
@@ -128,10 +142,19 @@ def monitor(
         from verf.monitors.base import check_epsilon
 
         if map is None or epsilon is None:
-            raise InvalidInputError("--images and --bag need --map and --epsilon")
+            raise InvalidInputError("--images, --dataset and --bag need --map and --epsilon")
         eps = check_epsilon(epsilon)
         intr = read_intrinsics(intrinsics) if intrinsics else None
-        if images is not None:
+        if dataset is not None:
+            from verf.monitoring.recorded import dataset_run
+
+            if trajectory is None:
+                raise InvalidInputError("--dataset needs --trajectory: the estimate, a TUM file ('timestamp tx ty tz "
+                                        "qx qy qz qw'; the timestamp is the frame index for a dataset without time "
+                                        "stamps)")
+            print(f"reading the dataset {dataset} ...", file=sys.stderr)
+            run = dataset_run(dataset, trajectory, eps, map, tolerance, ground_truth, body, frames)
+        elif images is not None:
             from verf.monitoring.recorded import folder_run
 
             if trajectory is None or intr is None:

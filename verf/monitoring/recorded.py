@@ -37,7 +37,8 @@ class PathImages:
 
 
 class ArrayImages:
-    """Images held in memory as uint8 RGB (decoded bag messages)."""
+    """Images held in memory: uint8 RGB (decoded bag messages), or float32 RGB in [0, 1] (a dataset reader's
+    undistorted images), returned as float32 RGB."""
 
     def __init__(self, images):
         self.images = list(images)
@@ -46,7 +47,10 @@ class ArrayImages:
         return len(self.images)
 
     def load(self, i: int) -> np.ndarray:
-        return self.images[i].astype(np.float32) / 255.0
+        im = self.images[i]
+        if im.dtype == np.float32:
+            return im
+        return im.astype(np.float32) / 255.0
 
 
 @dataclass
@@ -188,6 +192,54 @@ def bag_run(bag: Path, intrinsics: Intrinsics | None, epsilon: float, map_spec: 
     return run
 
 
+def dataset_run(dataset: Path, trajectory: Path, epsilon: float, map_spec: str, tolerance: float,
+                ground_truth: Path | None = None, cam_from_body: np.ndarray | None = None,
+                frames: int | None = None) -> RecordedRun:
+    """A posed image dataset (a TUM RGB-D folder, a COLMAP model, a transforms.json or an LLFF scene, read by
+    :func:`verf.datasets.load_dataset` as `verf evaluate --dataset` reads it) + a TUM estimate trajectory.
+
+    The images are the reader's (undistorted onto its pinhole camera), the camera is the dataset's, and the
+    truth is the dataset's own poses (world_from_cam), unless ``ground_truth`` (a TUM file, associated by time and
+    put through ``cam_from_body`` like the estimate) is given. Frame times: a TUM RGB-D folder's rgb.txt time
+    stamps; a dataset without time stamps times frame i at i (seconds), in the reader's image order, so the
+    trajectory's first column is then the frame index. ``frames``: monitor only the first ``frames`` frames (the
+    reader still loads the whole dataset: it has no lazy loading).
+    """
+    from verf.datasets import detect_format, load_dataset
+
+    dataset = Path(dataset)
+    fmt = detect_format(dataset)
+    ds = load_dataset(dataset)
+    n = len(ds)
+    if frames is not None:
+        if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
+            raise InvalidInputError(f"--frames must be a whole number >= 1, got {frames!r}")
+        n = min(n, int(frames))
+    if n == 0:
+        raise DatasetError(f"the dataset {dataset} ({fmt}) has no frames to monitor")
+    cams = set(ds.intrinsics[:n])
+    if len(cams) != 1:
+        raise DatasetError(f"the dataset {dataset} has {len(cams)} different cameras among its first {n} images; "
+                           "verf monitor checks a run of one camera: give a dataset with one camera (intrinsics)")
+    intr = ds.intrinsics[0]
+    notes = [f"{n} frames of the {fmt} dataset {dataset} ({len(ds)} in all): the reader's images (undistorted where "
+             f"the dataset states a lens distortion) on its pinhole camera {intr.width}x{intr.height}"]
+    if ds.timestamps is not None:
+        times = np.asarray(ds.timestamps[:n], float)
+    else:
+        times = np.arange(n, dtype=float)
+        notes.append(f"the {fmt} dataset has no time stamps: frame i is timed i s (the dataset's image order, "
+                     f"{ds.image_names[0]} first), so the trajectory's first column is the frame index")
+    run = _assemble(ds.name, times, ArrayImages(ds.images[:n]), read_tum(trajectory), intr, epsilon, map_spec,
+                    tolerance, ground_truth, cam_from_body, f"dataset {dataset} ({fmt}), trajectory {trajectory}")
+    if ground_truth is None:
+        run.world_from_gt = [np.array(T) for T in ds.world_from_cam[:n]]
+        notes.append("truth: the dataset's own poses")
+    run.units = ds.units
+    run.notes[:0] = notes
+    return run
+
+
 def _assemble(name, times, images, est: Trajectory, intrinsics, epsilon, map_spec, tolerance, ground_truth,
               cam_from_body, source) -> RecordedRun:
     poses, reasons, idx = associate_run(times, est, tolerance)
@@ -204,5 +256,5 @@ def _assemble(name, times, images, est: Trajectory, intrinsics, epsilon, map_spe
                        map_spec=map_spec, world_from_gt=gt, source=source, notes=notes, missing_reason=reasons)
 
 
-__all__ = ["RecordedRun", "PathImages", "ArrayImages", "folder_run", "bag_run", "apply_cam_from_body",
+__all__ = ["RecordedRun", "PathImages", "ArrayImages", "folder_run", "bag_run", "dataset_run", "apply_cam_from_body",
            "image_folder_times", "associate_run"]

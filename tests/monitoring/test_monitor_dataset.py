@@ -1,0 +1,148 @@
+"""`verf monitor --dataset FOLDER --trajectory est.tum`: a TUM RGB-D folder (with a lens) and a COLMAP model of the
+built-in room, read by verf's dataset readers; the truth is the dataset's, the estimate is associated by time
+(TUM) or by frame index (COLMAP)."""
+
+import json
+
+import numpy as np
+import pytest
+
+from verf.cli import main
+from verf.datasets import load_dataset
+from verf.errors import DatasetError, InvalidInputError
+from verf.io import read_image
+from verf.monitoring.cli import monitor
+from verf.monitoring.recorded import dataset_run
+from verf.monitoring.tum import read_tum, write_tum
+from verf.scenes import build_scene
+from verf.scenes.export import TUM_FR1_DISTORTION, export_colmap, export_tum_rgbd
+
+N_EXPORT = 8
+
+
+@pytest.fixture(scope="module")
+def room():
+    return build_scene("room")
+
+
+@pytest.fixture(scope="module")
+def tum(room, tmp_path_factory):
+    return export_tum_rgbd(room, tmp_path_factory.mktemp("tum") / "tum", n_frames=N_EXPORT, seed=0,
+                           distortion=TUM_FR1_DISTORTION)
+
+
+@pytest.fixture(scope="module")
+def colmap(room, tmp_path_factory):
+    return export_colmap(room, tmp_path_factory.mktemp("colmap") / "colmap", n_images=N_EXPORT, seed=0)
+
+
+def _moved(poses, frames, d):
+    est = np.array(poses, float)
+    for i in frames:
+        est[i, :3, 3] += d
+    return est
+
+
+def _frames(out):
+    return [json.loads(x) for x in (out / "frames.jsonl").read_text().splitlines()]
+
+
+def test_tum_folder_associated_by_time(tmp_path, room, tum):
+    eps = room.epsilon
+    gt = read_tum(tum / "groundtruth.txt")  # stamped 1.5 ms after each colour frame
+    est = _moved(gt.world_from_cam, [1, 3], [3 * eps, 0, 0])
+    keep = [i for i in range(N_EXPORT) if i != 4]  # frame 4 has no estimate
+    order = keep[::-1]  # an unsorted file, its stamps 5 ms after the truth's
+    write_tum(tmp_path / "est.tum", gt.timestamps[order] + 0.005, est[order])
+    out = tmp_path / "out"
+    rc = main(["monitor", str(out), "--dataset", str(tum), "--trajectory", str(tmp_path / "est.tum"),
+               "--map", str(tum / "map.npz"), "--epsilon", str(eps), "--frames", "6", "--workers", "1"])
+    assert rc in (0, 2)
+    frames = _frames(out)
+    assert len(frames) == 6 and [f["index"] for f in frames] == list(range(6))
+    rgb_t = [float(x.split()[0]) for x in (tum / "rgb.txt").read_text().splitlines() if not x.startswith("#")]
+    np.testing.assert_allclose([f["timestamp"] for f in frames], rgb_t[:6])  # the frames' times are rgb.txt's
+    err = [f["true_error_over_epsilon"] for f in frames]
+    np.testing.assert_allclose([err[i] for i in (0, 1, 2, 3, 5)], [0, 3, 0, 3, 0], atol=1e-6)  # truth: the dataset's
+    assert err[4] is None or np.isnan(err[4])
+    assert frames[4]["status"] == "no-estimate" and "no estimate within" in frames[4]["reason"]
+    assert frames[1]["decision"] != "accept" and frames[3]["decision"] != "accept"
+    assert all(frames[i]["decision"] == "accept" for i in (0, 2, 5))
+    s = json.loads((out / "summary.json").read_text())
+    assert s["frames"] == 6 and s["frames_without_estimate"] == 1
+    cam = json.loads((tum / "intrinsics.json").read_text())
+    assert all(s["intrinsics"][k] == pytest.approx(cam[k]) for k in ("fx", "fy", "cx", "cy", "width", "height"))
+    assert any("dataset's own poses" in n for n in s["notes"])
+
+
+def test_colmap_model_timed_by_frame_index(tmp_path, room, colmap):
+    eps = room.epsilon
+    ds = load_dataset(colmap)
+    est = _moved(ds.world_from_cam, [2], [0, 0, 3 * eps])
+    write_tum(tmp_path / "est.tum", np.arange(N_EXPORT, dtype=float), est)  # first column: the frame index
+    out = tmp_path / "out"
+    rc = main(["monitor", str(out), "--dataset", str(colmap), "--trajectory", str(tmp_path / "est.tum"),
+               "--map", str(colmap / "map.npz"), "--epsilon", str(eps), "--frames", "4", "--workers", "1"])
+    assert rc in (0, 2)
+    frames = _frames(out)
+    assert len(frames) == 4 and [f["timestamp"] for f in frames] == [0.0, 1.0, 2.0, 3.0]
+    np.testing.assert_allclose([f["true_error_over_epsilon"] for f in frames], [0, 0, 3, 0], atol=1e-6)
+    assert frames[2]["decision"] != "accept"
+    assert [frames[i]["decision"] for i in (0, 1, 3)] == ["accept"] * 3
+    notes = json.loads((out / "summary.json").read_text())["notes"]
+    assert any("frame index" in n for n in notes)
+
+
+def test_dataset_run_images_are_the_readers_undistorted_ones(tmp_path, room, tum):
+    ds = load_dataset(tum)
+    gt = read_tum(tum / "groundtruth.txt")
+    write_tum(tmp_path / "est.tum", gt.timestamps, gt.world_from_cam)
+    run = dataset_run(tum, tmp_path / "est.tum", room.epsilon, str(tum / "map.npz"), 0.02)
+    assert len(run) == N_EXPORT and run.intrinsics == ds.intrinsics[0]
+    raw = read_image(tum / "rgb" / f"{ds.timestamps[0]:.6f}.png")
+    for i in (0, 5):
+        np.testing.assert_array_equal(run.images.load(i), ds.images[i])
+    assert np.abs(run.images.load(0) - raw).mean() > 0.01  # the lens was removed: not the file as written
+    np.testing.assert_array_equal(run.timestamps, ds.timestamps)
+    assert all(np.array_equal(a, b) for a, b in zip(run.world_from_gt, ds.world_from_cam))
+    # --ground-truth replaces the dataset's poses as the truth
+    write_tum(tmp_path / "gt.tum", gt.timestamps, _moved(gt.world_from_cam, range(N_EXPORT), [room.epsilon, 0, 0]))
+    run = dataset_run(tum, tmp_path / "est.tum", room.epsilon, str(tum / "map.npz"), 0.02,
+                      ground_truth=tmp_path / "gt.tum", frames=3)
+    pos, _ = run.true_errors()
+    assert len(run) == 3
+    np.testing.assert_allclose(pos, room.epsilon, rtol=1e-9)
+
+
+@pytest.mark.parametrize("extra, match", [
+    (["--images", "imgs"], r"--dataset cannot be combined with --images"),
+    (["--scene", "room-drift"], r"--dataset cannot be combined with --scene"),
+    (["--bag", "x.mcap"], r"--dataset cannot be combined with --bag"),
+    (["--intrinsics", "1,1,0,0,4,4"], r"drop --intrinsics"),
+    ([], r"--dataset needs --trajectory"),
+])
+def test_bad_combinations(tmp_path, capsys, extra, match):
+    argv = ["--dataset", str(tmp_path), "--map", "builtin:tiny", "--epsilon", "0.05", *extra]
+    assert main(["monitor", str(tmp_path / "out"), *argv]) == 1
+    assert match.replace("\\", "") in capsys.readouterr().err
+
+
+def test_dataset_with_images_is_a_typed_error(tmp_path):
+    with pytest.raises(InvalidInputError, match="--dataset.*--images"):
+        monitor(tmp_path / "out", dataset=tmp_path, images=tmp_path, trajectory=tmp_path / "est.tum",
+                map="builtin:tiny", epsilon=0.05)
+
+
+def test_dataset_without_frames(tmp_path):
+    folder = tmp_path / "empty"
+    folder.mkdir()
+    (folder / "rgb.txt").write_text("# timestamp filename\n")
+    (folder / "depth.txt").write_text("# timestamp filename\n")
+    (folder / "groundtruth.txt").write_text("# timestamp tx ty tz qx qy qz qw\n")
+    (folder / "intrinsics.json").write_text(json.dumps({"fx": 100, "fy": 100, "cx": 8, "cy": 8, "width": 16,
+                                                        "height": 16}))
+    (tmp_path / "est.tum").write_text("0 0 0 0 0 0 0 1\n")
+    with pytest.raises(DatasetError, match="lists no colour images"):
+        dataset_run(folder, tmp_path / "est.tum", 0.05, "builtin:tiny", 0.02)
+    with pytest.raises(DatasetError, match="cannot tell the dataset format"):
+        dataset_run(tmp_path, tmp_path / "est.tum", 0.05, "builtin:tiny", 0.02)
