@@ -7,7 +7,7 @@ On 504x378 frames, with both cores available (OpenCV, torch and numba use their 
 - one bare DIS-medium flow between a render and its photo (the machine-independent unit);
 - ``check_frame`` with VERF-Light and VERF-PnP together (what ``verf check`` and ``verf monitor`` run) and
   verf-fused-safe (the same two monitors fused: ``verf check``'s default), wall time around the call;
-- verf-fused-safe again with ``verf.monitors.parallel`` off (the sensor gate and the render, and the forward and
+- verf-fused-safe again with ``verf.parallel`` off (the sensor gate and the render, and the forward and
   backward flows, one after the other): the two-cores lever's gain, on the same frames; its verdict must be the same;
 - each on three maps: the built-in room's mesh map, the fern MPI (``verf map-fit``; held-out views as photos) and a
   300k-Gaussian map (surface-like synthetic splats of a room, rendered by verf's numba rasteriser; its own renders
@@ -78,7 +78,8 @@ def main() -> None:
     from verf.evaluation.metrics import latency_stats
     from verf.evaluation.provenance import loaded_sources, write_results
     from verf.flow.classical import to_gray_u8
-    from verf.monitors import FlowSettings, LightConfig, PnPMonitorConfig, VerfLight, VerfPnP, check_frame, parallel
+    from verf import parallel
+    from verf.monitors import FlowSettings, LightConfig, PnPMonitorConfig, VerfLight, VerfPnP, check_frame
     from verf.monitors.fused import FusedConfig, VerfFused
 
     load_before = os.getloadavg()
@@ -133,7 +134,7 @@ def main() -> None:
         results[name] = {"verf-light + verf-pnp (check_frame)": latency_stats(t_pair),
                          "verf-fused": latency_stats(t_fused),
                          "verf-fused-safe": latency_stats(t_safe),
-                         "verf-fused-safe, one piece at a time (verf.monitors.parallel off)": latency_stats(t_serial),
+                         "verf-fused-safe, one piece at a time (verf.parallel off)": latency_stats(t_serial),
                          "verf-light + verf-pnp, between renders by the map's depth (an option, not kept: archive/lever_map_depth_ab_r9.json)":
                              latency_stats(t_flow),
                          "verf-fused-safe stages, median ms": {k: 1e3 * float(np.median([getattr(t, k) for t in stages]))

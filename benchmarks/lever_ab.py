@@ -5,7 +5,7 @@
     .venv/bin/python benchmarks/lever_ab.py collect --lever threads --a-runs runs/bad-maps-r9 --b-runs runs/bad-maps
                                                                             (writes results/lever_threads_ab.json)
 
-The threads lever (``verf.monitors.parallel``: the sensor gate beside the render, the forward and backward flows at
+The threads lever (``verf.parallel``: the sensor gate beside the render, the forward and backward flows at
 once) cannot change a verdict by design, so its A arm is a bad_maps.py run made before it (the previous round's
 code, kept as runs/bad-maps-r9) and its B arm the same command's run after it; collect then also counts the tests
 whose verdicts differ in any field.
@@ -95,7 +95,7 @@ LEVERS = {
     "map-depth": ("FlowSettings.between_renders: map-depth (B) against flow (A)", "lever_map_depth_ab.json",
                   "python benchmarks/lever_ab.py run map-depth SOURCE... && python benchmarks/lever_ab.py run flow "
                   "SOURCE (those bad_maps.py does not run) && python benchmarks/lever_ab.py collect"),
-    "threads": ("verf.monitors.parallel (the two-cores lever) on (B: this code) against the previous round's code (A)",
+    "threads": ("verf.parallel (the two-cores lever) on (B: this code) against the previous round's code (A)",
                 "lever_threads_ab.json",
                 "cp -r runs/bad-maps runs/bad-maps-r9 (before the lever) && python benchmarks/bad_maps.py run ... && "
                 "python benchmarks/lever_ab.py collect --lever threads --a-runs runs/bad-maps-r9 --b-runs runs/bad-maps"),

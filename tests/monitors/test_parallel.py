@@ -1,4 +1,4 @@
-"""Two pieces of a check at once (verf.monitors.parallel): the same verdicts, bit for bit, as one after the other."""
+"""Two pieces of a check at once (verf.parallel): the same verdicts, bit for bit, as one after the other."""
 
 import pickle
 import threading
@@ -9,7 +9,7 @@ import pytest
 from verf.errors import MapRenderError
 from verf.flow import DISConfig
 from verf.monitors import LightConfig, PnPMonitorConfig, VerfLight, VerfPnP, check_frame
-from verf.monitors import parallel
+from verf import parallel
 from verf.monitors.fused import VerfFused
 
 

@@ -15,7 +15,7 @@ import numpy as np
 @runtime_checkable
 class FlowBackend(Protocol):
     """A dense flow. A backend with a true ``thread_safe`` attribute may be called from two threads at once, and a
-    check then runs its forward and backward flows together (``verf.monitors.parallel``); without it, one at a
+    check then runs its forward and backward flows together (``verf.parallel``); without it, one at a
     time."""
 
     name: str

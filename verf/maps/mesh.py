@@ -26,6 +26,7 @@ import numpy as np
 
 from verf.camera import Intrinsics, pixel_grid, real_number
 from verf.errors import InvalidInputError, MapLoadError, real_array
+from verf.parallel import both
 from verf.poses import check_pose
 
 
@@ -244,9 +245,14 @@ class MeshMap:
         if idx.size:
             layers = np.array([[l.texels_per_unit, l.weight, l.offset[0], l.offset[1], np.radians(l.rotation_deg)]
                                for l in m.layers], dtype=np.float64).reshape(-1, 5)  # (0, 5) for a map without layers
-            _shade(out, idx, prim, np.ascontiguousarray(T[:3, 3], dtype=np.float64), d, depth, self._axis,
-                   self._normals, np.ascontiguousarray(m.face_texture_offset, dtype=np.float64), layers, self._tex,
-                   self._face_colour, float(m.texture_contrast), float(intrinsics.fx))
+            args = (prim, np.ascontiguousarray(T[:3, 3], dtype=np.float64), d, depth, self._axis, self._normals,
+                    np.ascontiguousarray(m.face_texture_offset, dtype=np.float64), layers, self._tex, self._face_colour,
+                    float(m.texture_contrast), float(intrinsics.fx))
+            # Every pixel is shaded on its own, so the two halves run at once on two cores (the kernel releases the
+            # GIL), with the same result as one call.
+            half = idx.size // 2
+            first, second = both(lambda: _shade(out, idx[:half], *args), lambda: _shade(out, idx[half:], *args))
+            first.get(), second.get()
         return out.reshape(intrinsics.height, intrinsics.width, 3)
 
 

@@ -20,7 +20,7 @@ from verf.poses import check_pose
 
 @dataclass
 class StageTimes:
-    """Wall time per stage of one check, seconds. Stages that ran at once on two cores (``verf.monitors.parallel``)
+    """Wall time per stage of one check, seconds. Stages that ran at once on two cores (``verf.parallel``)
     each count their own wall time, so the stages can sum to more than ``total``, the check's wall time."""
 
     render: float = 0.0

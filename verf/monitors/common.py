@@ -24,7 +24,7 @@ from verf.flow import DISConfig, FeatureConfig, FlowBackend, FlowConfig, good_fe
 from verf.flow.classical import to_gray_u8
 from verf.maps.base import render_with_depth_checked
 from verf.monitors.base import StageTimes, Stopwatch, Verdict, render_checked, unverified
-from verf.monitors.parallel import both
+from verf.parallel import both
 from verf.monitors.reliability import appearance_signals
 from verf.poses import invert
 
@@ -303,7 +303,7 @@ def observe(scene_map, sensor_image: np.ndarray, world_from_est: np.ndarray, int
             return render_with_depth_checked(scene_map, intrinsics, world_from_est, "estimate")
         return render_checked(scene_map, intrinsics, world_from_est, "estimate"), None
 
-    # The sensor gate looks at the photo only, so it runs beside the render (verf.monitors.parallel). A photo it
+    # The sensor gate looks at the photo only, so it runs beside the render (verf.parallel). A photo it
     # refuses is refused whatever the render did, as when the gate ran first and nothing was rendered.
     rendered, gated = both(render, lambda: sensor_gate(sensor_image, gate, gray))
     sw.add(StageTimes(render=rendered.seconds, geometry=gated.seconds), elapsed=False)

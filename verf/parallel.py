@@ -1,12 +1,13 @@
-"""Two independent pieces of one check at once, on the machine's two cores (issue 22's "two cores" lever).
+"""Two independent pieces of work at once, on the machine's two cores (issue 22's "two cores" lever).
 
 OpenCV (DIS flow, warps), torch and verf's ``nogil`` numba kernels release the GIL, so work on a second Python
-thread runs beside the first. Only work whose result cannot depend on the other piece runs this way, so a verdict is
-the same, bit for bit, with the lever on or off (tests/monitors/test_parallel.py). A fresh thread per call (about
+thread runs beside the first. Used by a check (the sensor gate beside the render at the estimate; the forward and
+backward flows) and by the mesh map (the two halves of its pixels). Only work whose result cannot depend on the other
+piece runs this way, so a verdict is the same, bit for bit, with the lever on or off (tests/monitors/test_parallel.py). A fresh thread per call (about
 0.1 ms against a check's 150-300 ms) rather than a pool: a pool's threads do not survive the fork of an evaluation's
 worker processes.
 
-``ENABLED`` turns the lever off (``verf.monitors.parallel.ENABLED = False``): benchmarks/check_time.py times both.
+``ENABLED`` turns the lever off (``verf.parallel.ENABLED = False``): benchmarks/check_time.py times both.
 """
 
 from __future__ import annotations
