@@ -3,9 +3,16 @@
     .venv/bin/python benchmarks/bad_maps.py run SOURCE... [--n-tests 200] [--runs runs/bad-maps]
     .venv/bin/python benchmarks/bad_maps.py collect [--runs runs/bad-maps]
 
-SOURCEs as in benchmarks/map_reliability.py: ``room`` (good), ``room:mesh-degraded``, ``room:mpi``, ``room:mpi-arc``,
-``llff:fern:MAP.pt`` (good), ``llff:fern:SHORT.pt:fern-short`` (a short fit: bad). Seed 0: the reliability bounds
-were chosen on seed 1, so these tests are not the ones the bounds were chosen on.
+SOURCEs as in benchmarks/map_reliability.py: ``room`` (good), ``room:NAME`` for a bad map NAME of
+verf.evaluation.bad_maps (``room:mesh-degraded``, ``room:mesh-jitter``, ``room:mpi``, ``room:mpi-arc``,
+``room:gaussians-jitter``, ``room:gaussians-holes``; the two Gaussian ones start from the room's mesh converted to
+splats, cached after a conversion of several minutes), ``llff:fern:MAP.pt`` (good), ``llff:fern:SHORT.pt:fern-short``
+(a short fit: bad). Seed 0: the reliability bounds were chosen on seed 1, so these tests are not the ones the bounds
+were chosen on. The standard run (every source of results/bad_maps.json):
+
+    .venv/bin/python benchmarks/bad_maps.py run room:mesh-degraded room:mesh-jitter room:mpi room:mpi-arc
+        room:gaussians-jitter room:gaussians-holes llff:fern:runs/maps/fern-short.pt:fern-short room terrain
+        llff:fern:runs/maps/fern.pt --n-tests 200   (one line)
 
 ``collect`` writes results/bad_maps.json: per source and method the false-accept rate with its Wilson interval,
 coverage, accepted tests per band of error and the largest error accepted, and the source's held-out PSNR (the
