@@ -21,6 +21,12 @@ The map is an INRIA 3DGS ``.ply``, the same map type a GPU-trained scene is, bui
 5. **Colours** fitted to the training photos by damped linear least squares
    (:func:`verf.maps.gaussians_from_mesh.fit_colours`: a render is linear in the colours for fixed geometry),
    then optionally SH degree 1 (:func:`verf.maps.gaussians_from_mesh.fit_view_dependent`).
+6. **Refinement** (optional, ``refine_minutes`` > 0): :func:`verf.maps.gaussian_fit.fit_gaussians` started from
+   the fused splats (its resume path: the .ply, no optimiser state), on the same training frames only, within a
+   time budget; its schedule is set for a good initial map (:func:`refine_fit_config`): half size throughout
+   (no quarter size), no densification, pruning or opacity reset (the Gaussian count stays the fused one), SH
+   degree 0. Positions, scales, rotations, opacities and colours all move against the photos (L1 + SSIM). On the
+   exported room, 3 minutes: 17.73 -> 20.79 dB held-out.
 
 The result is written with :func:`verf.maps.gaussians.save_ply`, with ``OUT.fit.json`` beside it (the training
 views, the keyframes, the settings and the time per stage), and :func:`fuse_rgbd` reports the held-out PSNR.
@@ -111,6 +117,28 @@ class RGBDFusionConfig:
     """Passes of the SH degree-1 fit (with sh_degree 1)."""
     threads: int = 2
     """numba threads for the renders of the fit."""
+    refine_minutes: float = 3.0
+    """After the fusion and the colour fit, refine every Gaussian (position, scale, rotation, opacity, colour)
+    against the training photos with verf's CPU 3DGS fit for at most this many minutes (0: no refinement; `verf
+    map-fit` also keeps it within --minutes, counting the fusion and the closing map-check).
+    Chosen on the exported room (120 frames, 504x378, 256k fused Gaussians, 2 shared cores): 3 minutes take its
+    held-out PSNR from 17.73 to 20.79 dB (401 half-size steps); with the fusion (about 95 s estimated for a
+    700-frame 640x480 run) and the closing map-check that keeps `verf map-fit` within 10 minutes."""
+    refine_steps: int | None = None
+    """... and at most this many steps (one training photo a step; None: only the time counts; `verf map-fit
+    --steps N` sets it when it is None)."""
+    refine_max_side: int = 640
+    """The refinement trains on the photos shrunk to this long side (pixels) at most ..."""
+    refine_coarse_until: float = 1.0
+    """... and at half that size until this fraction of its budget, then at that size (1: half size throughout;
+    0: that size throughout). A half-size step costs about a third: on the room, 3 minutes at half size
+    throughout (401 steps) gave 20.79 dB held-out, half size to 0.6 then full size (259 steps) 19.37 dB; 1-minute
+    trials: 120 half-size steps 18.14 dB, 60 full-size 18.00, 240 quarter-size 17.76 (from 17.73)."""
+    refine_lr_means: float = 1.6e-4
+    """The refinement's learning rate of the means at its start, times the scene extent, decaying to 1/100 of it
+    (a fit from scratch's rates; on the room, 120 steps at half size: 18.25 dB held-out, 18.14 with a tenth)."""
+    refine_sh_degree: int = 0
+    """SH degree of the refined colours (0-3; above 0 the .ply holds view-dependent terms)."""
 
     def __post_init__(self) -> None:
         check_types(self)
@@ -122,6 +150,14 @@ class RGBDFusionConfig:
             raise InvalidInputError(f"sh_degree must be 0 or 1, got {self.sh_degree}")
         if not 0 < self.opacity <= 1:
             raise InvalidInputError(f"opacity must lie in (0, 1], got {self.opacity}")
+        if not (math.isfinite(self.refine_minutes) and self.refine_minutes >= 0):
+            raise InvalidInputError(f"refine_minutes must be >= 0 (0: no refinement), got {self.refine_minutes}")
+        if self.refine_steps is not None and self.refine_steps < 0:
+            raise InvalidInputError(f"refine_steps must be >= 0 or None, got {self.refine_steps}")
+        if not 0 <= self.refine_sh_degree <= 3 or self.refine_max_side < 8 or not self.refine_lr_means >= 0:
+            raise InvalidInputError("refine_sh_degree must be 0-3, refine_max_side >= 8 and refine_lr_means >= 0")
+        if not 0 <= self.refine_coarse_until <= 1:
+            raise InvalidInputError(f"refine_coarse_until must lie in [0, 1], got {self.refine_coarse_until}")
         if not 0 < self.fit_scale <= 1:
             raise InvalidInputError(f"fit_scale must lie in (0, 1], got {self.fit_scale}")
         for name in ("sigma_factor", "thickness", "min_voxel_pixels", "depth_tolerance", "keyframe_translation",
@@ -149,6 +185,10 @@ class RGBDFusionReport:
     heldout_psnr_per_view: dict = field(default_factory=dict)
     map_check: dict | None = None
     """:func:`verf.evaluation.map_check.check_map`'s result, when a dataset path was given."""
+    refine: dict = field(default_factory=dict)
+    """The refinement: ran (bool), why not, minutes (its budget), seconds, steps, the training frames it used,
+    n_gaussians, heldout_psnr_before / heldout_psnr_after (dB; ``heldout_psnr`` is the written map's), and the
+    fit's train_psnr of its last steps."""
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -473,13 +513,72 @@ def heldout_psnr(gmap: GaussianMap, dataset: PosedImages, views) -> dict[int, fl
     return out
 
 
+CHECK_RESERVE = 12.0
+"""With a total budget, the refinement leaves this many times the fused map's held-out PSNR time for the
+held-out PSNR after it and the closing map-check (the room: 2.3 s, the check 24 s, of 15 views)."""
+
+
+def refine_fit_config(cfg: RGBDFusionConfig, minutes: float | None, steps: int | None, n_gaussians: int):
+    """The :class:`~verf.maps.gaussian_fit.GaussianFitConfig` of the refinement: the fit's schedule made for a
+    map that is already good. Half size (``refine_coarse_until``: then full size), no quarter size (a map with
+    the detail already gains nothing there: 240 quarter-size steps on the room gave 17.76 dB held-out from 17.73);
+    the means' rate ``refine_lr_means`` decaying to 1/100 of it; no densification, no pruning and no opacity reset
+    (a reset would throw away the fused opacities, which a few minutes do not win back; the Gaussian count stays
+    ``n_gaussians``, the fusion's budget); SH degree ``refine_sh_degree`` from the start; no checkpoints on
+    the way (the caller writes the map)."""
+    from verf.maps.gaussian_fit import GaussianFitConfig
+
+    f = cfg.refine_coarse_until
+    downscales, at = ((1,), ()) if f <= 0 else ((2,), ()) if f >= 1 else ((2, 1), (f,))
+    return GaussianFitConfig(
+        minutes=minutes, steps=steps, max_gaussians=max(1, n_gaussians), init_gaussians=1,
+        max_side=cfg.refine_max_side, downscales=downscales, downscale_at=at, sh_degree=cfg.refine_sh_degree,
+        sh_degree_at=(0.0,) * cfg.refine_sh_degree, lr_means=cfg.refine_lr_means,
+        lr_means_final=cfg.refine_lr_means / 100.0, densify_from=1.0, densify_until=0.0, opacity_reset_at=(),
+        threads=cfg.threads, backend="numba", checkpoint_every_s=1e9)
+
+
+def refine_splats(dataset: PosedImages, splats: GaussianSplats, cfg: RGBDFusionConfig, train_indices,
+                  work_dir: Path, minutes: float | None, steps: int | None, progress: bool = True
+                  ) -> tuple[GaussianSplats, dict]:
+    """``splats`` refined against the photos of ``train_indices`` (only those) by
+    :func:`verf.maps.gaussian_fit.fit_gaussians` started from them, with :func:`refine_fit_config`; the fit's
+    files live in ``work_dir`` (removed afterwards). Returns the refined splats and what the fit did."""
+    import shutil
+
+    from verf.maps import gaussian_fit
+    from verf.maps.gaussians import load_ply
+
+    idx = np.asarray(train_indices, np.int64)
+    fc = refine_fit_config(cfg, minutes, steps, len(splats))
+    work_dir.mkdir(parents=True, exist_ok=True)
+    start = work_dir / "refine.ply"
+    try:
+        save_ply(splats, start)
+        rep = gaussian_fit.fit_gaussians(dataset, fc, start, train_indices=idx, progress=progress, resume=True)
+        fit_info = gaussian_fit.load_fit_info(start) or {}
+        refined = load_ply(start)
+    finally:
+        shutil.rmtree(work_dir, ignore_errors=True)
+    info = {"ran": True, "minutes": minutes, "max_steps": steps, "steps": int(rep.steps), "seconds": float(rep.seconds),
+            "init": rep.init, "train_indices": [int(i) for i in fit_info.get("train_indices", idx)],
+            "n_gaussians": int(rep.n_gaussians), "train_psnr_last_steps": float(rep.train_psnr),
+            "fit_config": json.loads(json.dumps(asdict(fc)))}
+    return GaussianSplats(refined.means, refined.quats, refined.scales, refined.opacities, refined.sh,
+                          name=splats.name), info
+
+
 def fuse_rgbd(dataset: PosedImages, config: RGBDFusionConfig | None = None, out_path: str | Path = "map.ply",
-              train_indices=None, dataset_path: str | Path | None = None, progress: bool = True
-              ) -> RGBDFusionReport:
+              train_indices=None, dataset_path: str | Path | None = None, progress: bool = True,
+              total_minutes: float | None = None) -> RGBDFusionReport:
     """Fuse ``dataset``'s depth (training frames only) into flat Gaussians, fit their colours to the training
     photos, write an INRIA 3DGS ``.ply`` at ``out_path`` (and ``OUT.fit.json``) and report the held-out PSNR.
 
     ``train_indices`` default to :meth:`PosedImages.train_indices` (index % 8 == 0 held out). With
+    ``refine_minutes`` > 0 the fused map is then refined against the same training photos
+    (:func:`refine_splats`) for at most ``refine_minutes``, and with ``total_minutes`` (the whole map-fit's
+    budget, counted from this call) for at most what is left of it after the fusion less ``CHECK_RESERVE`` times
+    the held-out PSNR's time (for the PSNR after it and a closing map-check). With
     ``dataset_path`` (the folder ``dataset`` was loaded from) it ends with
     :func:`verf.evaluation.map_check.check_map` and puts its result in the report.
     A dataset without depth is a :class:`~verf.errors.DatasetError` that says what to give instead.
@@ -526,6 +625,35 @@ def fuse_rgbd(dataset: PosedImages, config: RGBDFusionConfig | None = None, out_
             gm = GaussianMap(fitted, rc)
             seconds["view_dependent"] = time.perf_counter() - t
             colour_info["view_dependent"] = vi
+    held = [i for i in dataset.held_out_indices() if int(i) not in set(int(j) for j in train)]
+    t = time.perf_counter()
+    per_view = heldout_psnr(GaussianMap(gm.splats, GaussianRenderConfig(threads=cfg.threads)), dataset, held)
+    seconds["heldout_psnr"] = time.perf_counter() - t
+    psnr_fused = float(np.mean(list(per_view.values()))) if per_view else float("nan")
+    refine: dict = {"ran": False, "heldout_psnr_before": psnr_fused}
+    minutes = cfg.refine_minutes
+    if total_minutes is not None:
+        left = 60.0 * total_minutes - (time.perf_counter() - t0) - CHECK_RESERVE * seconds["heldout_psnr"]
+        minutes = min(minutes, max(0.0, left / 60.0))
+    if cfg.refine_minutes <= 0 or cfg.refine_steps == 0:
+        refine["why_not"] = "off (refine_minutes 0)" if cfg.refine_minutes <= 0 else "off (refine_steps 0)"
+    elif minutes < 0.05:
+        refine["why_not"] = f"no time left within total_minutes {total_minutes}"
+    else:
+        if log:
+            log(f"refining the fused map against the {len(train)} training photos for at most {minutes:.2f} min"
+                + (f" / {cfg.refine_steps} steps" if cfg.refine_steps else "")
+                + f" (held-out PSNR before: {psnr_fused:.2f} dB)")
+        t = time.perf_counter()
+        refined, ri = refine_splats(dataset, gm.splats, cfg, train, out_path.with_name(out_path.name + ".refine"),
+                                    minutes, cfg.refine_steps, progress)
+        gm = GaussianMap(refined, rc)
+        seconds["refine"] = time.perf_counter() - t
+        refine.update(ri)
+        t = time.perf_counter()
+        per_view = heldout_psnr(GaussianMap(gm.splats, GaussianRenderConfig(threads=cfg.threads)), dataset, held)
+        seconds["heldout_psnr_after_refine"] = time.perf_counter() - t
+        refine["heldout_psnr_after"] = float(np.mean(list(per_view.values()))) if per_view else float("nan")
     t = time.perf_counter()
     out_path.parent.mkdir(parents=True, exist_ok=True)
     tmp = out_path.with_name(out_path.name + ".tmp")
@@ -533,23 +661,25 @@ def fuse_rgbd(dataset: PosedImages, config: RGBDFusionConfig | None = None, out_
     tmp.replace(out_path)
     seconds["write"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - t0
-    held = [i for i in dataset.held_out_indices() if int(i) not in set(int(j) for j in train)]
-    t = time.perf_counter()
-    per_view = heldout_psnr(GaussianMap(gm.splats, GaussianRenderConfig(threads=cfg.threads)), dataset, held)
-    seconds["heldout_psnr"] = time.perf_counter() - t
     report = RGBDFusionReport(
         path=out_path, n_gaussians=len(gm.splats), voxel_size=info["voxel_size"], keyframes=info["keyframes"],
         train_indices=info["train_indices"], seconds=seconds, voxels=info["voxels"], colour_fit=colour_info,
         heldout_psnr=float(np.mean(list(per_view.values()))) if per_view else float("nan"),
-        heldout_psnr_per_view=per_view)
+        heldout_psnr_per_view=per_view, refine=refine)
     record = {"representation": "rgbd-fusion", "dataset": dataset.name, "units": dataset.units,
               "n_gaussians": report.n_gaussians, "voxel_size": report.voxel_size, "keyframes": report.keyframes,
               "train_indices": report.train_indices, "seconds": seconds, "voxels": report.voxels,
-              "heldout_psnr": report.heldout_psnr, "config": json.loads(json.dumps(asdict(cfg)))}
+              "heldout_psnr": report.heldout_psnr, "refine": refine, "config": json.loads(json.dumps(asdict(cfg)))}
     out_path.with_name(out_path.name + ".fit.json").write_text(json.dumps(record, indent=1))
     if log:
         log(f"{report.n_gaussians:,} Gaussians (voxel {report.voxel_size:.4g}) in {seconds['total']:.1f} s; "
             f"held-out PSNR {report.heldout_psnr:.2f} dB over {len(per_view)} frames")
+        if refine["ran"]:
+            log(f"refinement: {refine['steps']} steps in {refine['seconds']:.0f} s (budget {refine['minutes']:.2f} "
+                f"min) on the {len(refine['train_indices'])} training frames; held-out PSNR "
+                f"{refine['heldout_psnr_before']:.2f} -> {refine['heldout_psnr_after']:.2f} dB")
+        else:
+            log(f"refinement: not run, {refine['why_not']}")
     if dataset_path is not None:
         from verf.evaluation.map_check import check_map
 
