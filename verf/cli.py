@@ -106,7 +106,7 @@ def evaluate(
     Args:
         out: Run folder to create (refused if it exists and is not empty, unless --overwrite).
         scene: A built-in scene: room, room-far, terrain or tiny. Ignored when --dataset is given.
-        dataset: A photo dataset (LLFF scene folder, NeX scene folder or transforms.json) to evaluate instead of a built-in scene.
+        dataset: A photo dataset to evaluate instead of a built-in scene: an LLFF or NeX scene folder, a transforms.json, a COLMAP model (sparse/0 with images/), a TUM RGB-D folder or an INRIA cameras.json (the same readers as `verf map-fit`; lens distortion is removed).
         map: The learned map of the dataset (from `verf map-fit`); required with --dataset. With a built-in scene: a map file to check against instead of the scene's mesh map, `gaussians` for the scene's mesh converted to a Gaussian-splat map, or a bad map to test the map-reliability check on: `mesh-degraded` (vertices jittered by epsilon, texture blurred), `mesh-jitter` (by 0.3 epsilon), `mpi` (an MPI fitted to renders at every view), `mpi-arc` (an MPI fitted to one 45-degree arc, checked on it), `gaussians-jitter` (the Gaussian-splat conversion, every mean jittered by 0.3 epsilon), `gaussians-holes` (the conversion with 30 % of its 8-epsilon cells emptied: holes the background shows through).
         sensor_views: With --dataset: draw sensor images from the views the map was trained on (train) or from the held-out views (every 8th).
         epsilon: With --dataset: position tolerance in the dataset's units (0.05 is the paper's 5 cm in LLFF's NeRF units). Built-in scenes use their own.
