@@ -271,6 +271,7 @@ def _map_fit_command():
         resume: bool = False,
     ) -> int:
         import dataclasses
+        import math
         import time
 
         from verf.datasets import load_dataset
@@ -289,7 +290,7 @@ def _map_fit_command():
 
             if fit.steps is not None and rgbd.refine_steps is None:
                 rgbd = dataclasses.replace(rgbd, refine_steps=fit.steps)
-            total = None if fit.minutes is None else fit.minutes - (time.perf_counter() - t_start) / 60.0
+            total = min(rgbd.map_fit_minutes, fit.minutes or math.inf) - (time.perf_counter() - t_start) / 60.0
             fuse_rgbd(ds, rgbd, out, train_indices=train, total_minutes=total)
         elif representation == "gaussians":
             if out.suffix.lower() != ".ply":
@@ -314,10 +315,10 @@ _MAP_FIT_DOC = """Fit a learned map (a multiplane image, or 3D Gaussians) to pos
     Args:
         dataset: An LLFF scene folder, a NeX scene folder, a COLMAP model, a TUM RGB-D folder, or a transforms.json (or its folder).
         out: The map file to write (.pt for an MPI, .ply for Gaussians); written atomically, so an interrupt leaves the last checkpoint.
-        fit: How the MPI is built and fitted; --minutes and --steps are the budget of any representation (rgbd-fusion: --minutes bounds the whole run, loading, fusion, refinement and the closing map-check, and --steps the refinement's steps).
+        fit: How the MPI is built and fitted; --minutes and --steps are the budget of any representation (rgbd-fusion: --minutes and --rgbd.map-fit-minutes, default 10, the smaller, bound the whole run, loading, fusion, refinement and the closing map-check, and --steps the refinement's steps).
         representation: mpi (forward-facing captures), gaussians (an INRIA 3DGS .ply, fitted on the CPU), rgbd-fusion (an INRIA 3DGS .ply fused from an RGB-D run's depth and poses, colours fitted to the photos, then refined against them; minutes on the CPU), or auto: rgbd-fusion when the dataset has depth images, else chosen from the capture's geometry (MPI when the cameras' optical axes lie within 30 deg of their mean and the dataset has near/far bounds), saying which and why.
         gaussians: How the 3D Gaussians are initialised and fitted (with --representation gaussians).
-        rgbd: How depth is fused into Gaussians (with --representation rgbd-fusion), then refined against the training photos for --rgbd.refine-minutes (default 3; 0: the fused map as it is).
+        rgbd: How depth is fused into Gaussians (with --representation rgbd-fusion), then refined against the training photos for --rgbd.refine-minutes (default 3, less where --rgbd.map-fit-minutes or --minutes leave less; 0: the fused map as it is).
         held_out: Keep every 8th view out of training (the protocol's held-out sensor views).
         resume: Continue from an existing file at OUT.
     """

@@ -133,12 +133,12 @@ def test_map_fit_cli_refinement_options(room_run, tmp_path, monkeypatch, capsys)
     (off, kw_off), (on, kw_on) = seen
     assert off.refine_minutes == 0.0 and on.refine_minutes == 2.5 and on.refine_max_side == 320
     assert on.refine_steps is None and 6.5 < kw_on["total_minutes"] <= 7.0
-    assert 19.0 < kw_off["total_minutes"] <= 20.0  # the default --minutes
+    assert 9.0 < kw_off["total_minutes"] <= 10.0  # --rgbd.map-fit-minutes (10) below the default --minutes (20)
     with pytest.raises(SystemExit):
         cli.main(["map-fit", "--help"])
     help_text = capsys.readouterr().out
     for option in ("--rgbd.refine-minutes", "--rgbd.refine-steps", "--rgbd.refine-max-side",
-                   "--rgbd.refine-lr-means", "--rgbd.refine-sh-degree"):
+                   "--rgbd.refine-lr-means", "--rgbd.refine-sh-degree", "--rgbd.map-fit-minutes"):
         assert option in help_text
 
 

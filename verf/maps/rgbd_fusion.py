@@ -120,10 +120,15 @@ class RGBDFusionConfig:
     refine_minutes: float = 3.0
     """After the fusion and the colour fit, refine every Gaussian (position, scale, rotation, opacity, colour)
     against the training photos with verf's CPU 3DGS fit for at most this many minutes (0: no refinement; `verf
-    map-fit` also keeps it within --minutes, counting the fusion and the closing map-check).
+    map-fit` also keeps it within ``map_fit_minutes`` and --minutes, counting the fusion and the closing check).
     Chosen on the exported room (120 frames, 504x378, 256k fused Gaussians, 2 shared cores): 3 minutes take its
-    held-out PSNR from 17.73 to 20.79 dB (401 half-size steps); with the fusion (about 95 s estimated for a
-    700-frame 640x480 run) and the closing map-check that keeps `verf map-fit` within 10 minutes."""
+    held-out PSNR from 17.73 to 20.79 dB (401 half-size steps); its whole `verf map-fit` took 6.4 minutes."""
+    map_fit_minutes: float = 10.0
+    """`verf map-fit` keeps the whole RGB-D run (loading, fusion, colour fit, refinement, the closing map-check)
+    within this many minutes, and within --minutes (the smaller): the refinement gets what is left, at most
+    ``refine_minutes``, and none when the fusion and the check's estimate (``CHECK_RESERVE``) leave nothing.
+    On a 700-frame 640x480 run the closing check alone is estimated at 4-10 minutes on 2 cores (5 VERF-PnP checks
+    at each of its 88 held-out frames), so there the refinement shrinks or is skipped."""
     refine_steps: int | None = None
     """... and at most this many steps (one training photo a step; None: only the time counts; `verf map-fit
     --steps N` sets it when it is None)."""
@@ -156,6 +161,8 @@ class RGBDFusionConfig:
             raise InvalidInputError(f"refine_steps must be >= 0 or None, got {self.refine_steps}")
         if not 0 <= self.refine_sh_degree <= 3 or self.refine_max_side < 8 or not self.refine_lr_means >= 0:
             raise InvalidInputError("refine_sh_degree must be 0-3, refine_max_side >= 8 and refine_lr_means >= 0")
+        if not self.map_fit_minutes > 0:
+            raise InvalidInputError(f"map_fit_minutes must be positive, got {self.map_fit_minutes}")
         if not 0 <= self.refine_coarse_until <= 1:
             raise InvalidInputError(f"refine_coarse_until must lie in [0, 1], got {self.refine_coarse_until}")
         if not 0 < self.fit_scale <= 1:
