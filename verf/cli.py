@@ -301,9 +301,9 @@ def _map_fit_command():
             fit_mpi(ds, fit, out, train_indices=train, progress=True, resume=resume)
         print(f"map written to {out}")
         if held_out:
-            print(f"checking the map on the held-out views (verf map-check --max-side {FIT_CHECK_MAX_SIDE}) ...",
-                  file=sys.stderr)
-            map_check(str(out), dataset, max_side=FIT_CHECK_MAX_SIDE)
+            print(f"checking the map on the held-out views (verf map-check --max-side {FIT_CHECK_MAX_SIDE} "
+                  f"--max-views {FIT_CHECK_MAX_VIEWS}) ...", file=sys.stderr)
+            map_check(str(out), dataset, max_side=FIT_CHECK_MAX_SIDE, max_views=FIT_CHECK_MAX_VIEWS)
         return 0
 
     map_fit.__doc__ = _MAP_FIT_DOC
@@ -327,6 +327,9 @@ _MAP_FIT_DOC = """Fit a learned map (a multiplane image, or 3D Gaussians) to pos
 FIT_CHECK_MAX_SIDE = 640
 """The photos' long side (pixels) in the check `verf map-fit` closes with: a phone capture at full size takes
 minutes per view there (the fox at 1080x1920: over 4 minutes for 7 views)."""
+FIT_CHECK_MAX_VIEWS = 24
+"""The held-out views (evenly spread) whose surroundings that check probes, five VERF-PnP checks each: a 700-frame
+RGB-D run holds 88 held-out frames, whose 440 checks alone would take several minutes on 2 cores."""
 
 
 def map_check(
@@ -336,6 +339,7 @@ def map_check(
     out: Path | None = None,
     epsilon: float = 0.05,
     max_side: int | None = None,
+    max_views: int | None = None,
 ) -> int:
     """Can MAP support verification on DATASET's views, and how far from them? Held-out PSNR and SSIM per view, the
     map-reliability signals at the views and 1 and 2 epsilon away, the capture's geometry, and one sentence.
@@ -346,10 +350,11 @@ def map_check(
         out: Folder for map_check.json and map_check.png (default: beside the map, named after it).
         epsilon: The position tolerance the map should support, in the dataset's units (0.05 in LLFF's NeRF units).
         max_side: Shrink the photos (and their intrinsics) so that their long side is at most this many pixels before checking, as `verf evaluate --max-side` does. None: as loaded.
+        max_views: Probe the map-reliability signals around at most this many of the views (evenly spread; five checks each), for a long run; PSNR and SSIM are still measured at every view. None: all of them.
     """
     from verf.evaluation.map_check import check_map
 
-    result = check_map(map, dataset, out, epsilon, max_side=max_side)
+    result = check_map(map, dataset, out, epsilon, max_side=max_side, max_views=max_views)
     for q in result["per_view"]:
         print(f"view {q['view']}: PSNR {q['psnr']:.2f} dB, SSIM {q['ssim']:.3f}")
     for d, f in result["reliability_pass_fraction"].items():

@@ -4,6 +4,8 @@ import json
 
 import numpy as np
 import pytest
+
+from verf.errors import InvalidInputError
 from helpers import shared_data_dir
 
 from verf.evaluation.map_check import capture_geometry
@@ -74,3 +76,8 @@ def test_map_check_on_a_quick_fern_map(tmp_path):
     small = check_map(path, fern, tmp_path / "small", epsilon=0.05, distances=(0.0,), per_view=1, max_side=252)
     assert small["image_size"] == [252, 189] and small["views"] == [0, 8, 16] and small["max_side"] == 252
     assert abs(small["heldout_psnr"] - result["heldout_psnr"]) < 3.0  # the same map, seen smaller
+    few = check_map(path, fern, tmp_path / "few", epsilon=0.05, distances=(0.0,), per_view=1, max_side=252, max_views=2)
+    assert few["views"] == [0, 8, 16] and len(few["per_view"]) == 3  # PSNR at every held-out view
+    assert few["reliability_views"] == [0, 16] and sorted({c["view"] for c in few["checks"]}) == [0, 16]
+    with pytest.raises(InvalidInputError):
+        check_map(path, fern, tmp_path / "none", max_views=0)

@@ -113,7 +113,8 @@ def test_map_fit_cli_fuses_an_rgbd_folder(room_run, tmp_path, monkeypatch):
     assert cli.main(["map-fit", str(room_run), str(out), "--rgbd.voxel-size", "0.08", "--rgbd.max-keyframes", "6",
                      "--rgbd.fit-views", "3", "--rgbd.fit-iterations", "10", "--steps", "3"]) == 0
     assert len(load_map(str(out)).splats) > 500
-    assert calls == [(str(out), room_run, {"max_side": cli.FIT_CHECK_MAX_SIDE})]  # the closing check, shrunk
+    assert calls == [(str(out), room_run, {"max_side": cli.FIT_CHECK_MAX_SIDE,
+                                           "max_views": cli.FIT_CHECK_MAX_VIEWS})]  # the closing check, shrunk
     refine = json.loads(out.with_name(out.name + ".fit.json").read_text())["refine"]
     assert refine["ran"] and refine["steps"] == 3 and refine["minutes"] <= 3.0  # --steps: the refinement's steps
     assert not out.with_name(out.name + ".refine").exists()

@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from verf.errors import InvalidInputError
 from verf.maps.gaussian_fit import FORWARD_FACING_DEG as MAX_FORWARD_FACING_DEG  # the one bound map-fit's auto uses
 SUPPORT_FRACTION = 0.9
 """The map 'supports verification' at a distance where at least this fraction of checks pass its gate."""
@@ -93,10 +94,15 @@ def reliability_around(scene_map, dataset, views, epsilon: float, distances=(0.0
 
 
 def check_map(map_path: str | Path, dataset_path: str | Path, out: str | Path | None = None,
-              epsilon: float = 0.05, distances=(0.0, 1.0, 2.0), per_view: int = 2, max_side: int | None = None) -> dict:
+              epsilon: float = 0.05, distances=(0.0, 1.0, 2.0), per_view: int = 2, max_side: int | None = None,
+              max_views: int | None = None) -> dict:
     """Run the three checks; write ``map_check.json`` and ``map_check.png`` into ``out`` (default: beside the map).
     ``distances`` (epsilon) and ``per_view`` (random directions at each distance) set the poses around each view;
-    ``max_side``: the photos are shrunk so that their long side is at most this (None: as loaded)."""
+    ``max_side``: the photos are shrunk so that their long side is at most this (None: as loaded); ``max_views``: the
+    reliability checks (five VERF-PnP checks a view) run at most at this many of the views, evenly spread over them
+    (PSNR and SSIM at every view; None: all)."""
+    if max_views is not None and (not isinstance(max_views, int) or max_views < 1):
+        raise InvalidInputError(f"max_views must be a positive integer or None, got {max_views!r}")
     from verf.datasets import load_dataset
     from verf.datasets.evaluation import fit_record_views, shrink
     from verf.io import load_map
@@ -112,7 +118,9 @@ def check_map(map_path: str | Path, dataset_path: str | Path, out: str | Path | 
     views = held or list(range(len(ds.images)))
     geometry = capture_geometry(ds.world_from_cam)
     quality = image_quality(scene_map, ds, views)
-    rel = reliability_around(scene_map, ds, views, epsilon, distances, per_view)
+    checked = views if max_views is None or len(views) <= max_views else \
+        [views[int(k)] for k in np.linspace(0, len(views) - 1, max_views).round()]
+    rel = reliability_around(scene_map, ds, checked, epsilon, distances, per_view)
     by_distance = {}
     for d in sorted({r["distance_eps"] for r in rel}):
         rs = [r for r in rel if r["distance_eps"] == d]
@@ -132,7 +140,7 @@ def check_map(map_path: str | Path, dataset_path: str | Path, out: str | Path | 
         sentence = (f"this map supports verification within {reach:g} epsilon ({reach * epsilon:g} "
                     f"{ds.units.split(' (')[0]}) of these views (held-out PSNR {psnr:.1f} dB)")
     result = {"map": str(map_path), "dataset": str(dataset_path), "epsilon": epsilon, "max_side": max_side,
-              "image_size": list(ds.image_size[::-1]), "views": views,
+              "image_size": list(ds.image_size[::-1]), "views": views, "reliability_views": checked,
               "heldout_psnr": psnr, "heldout_ssim": float(np.mean([q["ssim"] for q in quality])),
               "per_view": quality, "reliability_pass_fraction": by_distance,
               "capture": {"max_view_angle_deg": geometry.max_view_angle_deg,
