@@ -57,6 +57,7 @@ def main(argv=None) -> int:
     from verf.evaluation.provenance import loaded_sources, write_results
     from verf.evaluation.runner import MonitorSet
     from verf.maps.rgbd_fusion import RGBDFusionConfig, fuse_rgbd
+    from verf.cli import FIT_CHECK_MAX_SIDE, FIT_CHECK_MAX_VIEWS
     from verf.scenes import build_scene
     from verf.scenes.export import export_tum_rgbd
 
@@ -77,7 +78,9 @@ def main(argv=None) -> int:
     report = fuse_rgbd(ds, cfg, map_path)
     fit_s = time.perf_counter() - t0
     t = time.perf_counter()
-    check = check_map(map_path, folder, out=run / "map_check", epsilon=args.epsilon)
+    # as map-fit closes: at most 640 px, the reliability probes at 24 held-out views at most
+    check = check_map(map_path, folder, out=run / "map_check", epsilon=args.epsilon, max_side=FIT_CHECK_MAX_SIDE,
+                      max_views=FIT_CHECK_MAX_VIEWS)
     check_s = time.perf_counter() - t
     psnr = [q["psnr"] for q in check["per_view"]]
 
@@ -90,7 +93,11 @@ def main(argv=None) -> int:
     est_700 = load_s * 700 / len(ds) * px + fusion_s * px + fit_colour_s * px + sec.get("write", 0.0)
     refine_s = sec.get("refine", 0.0)  # bounded by its minutes, whatever the frame count
     held_700 = (sec.get("heldout_psnr", 0.0) + sec.get("heldout_psnr_after_refine", 0.0)) * 700 / len(ds) * px
-    check_700 = check_s * 700 / len(ds) * px
+    # the closing check: PSNR at every held-out frame, the reliability probes at FIT_CHECK_MAX_VIEWS of them at most
+    held_now, held_then = len(check["views"]), len(range(0, 700, 8))
+    psnr_view_s = sec.get("heldout_psnr", 0.0) / max(held_now, 1)
+    probe_view_s = max(check_s / max(len(check["reliability_views"]), 1) - psnr_view_s, 0.0)
+    check_700 = (psnr_view_s * held_then + probe_view_s * min(held_then, FIT_CHECK_MAX_VIEWS)) * px
     total_700 = est_700 + refine_s + held_700 + check_700
 
     variant = None
