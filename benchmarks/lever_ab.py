@@ -115,7 +115,7 @@ def collect(a_runs: Path, lever: str = "map-depth", b_runs: Path | None = None) 
 
     what, out_name, command = LEVERS[lever]
     b_runs = b_runs or RUNS / "map-depth"
-    cells, inputs, times, bias, differing = [], [], {}, {}, {}
+    cells, inputs, times, bias, differing, a_arms = [], [], {}, {}, {}, []
     for b_dir in sorted(p for p in b_runs.iterdir() if (p / "results.json").is_file()):
         a_dir = RUNS / "flow" / b_dir.name
         if lever != "map-depth" or not (a_dir / "results.json").is_file():
@@ -123,7 +123,11 @@ def collect(a_runs: Path, lever: str = "map-depth", b_runs: Path | None = None) 
         if not (a_dir / "results.json").is_file():
             print(f"{b_dir.name}: no flow run; skipped")
             continue
-        inputs += [input_provenance(a_dir), input_provenance(b_dir)]
+        if lever == "threads":  # A ran on the code before the lever by design: recorded, not held to the current code
+            a_arms.append(input_provenance(a_dir))
+            inputs.append(input_provenance(b_dir))
+        else:
+            inputs += [input_provenance(a_dir), input_provenance(b_dir)]
         A, B = _rows(a_dir), _rows(b_dir)
         for variant in A:
             ta, tb = A[variant], B[variant]
@@ -152,6 +156,8 @@ def collect(a_runs: Path, lever: str = "map-depth", b_runs: Path | None = None) 
            "rule": "kept only if every cell has McNemar p >= 0.05 and B loses at most 1 point",
            "kept": not failing and bool(cells), "cells": cells, "failing_cells": failing,
            "tests_with_a_different_verdict": differing,
+           **({"a_arm_provenance": a_arms, "a_arm_note": "the A arms ran on the code before the lever (their commit "
+               "above), so summarise.py --check holds only the B arms to the current code"} if a_arms else {}),
            "median_seconds_light_plus_pnp_as_timed_in_the_workers": times,
            "pnp_offset_bias": bias,
            "pnp_offset_bias_definition": "VERF-PnP's (|offset| - true error) / true error: the median over the tests it "
