@@ -722,8 +722,13 @@ def map_fit_sections() -> list[str]:
     r = load("rgbd_maps.json")
     if r:
         mf = r["map_fit"]
+        refine = mf.get("refine") or {}
+        refined = (f" (of it, the refinement against the photos: {refine['steps']} steps in {refine['seconds']:.0f} s, "
+                   f"held-out PSNR {refine['heldout_psnr_before']:.1f} -> {refine['heldout_psnr_after']:.1f} dB)"
+                   if refine.get("ran") else "")
         out += ["## A map fused from an RGB-D run (`verf map-fit` on a TUM RGB-D folder)", "", f"What: {r['what']}  ",
-                f"Fused in {mf['seconds_total']:.0f} s, {mf['n_gaussians']:,} Gaussians, held-out PSNR "
+                *([f"Command: `{r['command']}`  "] if r.get("command") else []),
+                f"Fitted in {mf['seconds_total']:.0f} s{refined}, {mf['n_gaussians']:,} Gaussians, held-out PSNR "
                 f"{r['map_check']['heldout_psnr_db_mean']:.1f} dB", "", r["evaluate"]["table_markdown"], ""]
     return out
 
