@@ -102,7 +102,7 @@ LEVERS = {
 }
 
 
-def _same_verdicts(ta, tb) -> int:
+def _differing_verdicts(ta, tb) -> int:
     """Tests on which any scored method's verdict differs between the arms (acceptance, confidence or reason)."""
     return sum(any((x.methods[m].accepted, x.methods[m].confidence, x.methods[m].reason)
                    != (y.methods[m].accepted, y.methods[m].confidence, y.methods[m].reason) for m in SCORED)
@@ -134,7 +134,7 @@ def collect(a_runs: Path, lever: str = "map-depth", b_runs: Path | None = None) 
             assert [t.test for t in ta] == [t.test for t in tb] and all(
                 abs(x.position_error - y.position_error) < 1e-12 for x, y in zip(ta, tb)), "arms drew different tests"
             labels = np.array([t.label for t in ta])
-            differing.setdefault(a_dir.name, {})[variant] = _same_verdicts(ta, tb)
+            differing.setdefault(a_dir.name, {})[variant] = _differing_verdicts(ta, tb)
             for m in SCORED:
                 ok_a = np.array([t.methods[m].accepted for t in ta]) == labels
                 ok_b = np.array([t.methods[m].accepted for t in tb]) == labels
