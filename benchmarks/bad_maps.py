@@ -6,13 +6,17 @@
 SOURCEs as in benchmarks/map_reliability.py: ``room`` (good), ``room:NAME`` for a bad map NAME of
 verf.evaluation.bad_maps (``room:mesh-degraded``, ``room:mesh-jitter``, ``room:mpi``, ``room:mpi-arc``,
 ``room:gaussians-jitter``, ``room:gaussians-holes``; the two Gaussian ones start from the room's mesh converted to
-splats, cached after a conversion of several minutes), ``llff:fern:MAP.pt`` (good), ``llff:fern:SHORT.pt:fern-short``
-(a short fit: bad). Seed 0: the reliability bounds were chosen on seed 1, so these tests are not the ones the bounds
-were chosen on. The standard run (every source of results/bad_maps.json):
+splats, cached after a conversion of several minutes), ``llff:NAME:MAP.pt`` (an LLFF scene's held-out views with the
+MPI ``verf map-fit`` made with its defaults: good), ``llff:fern:SHORT.pt:fern-short`` (a short fit: bad). Seed 0: the
+reliability bounds were chosen on seed 1, so these tests are not the ones the bounds were chosen on. LLFF horns and
+flower are test scenes (docs/protocol.md): run once a round for the report, never to choose. The standard run
+(every source of results/bad_maps.json; the MPIs by ``verf map-fit ../shared/data/llff/NAME runs/maps/NAME.pt``,
+with ``--minutes 10`` for fern, horns and flower and the default 20 minutes for fortress; each .pt records its fit):
 
     .venv/bin/python benchmarks/bad_maps.py run room:mesh-degraded room:mesh-jitter room:mpi room:mpi-arc
         room:gaussians-jitter room:gaussians-holes llff:fern:runs/maps/fern-short.pt:fern-short room terrain
-        llff:fern:runs/maps/fern.pt --n-tests 200   (one line)
+        llff:fern:runs/maps/fern.pt llff:fortress:runs/maps/fortress.pt llff:horns:runs/maps/horns.pt
+        llff:flower:runs/maps/flower.pt --n-tests 200   (one line)
 
 ``collect`` writes results/bad_maps.json: per source and method the false-accept rate with its Wilson interval,
 coverage, accepted tests per band of error and the largest error accepted, and the source's held-out PSNR (the

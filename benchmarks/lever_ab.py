@@ -1,9 +1,15 @@
-"""Paired A/B of a speed lever of issue 22: the same seeded protocol tests with the lever off (A) and on (B).
+"""Paired A/B of a change: the same seeded protocol tests with it off (A) and on (B). Issue 22's speed levers, and
+issue 19's gate bound on the map-depth pose's inlier fraction.
 
     .venv/bin/python benchmarks/lever_ab.py run ARM SOURCE... [--n-tests 200]    (ARM: flow or map-depth)
     .venv/bin/python benchmarks/lever_ab.py collect [--a-runs runs/bad-maps]      (writes results/lever_map_depth_ab.json)
     .venv/bin/python benchmarks/lever_ab.py collect --lever threads --a-runs runs/bad-maps-r9 --b-runs runs/bad-maps
                                                                             (writes results/lever_threads_ab.json)
+    .venv/bin/python benchmarks/lever_ab.py collect --lever pnp-inliers-gate --a-runs runs/bad-maps-r10 \
+        --b-runs runs/bad-maps                                               (writes results/gate_pnp_inliers_ab.json)
+
+The gate bound is meant to change verdicts on the bad maps, so only the good maps' cells (room, terrain, fern) are
+held to the rule there; its A arm, like the threads lever's, is the previous round's bad_maps.py run.
 
 The threads lever (``verf.parallel``: the sensor gate beside the render, the forward and backward flows at
 once) cannot change a verdict by design, so its A arm is a bad_maps.py run made before it (the previous round's
@@ -99,7 +105,18 @@ LEVERS = {
                 "lever_threads_ab.json",
                 "cp -r runs/bad-maps runs/bad-maps-r9 (before the lever) && python benchmarks/bad_maps.py run ... && "
                 "python benchmarks/lever_ab.py collect --lever threads --a-runs runs/bad-maps-r9 --b-runs runs/bad-maps"),
+    "pnp-inliers-gate": ("the map-reliability gate with its bound on the map-depth pose's inlier fraction "
+                         "(ReliabilityConfig.min_pnp_inliers, issue 19; B: this code) against round 10's code (A)",
+                         "gate_pnp_inliers_ab.json",
+                         "cp -r runs/bad-maps runs/bad-maps-r10 (before the bound) && python benchmarks/bad_maps.py "
+                         "run ... && python benchmarks/lever_ab.py collect --lever pnp-inliers-gate --a-runs "
+                         "runs/bad-maps-r10 --b-runs runs/bad-maps"),
 }
+PRIOR_CODE_A = ("threads", "pnp-inliers-gate")
+"""Levers whose A arm is a run of the code before the change (recorded in the file, not held to today's code)."""
+GOOD_ONLY = {"pnp-inliers-gate": ("room", "terrain", "fern")}
+"""Changes meant to alter verdicts on bad maps: only the good maps' cells are held to the rule (issue 19: every
+good-map cell within 1 point); the bad maps' cells are reported beside them."""
 
 
 def _differing_verdicts(ta, tb) -> int:
@@ -123,7 +140,7 @@ def collect(a_runs: Path, lever: str = "map-depth", b_runs: Path | None = None) 
         if not (a_dir / "results.json").is_file():
             print(f"{b_dir.name}: no flow run; skipped")
             continue
-        if lever == "threads":  # A ran on the code before the lever by design: recorded, not held to the current code
+        if lever in PRIOR_CODE_A:  # A ran on the code before the lever by design: recorded, not held to today's code
             a_arms.append(input_provenance(a_dir))
             inputs.append(input_provenance(b_dir))
         else:
@@ -146,14 +163,16 @@ def collect(a_runs: Path, lever: str = "map-depth", b_runs: Path | None = None) 
                               "accuracy_a": float(ok_a.mean()), "accuracy_b": float(ok_b.mean()),
                               "accuracy_ci_b": wilson(int(ok_b.sum()), len(ok_b)),
                               "difference_points": diff, "false_accepts_a": fa_a, "false_accepts_b": fa_b,
-                              **test, "passes": test["p_value"] >= 0.05 and diff >= -1.0 - 1e-9})  # -1.0: 2 of 200
+                              **test, "passes": test["p_value"] >= 0.05 and diff >= -1.0 - 1e-9,  # -1.0: 2 of 200
+                              "held_to_rule": lever not in GOOD_ONLY or a_dir.name in GOOD_ONLY[lever]})
             for arm, rows in (("A", ta), ("B", tb)):
                 t = [r.methods["verf-light"].t_total + r.methods["verf-pnp"].t_total for r in rows]
                 times.setdefault(a_dir.name, {})[f"{variant} {arm}"] = float(np.median(t))
                 bias.setdefault(a_dir.name, {})[f"{variant} {arm}"] = _offset_bias(rows)
-    failing = [c for c in cells if not c["passes"]]
+    failing = [c for c in cells if c["held_to_rule"] and not c["passes"]]
+    held = "every cell" if lever not in GOOD_ONLY else f"every cell of the good maps ({', '.join(GOOD_ONLY[lever])})"
     out = {"lever": what, "command": command,
-           "rule": "kept only if every cell has McNemar p >= 0.05 and B loses at most 1 point",
+           "rule": f"kept only if {held} has McNemar p >= 0.05 and B loses at most 1 point",
            "kept": not failing and bool(cells), "cells": cells, "failing_cells": failing,
            "tests_with_a_different_verdict": differing,
            **({"a_arm_provenance": a_arms, "a_arm_note": "the A arms ran on the code before the lever (their commit "
@@ -168,7 +187,7 @@ def collect(a_runs: Path, lever: str = "map-depth", b_runs: Path | None = None) 
     write_results(RESULTS / out_name, out, (*loaded_sources(), "benchmarks/bad_maps.py",
                   "benchmarks/map_reliability.py"), script=__file__, inputs=inputs)
     for c in cells:
-        flag = "" if c["passes"] else "   <-- fails"
+        flag = "" if c["passes"] else "   <-- fails" if c["held_to_rule"] else "   (changed; not held)"
         print(f"{c['source']:>18} {c['variant']:>11} {c['method']:>16}: {100 * c['accuracy_a']:5.1f} -> "
               f"{100 * c['accuracy_b']:5.1f}  p={c['p_value']:.3f}{flag}")
     print("kept" if out["kept"] else f"not kept: {len(failing)} failing cell(s)")

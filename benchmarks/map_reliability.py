@@ -15,11 +15,12 @@ fitted by ``verf map-fit``). Only development sources belong here (docs/protocol
 their bad maps, LLFF fern and fortress. ``choose`` simulates the gate on the recorded signals, which is exact:
 the gate only turns both monitors' verdicts into "cannot verify" together, and verf-fused follows them.
 
-The rule it applies, over bounds on a grid: keep those under which no bad-map source has an accepted estimate
-at 1.25 epsilon or more (VERF-PnP, VERF-Light, verf-fused) and the good maps lose at most 1 % of their
-verified tests (2 % in any one source); of those, take the one that leaves the fewest false accepts on the
-bad maps (all three monitors), then the one that refuses the most bad-map tests, then the one that loses the
-fewest good-map tests. A bound that only just separates the development maps would not hold on maps nobody
+The rule it applies, over bounds on a grid: keep those under which the good maps lose at most 1 % of their
+verified tests (2 % in any one source); of those, take the one that leaves the fewest accepted estimates at 1.25
+epsilon or more on the bad maps (VERF-PnP, VERF-Light, verf-fused; the bar is none, and where some bad map's
+accepts are out of every affordable bound's reach the file says how many are left), then the fewest false
+accepts on the bad maps, then the one that refuses the most bad-map tests, then the one that loses the fewest
+good-map tests. A bound that only just separates the development maps would not hold on maps nobody
 tuned on, so the strictest one the good maps can afford wins.
 """
 
@@ -34,9 +35,10 @@ from pathlib import Path
 import numpy as np
 
 RESULTS = Path(__file__).parent / "results"
-KEYS = ("ncc", "support", "spread", "pnp_support")
+KEYS = ("ncc", "support", "spread", "pnp_support", "pnp_inliers")
 GRID = {"ncc": [None, 0.3, 0.4, 0.5, 0.6, 0.7], "support": [None, 0.1, 0.15, 0.2, 0.3, 0.4],
-        "spread": [None, 0.3, 0.5], "pnp_support": [None, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4]}
+        "spread": [None, 0.3, 0.5], "pnp_support": [None, 0.1, 0.15, 0.2, 0.25, 0.3, 0.4],
+        "pnp_inliers": [None, 0.4, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75]}
 GATED = ("verf-pnp", "verf-light", "verf-fused")
 SELECTION = ("benchmarks/map_reliability.py", "verf/evaluation/metrics.py", "verf/evaluation/fit_fusion.py",
              "verf/evaluation/runner.py", "verf/monitors/fused.py", "verf/monitors/fused_calibration.json")
@@ -99,7 +101,15 @@ def _load(runs: Path) -> dict:
 
 
 def _signals(rows, method="verf-pnp") -> dict:
-    return {k: np.array([getattr(r.methods[method], f"map_{k}") for r in rows], float) for k in KEYS}
+    """The gate's signals per test, from VERF-PnP's row (NaN where it was not measured). ``pnp_inliers``: the
+    map-depth pose's inliers over the points it was solved from (n2 / n1, where a pose was solved: the pnp_support
+    is measured then), which verf.monitors.reliability measures as ``pnp_inliers``."""
+    out = {k: np.array([getattr(r.methods[method], f"map_{k}") for r in rows], float) for k in KEYS if k != "pnp_inliers"}
+    n1 = np.array([r.methods[method].n1 for r in rows], float)
+    n2 = np.array([r.methods[method].n2 for r in rows], float)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out["pnp_inliers"] = np.where(np.isfinite(out["pnp_support"]) & (n1 > 0), n2 / n1, np.nan)
+    return out
 
 
 def _refused(sig: dict, bounds: dict) -> np.ndarray:
@@ -119,7 +129,7 @@ def choose(args) -> None:
     best = None
     for combo in itertools.product(*GRID.values()):
         bounds = dict(zip(GRID, combo))
-        ok, lost, total, bad_fa, bad_refused = True, 0, 0, 0, 0
+        ok, lost, total, bad_fa, bad_refused, far_off = True, 0, 0, 0, 0, 0
         for (name, variant), (kind, rows) in data.items():
             refused = _refused(_signals(rows), bounds)
             err = np.array([r.error_over_epsilon for r in rows])
@@ -127,7 +137,7 @@ def choose(args) -> None:
                 bad_refused += int(refused.sum())
                 for m in GATED:
                     acc = np.array([r.methods[m].accepted for r in rows]) & ~refused
-                    ok &= not np.any(acc & (err >= 1.25))
+                    far_off += int(np.sum(acc & (err >= 1.25)))
                     bad_fa += int(np.sum(acc & (err >= 1.0)))
             else:
                 ver = np.array([r.methods["verf-fused"].verified for r in rows])
@@ -136,8 +146,8 @@ def choose(args) -> None:
                 lost += n_lost
                 total += int(ver.sum())
         ok &= lost <= 0.01 * max(total, 1)
-        if ok and (best is None or (bad_fa, -bad_refused, lost) < (best[3], -best[4], best[1])):
-            best = (bounds, lost, total, bad_fa, bad_refused)
+        if ok and (best is None or (far_off, bad_fa, -bad_refused, lost) < (best[5], best[3], -best[4], best[1])):
+            best = (bounds, lost, total, bad_fa, bad_refused, far_off)
     table = []
     bounds = best[0] if best else {k: None for k in GRID}
     for (name, variant), (kind, rows) in sorted(data.items()):
@@ -163,7 +173,8 @@ def choose(args) -> None:
            "good_map_verified_tests_lost": None if best is None else best[1],
            "good_map_verified_tests": None if best is None else best[2],
            "bad_map_false_accepts_left": None if best is None else best[3],
-           "bad_map_tests_refused": None if best is None else best[4], "sources": table}
+           "bad_map_tests_refused": None if best is None else best[4],
+           "bad_map_accepts_at_1.25_left": None if best is None else best[5], "sources": table}
     from verf.evaluation.provenance import input_provenance, write_results
 
     # current while this code and the code of the run folders it was chosen on are
@@ -243,7 +254,9 @@ def safe(args) -> None:
             n += len(y)
             hi += int(np.sum(accept & (err >= 1.25)))
         row = {"safe_pnp_confidence": c, "pooled_false_accept_rate": fp / max(neg, 1), "pooled_accuracy": acc_right / n,
-               "accepted_at_1.25": hi, "per_source": per}
+               "accepted_at_1.25": hi, "per_source": per,
+               # issue 19's bar is per bad map (at most 2 %); the rule pools, so the sources over it are named here
+               "sources_over_2_percent": [k for k, v in per.items() if v["false_accepts"] > 0.02 * v["negatives"]]}
         table.append(row)
         if chosen is None and row["pooled_false_accept_rate"] <= 0.01 and hi == 0:
             chosen = c

@@ -464,7 +464,10 @@ ARCHIVE_NOTES = {  # file stem (prefix) -> what it measured, one line
     "drift_runs_r8": "round 8's drift runs, 6 profiles x 3 seeds, no false alarm; not rerun in round 9 (whose default "
                      "path gave bad_maps.json's figures unchanged)",
     "lever_map_depth_ab_r9": "round 9's paired A/B of the map's depth between renders (not kept: 34 of 80 cells "
-                             "fail); not rerun: the threads lever since leaves every verdict as it was (lever_threads_ab.json)",
+                             "fail); not rerun: the threads lever since leaves every verdict as it was (lever_threads_ab_r10.json)",
+    "lever_threads_ab_r10": "round 10's paired A/B of the two-cores lever (verf.parallel): 0 of 3,200 tests with a "
+                            "different verdict; not rerun in round 11, whose gate bound changes verdicts on purpose "
+                            "(gate_pnp_inliers_ab.json)",
     "mutation_check_r8": "round 8's mutation check, 145 of 145 mutants killed; not rerun in round 9 (4 mutants of its "
                          "new code are listed in benchmarks/mutation_check.py)",
     "essential_study": "VERF-Light's essential matrix estimated several ways",
@@ -594,7 +597,8 @@ def map_reliability_sections() -> list[str]:
                                               for k, v in b.items())
                 + f". On the good maps they refuse {mr['good_map_verified_tests_lost']} of "
                   f"{mr['good_map_verified_tests']} verified tests; {mr.get('bad_map_false_accepts_left')} false accepts "
-                  "are left on the bad maps (VERF-PnP, VERF-Light, verf-fused together).", ""]
+                  "are left on the bad maps (VERF-PnP, VERF-Light, verf-fused together), "
+                  f"{mr.get('bad_map_accepts_at_1.25_left', 'n/a')} of them at 1.25 epsilon or more.", ""]
         rows = []
         for r in mr["sources"]:
             for m in ("verf-pnp", "verf-light", "verf-fused"):
@@ -611,6 +615,9 @@ def map_reliability_sections() -> list[str]:
                              f"{pct(be['coverage'])} -> {pct(af['coverage'])}"])
         out += table(["source, variant", "method", "refused by the gate", "accuracy [95 %]", "false-accept rate [95 %]",
                       "accepted at >= 1.25 epsilon", "coverage"], rows) + [""]
+    ab = load("gate_pnp_inliers_ab.json")
+    if ab:
+        out += _lever_section(ab, "the gate's bound on the map-depth pose's inlier fraction, seed 0")
     bm = load("bad_maps.json")
     if bm:
         out += ["## Every monitor on good and bad maps (seed 0, with the reliability gate)", "",
@@ -665,9 +672,7 @@ def speed_sections() -> list[str]:
         if stages:
             out += ["verf-fused-safe's own stage times (median ms):", ""]
             out += table(["map", "render", "flow", "geometry", "total"], stages) + [""]
-    ab = load("lever_threads_ab.json")  # the map-depth lever's A/B (not kept) is archived: lever_map_depth_ab_r9.json
-    if ab:
-        out += _lever_section(ab, "two cores: independent pieces of a check at once")
+    # the A/Bs of the map-depth lever (not kept, round 9) and the threads lever (kept, round 10) are archived
     return out
 
 
@@ -678,13 +683,15 @@ def _lever_section(ab: dict, title: str) -> list[str]:
 
     differing = ab.get("tests_with_a_different_verdict")
     n_diff = None if differing is None else sum(n for d in differing.values() for n in d.values())
-    out = [f"## Speed lever A/B: {title}", "", f"Lever: {ab['lever']}  ", f"Rule: {ab['rule']}  ",
+    out = [f"## Paired A/B: {title}", "", f"Change: {ab['lever']}  ", f"Rule: {ab['rule']}  ",
            f"Result: **{'kept' if ab['kept'] else 'not kept'}** ({len(ab['failing_cells'])} of {len(ab['cells'])} "
            "cells fail)" + ("" if n_diff is None else f"; tests whose verdict differs in any field: {n_diff}"), ""]
-    out += table(["source", "variant", "method", "A", "B", "difference (points)", "McNemar p", "false accepts (A, B)"],
+    out += table(["source", "variant", "method", "A", "B", "difference (points)", "McNemar p", "false accepts (A, B)",
+                  "held to the rule"],
                  [[c["source"], c["variant"], c["method"], pct(field(c, "accuracy", "a")), pct(field(c, "accuracy", "b")),
                    f"{c['difference_points']:+.1f}", f"{c['p_value']:.3f}",
-                   f"{field(c, 'false_accepts', 'a')}, {field(c, 'false_accepts', 'b')}"] for c in ab["cells"]]) + [""]
+                   f"{field(c, 'false_accepts', 'a')}, {field(c, 'false_accepts', 'b')}",
+                   "yes" if c.get("held_to_rule", True) else "no (meant to change)"] for c in ab["cells"]]) + [""]
     bias = ab.get("pnp_offset_bias") or {}
 
     def b(x):

@@ -7,12 +7,14 @@ Each command's options are the fields of the config dataclasses it runs (``Evalu
 import json
 import shlex
 import sys
+import warnings
 from pathlib import Path
 from typing import Annotated, Literal
 
 import numpy as np
 import tyro
 
+from verf.datasets.options import DatasetOptions
 from verf.errors import VerfError
 from verf.evaluation import EvaluateConfig
 from verf.evaluation.runner import METHODS, MonitorSet
@@ -93,6 +95,7 @@ def evaluate(
     sensor_views: Literal["train", "held-out"] = "held-out",
     epsilon: float = 0.05,
     max_side: int | None = None,
+    data: DatasetOptions = DatasetOptions(),
     config: Annotated[EvaluateConfig, tyro.conf.arg(name="")] = EvaluateConfig(),
     overwrite: bool = False,
 ) -> int:
@@ -111,6 +114,7 @@ def evaluate(
         sensor_views: With --dataset: draw sensor images from the views the map was trained on (train) or from the held-out views (every 8th).
         epsilon: With --dataset: position tolerance in the dataset's units (0.05 is the paper's 5 cm in LLFF's NeRF units). Built-in scenes use their own.
         max_side: With --dataset: shrink the photos (and their intrinsics) so that their long side is at most this many pixels before the tests run (e.g. 480 for a 1920x1080 capture: flow and renders cost about the pixel count). None: as loaded.
+        data: With --dataset: how it is read (a frame stride, TUM RGB-D pairing, another trajectory or intrinsics file, COLMAP's images folder); give the same options `verf map-fit` had, so that the held-out views are the same frames.
         config: The tests, how they run, and the monitors.
         overwrite: Replace an existing run folder.
     """
@@ -118,12 +122,14 @@ def evaluate(
 
     config.monitors.build()  # fail early on a bad monitor set or flow backend
     view_indices = None
+    if dataset is None and data != DatasetOptions():
+        raise VerfError("--data.* options say how --dataset is read; give --dataset, or drop them")
     if dataset is not None:
         from verf.datasets.evaluation import photo_source
 
         if map is None:
             raise VerfError("--dataset needs --map (a learned map made with `verf map-fit`)")
-        source, view_indices = photo_source(dataset, map, sensor_views, epsilon, max_side)
+        source, view_indices = photo_source(dataset, map, sensor_views, epsilon, max_side, options=data)
     else:
         from verf.scenes import build_scene
 
@@ -269,17 +275,19 @@ def _map_fit_command():
         rgbd: RGBDFusionConfig = RGBDFusionConfig(),
         held_out: bool = True,
         resume: bool = False,
+        data: DatasetOptions = DatasetOptions(),
     ) -> int:
         import dataclasses
         import math
         import time
 
-        from verf.datasets import load_dataset
+        from verf.datasets.evaluation import record_fitted_names
+        from verf.datasets.options import read_dataset
         from verf.maps.gaussian_fit import choose_representation, fit_gaussians
         from verf.maps.mpi_fit import fit_mpi
 
         t_start = time.perf_counter()
-        ds = load_dataset(dataset)
+        ds = read_dataset(dataset, data)
         train = ds.train_indices() if held_out else list(range(len(ds.world_from_cam)))
         if representation == "auto":
             representation, why = ("rgbd-fusion", "the dataset has depth images") if ds.depths is not None \
@@ -299,11 +307,13 @@ def _map_fit_command():
                           train_indices=train, progress=True, resume=resume)
         else:
             fit_mpi(ds, fit, out, train_indices=train, progress=True, resume=resume)
+        if representation != "mpi":  # the .ply's MAP.fit.json: the frames by name, whatever --data.stride numbers them
+            record_fitted_names(out, [ds.image_names[int(i)] for i in train])
         print(f"map written to {out}")
         if held_out:
             print(f"checking the map on the held-out views (verf map-check --max-side {FIT_CHECK_MAX_SIDE} "
                   f"--max-views {FIT_CHECK_MAX_VIEWS}) ...", file=sys.stderr)
-            map_check(str(out), dataset, max_side=FIT_CHECK_MAX_SIDE, max_views=FIT_CHECK_MAX_VIEWS)
+            map_check(str(out), dataset, max_side=FIT_CHECK_MAX_SIDE, max_views=FIT_CHECK_MAX_VIEWS, data=data)
         return 0
 
     map_fit.__doc__ = _MAP_FIT_DOC
@@ -321,6 +331,7 @@ _MAP_FIT_DOC = """Fit a learned map (a multiplane image, or 3D Gaussians) to pos
         rgbd: How depth is fused into Gaussians (with --representation rgbd-fusion), then refined against the training photos for --rgbd.refine-minutes (default 3, less where --rgbd.map-fit-minutes or --minutes leave less; 0: the fused map as it is).
         held_out: Keep every 8th view out of training (the protocol's held-out sensor views).
         resume: Continue from an existing file at OUT.
+        data: How the dataset is read: a frame stride (a long RGB-D run need not be loaded whole), TUM RGB-D pairing, another trajectory or intrinsics file, COLMAP's images folder. The map records the names of the frames it was fitted on, so `verf evaluate` refuses held-out views it saw whatever options it reads them with.
     """
 
 
@@ -340,6 +351,7 @@ def map_check(
     epsilon: float = 0.05,
     max_side: int | None = None,
     max_views: int | None = None,
+    data: DatasetOptions = DatasetOptions(),
 ) -> int:
     """Can MAP support verification on DATASET's views, and how far from them? Held-out PSNR and SSIM per view, the
     map-reliability signals at the views and 1 and 2 epsilon away, the capture's geometry, and one sentence.
@@ -351,10 +363,11 @@ def map_check(
         epsilon: The position tolerance the map should support, in the dataset's units (0.05 in LLFF's NeRF units).
         max_side: Shrink the photos (and their intrinsics) so that their long side is at most this many pixels before checking, as `verf evaluate --max-side` does. None: as loaded.
         max_views: Probe the map-reliability signals around at most this many of the views (evenly spread; five checks each), for a long run; PSNR and SSIM are still measured at every view. None: all of them.
+        data: How the dataset is read (as `verf map-fit --data.*` read it).
     """
     from verf.evaluation.map_check import check_map
 
-    result = check_map(map, dataset, out, epsilon, max_side=max_side, max_views=max_views)
+    result = check_map(map, dataset, out, epsilon, max_side=max_side, max_views=max_views, options=data)
     for q in result["per_view"]:
         print(f"view {q['view']}: PSNR {q['psnr']:.2f} dB, SSIM {q['ssim']:.3f}")
     for d, f in result["reliability_pass_fraction"].items():
@@ -375,7 +388,20 @@ def _command_line() -> str:
     return "verf " + " ".join(shlex.quote(a) for a in sys.argv[1:])
 
 
+_PACKAGE = Path(__file__).resolve().parent
+_PYTHON_FORMAT = warnings.formatwarning
+
+
+def _format_warning(message, category, filename, lineno, line=None) -> str:
+    """verf's own warnings as one plain line a user can read (the frames a TUM reader dropped, say); other
+    libraries' as Python writes them."""
+    if _PACKAGE in Path(filename).resolve().parents:
+        return f"verf: warning: {message}\n"
+    return _PYTHON_FORMAT(message, category, filename, lineno, line)
+
+
 def main(argv: list[str] | None = None) -> int:
+    warnings.formatwarning = _format_warning
     args = sys.argv[1:] if argv is None else list(argv)
     chosen = next((a for a in args if not a.startswith("-")), None)
     commands = {

@@ -163,20 +163,35 @@ def test_eight_bit_depth_is_refused(tmp_path):
         read_depth(sorted((tmp_path / "rgb").iterdir())[0], 5000)  # a colour frame is not depth either
 
 
-def test_frames_with_no_pose_within_tolerance_are_counted(tmp_path):
+def test_frames_with_no_pose_within_tolerance_are_dropped_and_counted(tmp_path):
     info = write_folder(tmp_path, n=20)
     gt_t = info["gt_t"]
     gap = (gt_t > info["rgb_t"][5] - 0.021) & (gt_t < info["rgb_t"][7] + 0.021)  # the tracker lost frames 5, 6, 7
     write_tum(tmp_path / "groundtruth.txt", gt_t[~gap], [true_pose(t - info["t0"]) for t in gt_t[~gap]])
+    with pytest.warns(UserWarning, match="dropped 3 of 20"):
+        ds = load_tum_rgbd(tmp_path)  # as TUM's associate.py: a motion-capture gap drops its frames
+    assert len(ds) == 17 and not np.any(np.isin(ds.timestamps, info["rgb_t"][5:8]))
+    kept = np.delete(np.arange(20), [5, 6, 7])
+    kept_gt = gt_t[~gap]
+    nearest = [kept_gt[np.argmin(np.abs(kept_gt - info["rgb_t"][k]))] for k in kept]
+    np.testing.assert_allclose(ds.world_from_cam, [true_pose(t - info["t0"]) for t in nearest], atol=1e-8)
     with pytest.raises(DatasetError) as e:
-        load_tum_rgbd(tmp_path)
+        load_tum_rgbd(tmp_path, skip_unmatched=False)
     msg = str(e.value)
     assert "3 of 20" in msg and "groundtruth.txt" in msg and "ground-truth pose" in msg
     assert f"{info['rgb_t'][5]:.6f}" in msg
-    with pytest.warns(UserWarning, match="dropped 3 of 20"):
-        ds = load_tum_rgbd(tmp_path, skip_unmatched=True)
-    assert len(ds) == 17 and not np.any(np.isin(ds.timestamps, info["rgb_t"][5:8]))
     assert load_tum_rgbd(tmp_path, max_time_diff=0.1).timestamps.size == 20
+
+
+def test_a_trajectory_that_misses_most_frames_is_refused(tmp_path):
+    info = write_folder(tmp_path, n=20)
+    gt_t = info["gt_t"]
+    late = gt_t > info["rgb_t"][10] + 0.021  # a trajectory that starts after half the run: not a gap
+    write_tum(tmp_path / "groundtruth.txt", gt_t[late], [true_pose(t - info["t0"]) for t in gt_t[late]])
+    with pytest.raises(DatasetError) as e:
+        load_tum_rgbd(tmp_path)
+    msg = str(e.value)
+    assert "11 of 20" in msg and "groundtruth.txt" in msg and "same recording" in msg and "50%" in msg
 
 
 def test_frames_with_no_depth_within_tolerance_are_counted(tmp_path):
@@ -184,9 +199,9 @@ def test_frames_with_no_depth_within_tolerance_are_counted(tmp_path):
     lines = (tmp_path / "depth.txt").read_text().splitlines()
     (tmp_path / "depth.txt").write_text("\n".join(lines[:5] + lines[7:]) + "\n")  # the depth of frames 3, 4 dropped
     with pytest.raises(DatasetError, match=r"2 of 10 colour frames have no depth image in .*depth\.txt within 0.02 s"):
-        load_tum_rgbd(tmp_path)
+        load_tum_rgbd(tmp_path, skip_unmatched=False)
     with pytest.warns(UserWarning, match="dropped 2 of 10"):
-        ds = load_tum_rgbd(tmp_path, skip_unmatched=True)
+        ds = load_tum_rgbd(tmp_path)
     kept = (0, 1, 2, 5, 6, 7, 8, 9)
     assert [round(ds.depths[k][10, 10] * 5000) for k in range(len(ds))] == [5050 + 50 * k for k in kept]
     with warnings.catch_warnings():

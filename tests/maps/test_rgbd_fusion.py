@@ -106,6 +106,7 @@ def test_smoothing_keeps_edges_and_keyframes_follow_motion():
 def test_map_fit_cli_fuses_an_rgbd_folder(room_run, tmp_path, monkeypatch):
     """`verf map-fit RGBD_FOLDER map.ply` picks the fusion (auto: the dataset has depth)."""
     from verf import cli
+    from verf.datasets.options import DatasetOptions, read_dataset
 
     calls = []
     monkeypatch.setattr(cli, "map_check", lambda m, d, **kw: calls.append((m, d, kw)))
@@ -113,9 +114,12 @@ def test_map_fit_cli_fuses_an_rgbd_folder(room_run, tmp_path, monkeypatch):
     assert cli.main(["map-fit", str(room_run), str(out), "--rgbd.voxel-size", "0.08", "--rgbd.max-keyframes", "6",
                      "--rgbd.fit-views", "3", "--rgbd.fit-iterations", "10", "--steps", "3"]) == 0
     assert len(load_map(str(out)).splats) > 500
-    assert calls == [(str(out), room_run, {"max_side": cli.FIT_CHECK_MAX_SIDE,
-                                           "max_views": cli.FIT_CHECK_MAX_VIEWS})]  # the closing check, shrunk
-    refine = json.loads(out.with_name(out.name + ".fit.json").read_text())["refine"]
+    assert calls == [(str(out), room_run, {"max_side": cli.FIT_CHECK_MAX_SIDE, "max_views": cli.FIT_CHECK_MAX_VIEWS,
+                                           "data": DatasetOptions()})]  # the closing check, shrunk, read alike
+    record = json.loads(out.with_name(out.name + ".fit.json").read_text())
+    ds = read_dataset(room_run)
+    assert record["train_names"] == [ds.image_names[i] for i in record["train_indices"]]  # the frames, by name
+    refine = record["refine"]
     assert refine["ran"] and refine["steps"] == 3 and refine["minutes"] <= 3.0  # --steps: the refinement's steps
     assert not out.with_name(out.name + ".refine").exists()
 
@@ -210,3 +214,23 @@ def test_refine_off_writes_the_fused_map(fused, refined, monkeypatch, tmp_path):
     assert no_time.refine["ran"] is False and "no time left" in no_time.refine["why_not"]
     a, b = load_map(str(fused_path)).splats, load_map(str(tmp_path / "n.ply")).splats
     assert np.array_equal(a.means, b.means) and np.array_equal(a.sh, b.sh) and np.array_equal(a.opacities, b.opacities)
+
+
+def test_an_interrupt_during_the_refinement_leaves_the_fused_map(fused, monkeypatch, tmp_path):
+    """Ctrl-C while refining: the fused map (minutes of work on a long run) is at OUT, with a record that says so."""
+    from verf.maps import rgbd_fusion
+
+    ds, fused_path, _ = fused
+
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(rgbd_fusion, "refine_splats", interrupted)
+    out = tmp_path / "map.ply"
+    with pytest.raises(KeyboardInterrupt):
+        fuse_rgbd(ds, REFINE, out, progress=False)
+    a, b = load_map(str(fused_path)).splats, load_map(str(out)).splats
+    assert np.array_equal(a.means, b.means) and np.array_equal(a.sh, b.sh)
+    record = json.loads(out.with_name(out.name + ".fit.json").read_text())
+    assert record["refine"]["ran"] is False and "interrupted" in record["refine"]["why_not"]
+    assert record["train_indices"] == [i for i in range(17) if i % 8]  # the held-out check still has its record

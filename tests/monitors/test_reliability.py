@@ -37,10 +37,10 @@ def test_patch_ncc_of_a_flat_patch_is_zero_and_it_takes_many_points(texture):
 
 @pytest.mark.parametrize("key,value,bound", [("ncc_median", 0.2, "min_median_ncc"), ("support", 0.05, "min_support"),
                                              ("spread", 0.1, "min_spread"), ("pnp_support", 0.1, "min_pnp_support"),
-                                             ("map_score", 0.1, "min_map_score")])
+                                             ("pnp_inliers", 0.2, "min_pnp_inliers"), ("map_score", 0.1, "min_map_score")])
 def test_each_bound_refuses_with_its_figure(key, value, bound):
-    good = {"ncc_median": 0.9, "support": 0.9, "spread": 1.0, "pnp_support": 0.9, "map_score": 1.0}
-    cfg = ReliabilityConfig(**{bound: 0.3})
+    good = {"ncc_median": 0.9, "support": 0.9, "spread": 1.0, "pnp_support": 0.9, "pnp_inliers": 0.9, "map_score": 1.0}
+    cfg = ReliabilityConfig(**{"min_pnp_support": None, "min_pnp_inliers": None, bound: 0.3})
     assert map_failure(good, cfg) is None
     why = map_failure({**good, key: value}, cfg)
     assert why.startswith("cannot verify: the map is unreliable here (")
@@ -110,3 +110,38 @@ def test_pnp_support_is_measured_on_the_map_depth_pose(tiny_scene):
     rel = v.extras["reliability"]
     assert 0.0 < rel["pnp_support"] <= 1.0
     assert rel["pnp_support"] == pytest.approx(v.n_final / v.n_features)
+
+
+def test_the_map_depth_pose_gives_both_pnp_signals():
+    """pnp_support counts the inliers over the good features, pnp_inliers over the points placed on the map's depth:
+    noisy geometry keeps the first (the points match) and lowers the second (they do not fit one pose)."""
+    class Solution:
+        inliers = np.array([True] * 30 + [False] * 30)
+
+    class Depth:
+        solution = Solution()
+        n_valid = 60
+
+    class Obs:
+        n_features = 100
+        extras = {"reliability": {"ncc_median": 0.9, "support": 0.8, "spread": 1.0}}
+
+    signals, why = assess(Obs(), Depth(), ReliabilityConfig())
+    assert signals["pnp_support"] == pytest.approx(0.30) and signals["pnp_inliers"] == pytest.approx(0.50)
+    assert why is not None and "50 % of the points placed on the map's depth" in why  # 0.30 passes 0.25; 0.50 fails
+    Depth.solution = None
+    signals, why = assess(Obs(), Depth(), ReliabilityConfig())
+    assert "pnp_inliers" not in signals and why is None  # no pose: the monitors say so in their own words
+
+
+def test_the_default_bounds_are_the_ones_the_selection_chose():
+    """The gate's defaults are what benchmarks/map_reliability.py choose wrote (seed 1), not figures set by hand."""
+    import json
+    from pathlib import Path
+
+    chosen = json.loads((Path(__file__).parents[2] / "benchmarks" / "results" / "map_reliability.json").read_text())
+    names = {"ncc": "min_median_ncc", "support": "min_support", "spread": "min_spread",
+             "pnp_support": "min_pnp_support", "pnp_inliers": "min_pnp_inliers"}
+    assert set(chosen["chosen_bounds"]) == set(names)
+    assert {names[k]: v for k, v in chosen["chosen_bounds"].items()} == \
+        {v: getattr(ReliabilityConfig(), v) for v in names.values()}

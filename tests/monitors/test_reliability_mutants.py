@@ -11,7 +11,7 @@ from verf.monitors.reliability import ReliabilityConfig, assess
 
 def test_gate_off_reports_a_failing_pnp_support_and_never_refuses():
     obs = SimpleNamespace(n_features=100, extras={"reliability": {"ncc_median": 0.9, "support": 0.9, "spread": 1.0}})
-    depth = SimpleNamespace(solution=SimpleNamespace(inliers=np.arange(100) < 5))  # 5 of 100 fit the map's depth
+    depth = SimpleNamespace(solution=SimpleNamespace(inliers=np.arange(100) < 5), n_valid=100)  # 5 of 100 fit
     signals, why = assess(obs, depth, ReliabilityConfig(gate=False))
     assert signals["pnp_support"] == pytest.approx(0.05) and why is None
     signals, why = assess(obs, depth, ReliabilityConfig())

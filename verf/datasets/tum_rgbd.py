@@ -17,9 +17,11 @@ Depth images are 16-bit single-channel PNGs registered to the colour camera, hol
 Pairing. Each colour frame (after ``stride``) takes the nearest depth image and the nearest
 ground-truth pose in time, each within ``max_time_diff`` seconds (default 0.02 s, the TUM tools'
 default), with :func:`verf.monitoring.association.associate` (no interpolation, as everywhere in
-verf). A frame with no depth or no pose within the tolerance is a DatasetError that says how many
-there are, unless ``skip_unmatched`` drops them. The held-out rule (index % 8 == 0) applies to the
-frames used, after the stride.
+verf). A frame with no depth or no pose within the tolerance is dropped, with one warning that
+counts them, as TUM's associate.py drops them (motion capture loses the markers, a tracker starts
+late); more than half the frames unmatched is a DatasetError that says how many, and so is any with
+``skip_unmatched=False``. The held-out rule (index % 8 == 0) applies to the frames used, after the
+stride and the drops.
 
 Distortion is removed from colour (bilinear) and depth (nearest neighbour, so that no depth is
 invented at object edges; samples from outside the image are missing, 0) with the same map onto the
@@ -45,6 +47,9 @@ DEPTH_SCALE = 5000.0
 """TUM RGB-D's depth PNG scale: value 5000 is one metre."""
 MAX_TIME_DIFF = 0.02
 """Default pairing tolerance, seconds (the TUM tools' associate.py default)."""
+MAX_UNMATCHED = 0.5
+"""Frames with no depth or pose are dropped (a motion-capture gap, a tracker that started late) while at most this
+fraction of the frames has none; more is refused, as a trajectory or depth list from another recording."""
 DIST_KEYS = ("k1", "k2", "p1", "p2", "k3")
 """OpenCV radial-tangential distortion, in OpenCV's order."""
 
@@ -135,19 +140,25 @@ def read_depth(path: Path, scale: float) -> np.ndarray:
 
 
 def _pair(times: np.ndarray, other: np.ndarray, tol: float, what: str, source: Path, skip: bool) -> np.ndarray:
-    """Index into ``other`` of the nearest time within tol per colour frame; -1 where skipped; else DatasetError."""
+    """Index into ``other`` of the nearest time within tol per colour frame, -1 where none is; DatasetError when
+    any is missing and ``skip`` is False, or when more than half are missing (a trajectory or depth list that is
+    not from this recording, or time stamps in other units)."""
     from verf.monitoring.association import associate
 
     idx = associate(times, other, tol)
     bad = np.nonzero(idx < 0)[0]
-    if len(bad) and not skip:
+    if len(bad) and (not skip or len(bad) > MAX_UNMATCHED * len(times)):
         k = int(bad[0])
         gap = float(np.min(np.abs(other - times[k])))
+        need = (f"{source.name} must hold a {what} within the tolerance of every frame used: raise the tolerance "
+                "(--data.max-time-diff, max_time_diff=), trim rgb.txt, or let verf drop such frames (the default; "
+                "skip_unmatched=True)") if not skip else \
+            (f"{source.name} must hold a {what} within the tolerance of at least {1 - MAX_UNMATCHED:.0%} of the "
+             f"frames (fewer is not a gap in the recording): is it from the same recording, with time stamps in "
+             "seconds?")
         raise DatasetError(
             f"{len(bad)} of {len(times)} colour frames have no {what} in {source} within {tol:g} s "
-            f"(first: time stamp {times[k]:.6f}, nearest {what} {gap:.3f} s away); {source.name} must hold a "
-            f"{what} within the tolerance of every frame used: raise max_time_diff, trim rgb.txt, or pass "
-            "skip_unmatched=True to drop such frames"
+            f"(first: time stamp {times[k]:.6f}, nearest {what} {gap:.3f} s away); {need}"
         )
     return idx
 
@@ -166,7 +177,7 @@ def load_tum_rgbd(
     depth_scale: float | None = None,
     stride: int = 1,
     max_time_diff: float = MAX_TIME_DIFF,
-    skip_unmatched: bool = False,
+    skip_unmatched: bool = True,
 ) -> PosedImages:
     """Load a TUM RGB-D folder (see the module docstring) as PosedImages with ``depths`` and ``timestamps``.
 
@@ -178,7 +189,8 @@ def load_tum_rgbd(
         depth_scale: Depth PNG values per metre; default the intrinsics file's ``depth_scale``, else 5000.
         stride: Use every stride-th colour frame (1: all).
         max_time_diff: Pairing tolerance in seconds for depth and ground truth.
-        skip_unmatched: Drop colour frames with no depth or no pose within the tolerance instead of refusing.
+        skip_unmatched: Drop colour frames with no depth or no pose within the tolerance, with a warning that counts
+            them, while at most half the frames have none (False: refuse any).
     """
     from verf.datasets.transforms_json import undistort
     from verf.monitoring.tum import read_tum
@@ -211,7 +223,7 @@ def load_tum_rgbd(
         )
     if len(keep) < len(rgb_t):
         warnings.warn(f"{root}: dropped {len(rgb_t) - len(keep)} of {len(rgb_t)} colour frames with no depth or "
-                      f"pose within {max_time_diff:g} s (skip_unmatched)", stacklevel=2)
+                      f"pose within {max_time_diff:g} s", stacklevel=2)
     maps = None
     if np.any(dist):
         maps = cv2.initUndistortRectifyMap(K.K, dist, None, K.K, (K.width, K.height), cv2.CV_32FC1)

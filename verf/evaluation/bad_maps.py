@@ -21,7 +21,7 @@ exactly (``verf evaluate --scene room --map BAD``):
   bounding box is cut into cubic cells of 8 epsilon (40 cm in the room) and a seeded 30 % of the cells that hold
   Gaussians are emptied, so the background shows through, as in a splat capture with unreconstructed regions.
 
-Fitted maps are cached in ``~/.cache/verf/bad_maps`` (``VERF_CACHE`` moves it): a fit takes a few minutes. The
+Fitted maps are cached in ``~/.cache/verf/bad_maps`` (``VERF_CACHE_DIR`` moves ``~/.cache/verf``): a fit takes a few minutes. The
 Gaussian bad maps are cached there too (as INRIA ``.ply``, by a key holding the conversion and the settings); the
 conversion they start from is cached where ``cached_scene_splat_map`` keeps it and takes several minutes once.
 Choosing the monitors' map-reliability thresholds on these (and on LLFF fern and fortress with short
@@ -70,7 +70,9 @@ MPI_FIT_STEPS = 300
 
 
 def cache_dir() -> Path:
-    return Path(os.environ.get("VERF_CACHE", Path.home() / ".cache" / "verf")) / "bad_maps"
+    from verf.cache import cache_root
+
+    return cache_root() / "bad_maps"
 
 
 def degraded_mesh_map(scene: Scene, jitter: float | None = None, blur_texels: float = 4.0, seed: int = 0) -> MeshMap:
@@ -189,7 +191,7 @@ def gaussian_bad_map(scene: Scene, bad: str, threads: int = 1):
     a key holding the scene's conversion (its settings and mesh) and the bad map's settings. ``threads``: numba
     threads of the renders (1, as the converted map: the evaluation runs one worker process per core)."""
     from verf.maps.gaussians import GaussianMap, load_ply, save_ply
-    from verf.maps.gaussians_from_mesh import cached_scene_splat_map, default_config
+    from verf.maps.gaussians_from_mesh import cached_scene_splat_map, conversion_identity
 
     if bad == "gaussians-jitter":
         settings = ("jitter", GAUSSIAN_JITTER_EPSILONS * scene.epsilon, GAUSSIAN_BAD_SEED)
@@ -197,10 +199,7 @@ def gaussian_bad_map(scene: Scene, bad: str, threads: int = 1):
         settings = ("holes", GAUSSIAN_HOLE_CELL_EPSILONS * scene.epsilon, GAUSSIAN_HOLE_FRACTION, GAUSSIAN_BAD_SEED)
     else:
         raise InvalidInputError(f"unknown Gaussian bad map {bad!r}")
-    # the conversion's identity as cached_scene_splat_map keys it, and the bad map's settings
-    conversion = (scene.name, default_config(scene), len(scene.views), scene.map.mesh.vertices.shape,
-                  float(scene.map.mesh.vertices.sum()))
-    key = hashlib.sha256(repr((conversion, settings)).encode()).hexdigest()[:12]
+    key = hashlib.sha256(repr((conversion_identity(scene), settings)).encode()).hexdigest()[:12]
     path = cache_dir() / f"{scene.name}-{bad}-{key}.ply"
     rc = _gaussian_render_config(scene, threads)
     if path.is_file():

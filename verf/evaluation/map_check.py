@@ -24,6 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
+from verf.datasets.options import DatasetOptions
 from verf.errors import InvalidInputError
 from verf.maps.gaussian_fit import FORWARD_FACING_DEG as MAX_FORWARD_FACING_DEG  # the one bound map-fit's auto uses
 SUPPORT_FRACTION = 0.9
@@ -95,26 +96,24 @@ def reliability_around(scene_map, dataset, views, epsilon: float, distances=(0.0
 
 def check_map(map_path: str | Path, dataset_path: str | Path, out: str | Path | None = None,
               epsilon: float = 0.05, distances=(0.0, 1.0, 2.0), per_view: int = 2, max_side: int | None = None,
-              max_views: int | None = None) -> dict:
+              max_views: int | None = None, options: DatasetOptions = DatasetOptions()) -> dict:
     """Run the three checks; write ``map_check.json`` and ``map_check.png`` into ``out`` (default: beside the map).
     ``distances`` (epsilon) and ``per_view`` (random directions at each distance) set the poses around each view;
     ``max_side``: the photos are shrunk so that their long side is at most this (None: as loaded); ``max_views``: the
     reliability checks (five VERF-PnP checks a view) run at most at this many of the views, evenly spread over them
-    (PSNR and SSIM at every view; None: all)."""
+    (PSNR and SSIM at every view; None: all); ``options``: how the dataset is read (``--data.*``)."""
     if max_views is not None and (not isinstance(max_views, int) or max_views < 1):
         raise InvalidInputError(f"max_views must be a positive integer or None, got {max_views!r}")
-    from verf.datasets import load_dataset
-    from verf.datasets.evaluation import fit_record_views, shrink
+    from verf.datasets.evaluation import seen_in_fitting, shrink
+    from verf.datasets.options import read_dataset
     from verf.io import load_map
 
-    ds = shrink(load_dataset(dataset_path), max_side)
+    ds = shrink(read_dataset(dataset_path, options), max_side)
     scene_map = load_map(str(map_path))
-    fitted_on = (getattr(scene_map, "meta", None) or {}).get("train_indices")
-    if fitted_on is None:
-        fitted_on = fit_record_views(map_path)
     held = [int(i) for i in ds.held_out_indices()]
-    if fitted_on is not None and set(held) & set(int(i) for i in fitted_on):
-        held = [i for i in range(len(ds.images)) if i not in set(int(j) for j in fitted_on)] or held
+    if seen_in_fitting(ds, held, scene_map, map_path):  # fitted on them (--no-held-out): check the views it was not
+        fitted = set(seen_in_fitting(ds, range(len(ds)), scene_map, map_path))
+        held = [i for i in range(len(ds)) if i not in fitted] or held
     views = held or list(range(len(ds.images)))
     geometry = capture_geometry(ds.world_from_cam)
     quality = image_quality(scene_map, ds, views)

@@ -213,6 +213,8 @@ class MethodResult:
     """Fraction of the textured grid cells holding an agreeing match."""
     map_pnp_support: float
     """Fraction of the render's features that are inliers of the map-depth pose."""
+    map_pnp_inliers: float
+    """Fraction of the points placed on the map's depth that are inliers of the map-depth pose."""
     map_score: float
     """The map's own reliability score at the estimate (its ``reliability`` hook), NaN without one."""
     t_render: float
@@ -234,7 +236,7 @@ class MethodResult:
             est_rotation_deg=_num(v.rotation_error_deg), offset_norm=_num(v.offset_norm), corrected_error=corrected,
             median_flow_test_px=_num(v.extras.get("median_flow_test_px")), offset_std=_num(v.extras.get("offset_std")),
             n_flow_consistent=_num(v.extras.get("n_flow_consistent")),
-            **{f"map_{k}": _num(rel.get(k)) for k in ("ncc", "support", "spread", "pnp_support")},
+            **{f"map_{k}": _num(rel.get(k)) for k in ("ncc", "support", "spread", "pnp_support", "pnp_inliers")},
             map_score=_num(rel.get("map_score")),
             t_render=v.times.render, t_flow=v.times.flow, t_geometry=v.times.geometry, t_total=v.times.total,
         )

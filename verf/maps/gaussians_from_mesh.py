@@ -453,20 +453,26 @@ def default_config(scene) -> MeshToSplatsConfig:
     return MeshToSplatsConfig(min_spacing=0.004 * max(scale, 1e-6), max_spacing=0.5 * max(scale, 1e-6))
 
 
+def conversion_identity(scene) -> tuple:
+    """What a scene's conversion depends on (its name, settings and mesh): the cache key of
+    :func:`cached_scene_splat_map`, and part of the key of the bad maps made from it."""
+    return (scene.name, default_config(scene), len(scene.views), scene.map.mesh.vertices.shape,
+            float(scene.map.mesh.vertices.sum()))
+
+
 def cached_scene_splat_map(scene, cache_dir: str | None = None, threads: int = 1) -> GaussianMap:
-    """:func:`scene_splat_map`, saved as an INRIA ``.ply`` in ``cache_dir`` (``$VERF_CACHE_DIR`` or
-    ``~/.cache/verf``) and loaded from there next time. The file name holds the scene name and the
+    """:func:`scene_splat_map`, saved as an INRIA ``.ply`` in ``cache_dir`` (default
+    :func:`verf.cache.cache_root`) and loaded from there next time. The file name holds the scene name and the
     conversion settings, so a changed setting converts again."""
     import hashlib
-    import os
     from pathlib import Path
 
+    from verf.cache import cache_root
     from verf.maps.gaussians import load_ply, save_ply
 
     cfg = default_config(scene)
-    key = hashlib.sha1(repr((scene.name, cfg, len(scene.views), scene.map.mesh.vertices.shape,
-                             float(scene.map.mesh.vertices.sum()))).encode()).hexdigest()[:10]
-    root = Path(cache_dir or os.environ.get("VERF_CACHE_DIR") or Path.home() / ".cache" / "verf")
+    key = hashlib.sha1(repr(conversion_identity(scene)).encode()).hexdigest()[:10]
+    root = Path(cache_dir) if cache_dir else cache_root()
     path = root / f"{scene.name}-splats-{key}.ply"
     # One numba thread: the evaluation runs one worker process per core.
     rc = GaussianRenderConfig(background=tuple(float(x) for x in scene.map.mesh.background), near=1e-3 * cfg.max_spacing,

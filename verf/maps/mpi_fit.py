@@ -287,6 +287,7 @@ def _save(mpi: MPIMap, path: Path, config: MPIFitConfig, dataset: PosedImages, s
           train_indices: np.ndarray | None = None) -> None:
     if train_indices is not None:  # so that an evaluation can refuse held-out views the map has seen
         mpi.meta["train_indices"] = [int(i) for i in train_indices]
+        mpi.meta["train_names"] = [dataset.image_names[int(i)] for i in train_indices]  # the same frames at any stride
         # the training cameras' centres: MPIMap.reliability measures how far a pose is from what the map saw
         mpi.meta["train_centres"] = np.asarray(dataset.world_from_cam)[np.asarray(train_indices), :3, 3].tolist()
     mpi.meta.update({

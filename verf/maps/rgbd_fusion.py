@@ -25,8 +25,8 @@ The map is an INRIA 3DGS ``.ply``, the same map type a GPU-trained scene is, bui
    the fused splats (its resume path: the .ply, no optimiser state), on the same training frames only, within a
    time budget; its schedule is set for a good initial map (:func:`refine_fit_config`): half size throughout
    (no quarter size), no densification, pruning or opacity reset (the Gaussian count stays the fused one), SH
-   degree 0. Positions, scales, rotations, opacities and colours all move against the photos (L1 + SSIM). On the
-   exported room, 3 minutes: 17.73 -> 20.79 dB held-out.
+   degree 0. Positions, scales, rotations, opacities and colours all move against the photos (L1 + SSIM). The
+   exported room's figures (held-out PSNR before and after, steps, time) are in benchmarks/results/rgbd_maps.json.
 
 The result is written with :func:`verf.maps.gaussians.save_ply`, with ``OUT.fit.json`` beside it (the training
 views, the keyframes, the settings and the time per stage), and :func:`fuse_rgbd` reports the held-out PSNR.
@@ -121,14 +121,15 @@ class RGBDFusionConfig:
     """After the fusion and the colour fit, refine every Gaussian (position, scale, rotation, opacity, colour)
     against the training photos with verf's CPU 3DGS fit for at most this many minutes (0: no refinement; `verf
     map-fit` also keeps it within ``map_fit_minutes`` and --minutes, counting the fusion and the closing check).
-    Chosen on the exported room (120 frames, 504x378, 256k fused Gaussians, 2 shared cores): 3 minutes take its
-    held-out PSNR from 17.73 to 20.79 dB (401 half-size steps); its whole `verf map-fit` took 6.4 minutes."""
+    Chosen on the exported room (120 frames, 504x378, 256k fused Gaussians, 2 cores busy with other jobs): there 3
+    minutes took its held-out PSNR from 17.73 to 20.79 dB (401 half-size steps); the results file's run, on a quiet
+    machine, is in benchmarks/results/rgbd_maps.json."""
     map_fit_minutes: float = 10.0
     """`verf map-fit` keeps the whole RGB-D run (loading, fusion, colour fit, refinement, the closing map-check)
     within this many minutes, and within --minutes (the smaller): the refinement gets what is left, at most
     ``refine_minutes``, and none when the fusion and the check's estimate (``CHECK_RESERVE``) leave nothing.
-    On a 700-frame 640x480 run the closing check alone is estimated at 4-10 minutes on 2 cores (5 VERF-PnP checks
-    at each of its 88 held-out frames), so there the refinement shrinks or is skipped."""
+    The closing check probes at most 24 of the held-out frames (``FIT_CHECK_MAX_VIEWS`` in verf/cli.py), so on a
+    700-frame run it stays within minutes; benchmarks/results/rgbd_maps.json estimates such a run's whole fit."""
     refine_steps: int | None = None
     """... and at most this many steps (one training photo a step; None: only the time counts; `verf map-fit
     --steps N` sets it when it is None)."""
@@ -522,7 +523,8 @@ def heldout_psnr(gmap: GaussianMap, dataset: PosedImages, views) -> dict[int, fl
 
 CHECK_RESERVE = 12.0
 """With a total budget, the refinement leaves this many times the fused map's held-out PSNR time for the
-held-out PSNR after it and the closing map-check (the room: 2.3 s, the check 24 s, of 15 views)."""
+held-out PSNR after it and the closing map-check (chosen on the room: held-out PSNR 2.3 s, the check 24 s, at
+its 15 held-out views, on a busy machine)."""
 
 
 def refine_fit_config(cfg: RGBDFusionConfig, minutes: float | None, steps: int | None, n_gaussians: int):
@@ -638,6 +640,22 @@ def fuse_rgbd(dataset: PosedImages, config: RGBDFusionConfig | None = None, out_
     seconds["heldout_psnr"] = time.perf_counter() - t
     psnr_fused = float(np.mean(list(per_view.values()))) if per_view else float("nan")
     refine: dict = {"ran": False, "heldout_psnr_before": psnr_fused}
+
+    def write(splats_now, refine_now: dict, psnr_now: float, record_only: bool = False) -> None:
+        """The map (unless record_only) and its record at out_path, each replaced atomically."""
+        out_path.parent.mkdir(parents=True, exist_ok=True)
+        if not record_only:
+            tmp = out_path.with_name(out_path.name + ".tmp")
+            save_ply(splats_now, tmp)
+            tmp.replace(out_path)
+        record = {"representation": "rgbd-fusion", "dataset": dataset.name, "units": dataset.units,
+                  "n_gaussians": len(splats_now), "voxel_size": info["voxel_size"], "keyframes": info["keyframes"],
+                  "train_indices": info["train_indices"], "seconds": seconds, "voxels": info["voxels"],
+                  "heldout_psnr": psnr_now, "refine": refine_now, "config": json.loads(json.dumps(asdict(cfg)))}
+        rec = out_path.with_name(out_path.name + ".fit.json")
+        rec.with_name(rec.name + ".tmp").write_text(json.dumps(record, indent=1))
+        rec.with_name(rec.name + ".tmp").replace(rec)
+
     minutes = cfg.refine_minutes
     if total_minutes is not None:
         left = 60.0 * total_minutes - (time.perf_counter() - t0) - CHECK_RESERVE * seconds["heldout_psnr"]
@@ -651,6 +669,8 @@ def fuse_rgbd(dataset: PosedImages, config: RGBDFusionConfig | None = None, out_
             log(f"refining the fused map against the {len(train)} training photos for at most {minutes:.2f} min"
                 + (f" / {cfg.refine_steps} steps" if cfg.refine_steps else "")
                 + f" (held-out PSNR before: {psnr_fused:.2f} dB)")
+        # the fused map first, so that an interrupt during the refinement leaves it (minutes of work), not nothing
+        write(gm.splats, {**refine, "why_not": "interrupted: the fused map, not refined"}, psnr_fused)
         t = time.perf_counter()
         refined, ri = refine_splats(dataset, gm.splats, cfg, train, out_path.with_name(out_path.name + ".refine"),
                                     minutes, cfg.refine_steps, progress)
@@ -661,23 +681,16 @@ def fuse_rgbd(dataset: PosedImages, config: RGBDFusionConfig | None = None, out_
         per_view = heldout_psnr(GaussianMap(gm.splats, GaussianRenderConfig(threads=cfg.threads)), dataset, held)
         seconds["heldout_psnr_after_refine"] = time.perf_counter() - t
         refine["heldout_psnr_after"] = float(np.mean(list(per_view.values()))) if per_view else float("nan")
+    psnr = float(np.mean(list(per_view.values()))) if per_view else float("nan")
     t = time.perf_counter()
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_path.with_name(out_path.name + ".tmp")
-    save_ply(gm.splats, tmp)
-    tmp.replace(out_path)
+    write(gm.splats, refine, psnr)
     seconds["write"] = time.perf_counter() - t
     seconds["total"] = time.perf_counter() - t0
+    write(gm.splats, refine, psnr, record_only=True)  # the record again, with the times complete
     report = RGBDFusionReport(
         path=out_path, n_gaussians=len(gm.splats), voxel_size=info["voxel_size"], keyframes=info["keyframes"],
         train_indices=info["train_indices"], seconds=seconds, voxels=info["voxels"], colour_fit=colour_info,
-        heldout_psnr=float(np.mean(list(per_view.values()))) if per_view else float("nan"),
-        heldout_psnr_per_view=per_view, refine=refine)
-    record = {"representation": "rgbd-fusion", "dataset": dataset.name, "units": dataset.units,
-              "n_gaussians": report.n_gaussians, "voxel_size": report.voxel_size, "keyframes": report.keyframes,
-              "train_indices": report.train_indices, "seconds": seconds, "voxels": report.voxels,
-              "heldout_psnr": report.heldout_psnr, "refine": refine, "config": json.loads(json.dumps(asdict(cfg)))}
-    out_path.with_name(out_path.name + ".fit.json").write_text(json.dumps(record, indent=1))
+        heldout_psnr=psnr, heldout_psnr_per_view=per_view, refine=refine)
     if log:
         log(f"{report.n_gaussians:,} Gaussians (voxel {report.voxel_size:.4g}) in {seconds['total']:.1f} s; "
             f"held-out PSNR {report.heldout_psnr:.2f} dB over {len(per_view)} frames")

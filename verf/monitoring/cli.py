@@ -10,6 +10,7 @@ from typing import Annotated, Literal
 
 import tyro
 
+from verf.datasets.options import DatasetOptions
 from verf.errors import InvalidInputError
 
 
@@ -62,6 +63,7 @@ def monitor(
     max_queue: int = 1,
     speed: float = 1.0,
     frames: int | None = None,
+    data: DatasetOptions = DatasetOptions(),
     seed: int = 0,
     overwrite: bool = False,
     rerun: Path | None = None,
@@ -104,6 +106,7 @@ def monitor(
         max_queue: With --realtime: most frames waiting for a check (the oldest is dropped for a new one).
         speed: With --realtime: replay speed (2 plays the run twice as fast).
         frames: With --scene: number of frames (default 100 for room-drift, 80 for terrain-drift, 60 for room-slow-drift, 50 for the other profiles). With --dataset: monitor only its first N frames (default all).
+        data: With --dataset: how it is read (a frame stride, TUM RGB-D pairing, another ground-truth trajectory or intrinsics file, COLMAP's images folder), as `verf evaluate --data.*` reads it.
         seed: With --scene: seed of the drift and the sensor noise.
         overwrite: Replace an existing run folder.
         rerun: Also write a Rerun recording (.rrd, e.g. OUT/run.rrd) of the run: per frame the photo, the render at the estimate, the consistent matches and the verdict; over time the confidences, alerts and blind spans; in 3D the estimate, VERF-PnP's corrected pose and the truth beside the map as a point cloud. Open it with `rerun FILE.rrd`.
@@ -121,6 +124,8 @@ def monitor(
         if intrinsics is not None:
             raise InvalidInputError("--dataset takes its camera from the dataset (intrinsics.json of a TUM folder, the "
                                     "COLMAP cameras) and undistorts the images onto it: drop --intrinsics")
+    if dataset is None and data != DatasetOptions():
+        raise InvalidInputError("--data.* options say how --dataset is read; give --dataset, or drop them")
     sources = [x for x in (scene, images, dataset, bag) if x is not None]
     if len(sources) != 1:
         raise InvalidInputError("give exactly one of --scene, --images (with --trajectory), --dataset (with "
@@ -153,7 +158,7 @@ def monitor(
                                         "qx qy qz qw'; the timestamp is the frame index for a dataset without time "
                                         "stamps)")
             print(f"reading the dataset {dataset} ...", file=sys.stderr)
-            run = dataset_run(dataset, trajectory, eps, map, tolerance, ground_truth, body, frames)
+            run = dataset_run(dataset, trajectory, eps, map, tolerance, ground_truth, body, frames, data)
         elif images is not None:
             from verf.monitoring.recorded import folder_run
 

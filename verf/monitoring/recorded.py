@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from verf.camera import Intrinsics
+from verf.datasets.options import DatasetOptions
 from verf.errors import DatasetError, InvalidInputError
 from verf.monitoring.association import associate
 from verf.monitoring.tum import Trajectory, read_tum
@@ -194,29 +195,26 @@ def bag_run(bag: Path, intrinsics: Intrinsics | None, epsilon: float, map_spec: 
 
 def dataset_run(dataset: Path, trajectory: Path, epsilon: float, map_spec: str, tolerance: float,
                 ground_truth: Path | None = None, cam_from_body: np.ndarray | None = None,
-                frames: int | None = None) -> RecordedRun:
+                frames: int | None = None, options: DatasetOptions = DatasetOptions()) -> RecordedRun:
     """A posed image dataset (a TUM RGB-D folder, a COLMAP model, a transforms.json or an LLFF scene, read by
-    :func:`verf.datasets.load_dataset` as `verf evaluate --dataset` reads it) + a TUM estimate trajectory.
+    :func:`verf.datasets.options.read_dataset` as `verf evaluate --dataset` reads it) + a TUM estimate trajectory.
 
     The images are the reader's (undistorted onto its pinhole camera), the camera is the dataset's, and the
     truth is the dataset's own poses (world_from_cam), unless ``ground_truth`` (a TUM file, associated by time and
     put through ``cam_from_body`` like the estimate) is given. Frame times: a TUM RGB-D folder's rgb.txt time
     stamps; a dataset without time stamps times frame i at i (seconds), in the reader's image order, so the
     trajectory's first column is then the frame index. ``frames``: monitor only the first ``frames`` frames (the
-    reader still loads the whole dataset: it has no lazy loading).
+    reader still loads the whole dataset; ``options.stride`` reads only every stride-th frame of a TUM folder).
     """
-    from verf.datasets import detect_format, load_dataset
+    from verf.datasets import detect_format
+    from verf.datasets.options import read_dataset
 
+    if frames is not None and (isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1):
+        raise InvalidInputError(f"--frames must be a whole number >= 1, got {frames!r}")
     dataset = Path(dataset)
     fmt = detect_format(dataset)
-    ds = load_dataset(dataset)
-    n = len(ds)
-    if frames is not None:
-        if isinstance(frames, bool) or not isinstance(frames, (int, np.integer)) or frames < 1:
-            raise InvalidInputError(f"--frames must be a whole number >= 1, got {frames!r}")
-        n = min(n, int(frames))
-    if n == 0:
-        raise DatasetError(f"the dataset {dataset} ({fmt}) has no frames to monitor")
+    ds = read_dataset(dataset, options)
+    n = len(ds) if frames is None else min(len(ds), int(frames))
     cams = set(ds.intrinsics[:n])
     if len(cams) != 1:
         raise DatasetError(f"the dataset {dataset} has {len(cams)} different cameras among its first {n} images; "

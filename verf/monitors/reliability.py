@@ -14,6 +14,12 @@ them with confidence. This module measures, on every frame, how well the map sup
 - ``pnp_support``: the fraction of the good features that end as inliers of the pose solved from the
   map's depth (``stereo.map_depth_pose``), when it was solved: a map whose geometry is wrong at the
   estimate leaves few.
+- ``pnp_inliers``: the fraction of the points placed on the map's depth that are inliers of that pose.
+  Where the map's geometry is noisy (surfaces moved by a fraction of epsilon, as a splat fit that did not
+  converge leaves them) the points still match in flow and look alike, so the support stays, but they no
+  longer fit one pose: on the development sources this fraction fell from 0.77-1.0 (10th percentile, good
+  maps) to a median of 0.48 on Gaussians jittered by 0.3 epsilon, whose map-depth poses were 0.38 epsilon off
+  (median), while the pose's own first-order uncertainty said 0.02.
 - the map's own view of itself, when it has one: ``scene_map.reliability(intrinsics, world_from_cam)``
   (the optional hook of :class:`verf.maps.base.SceneMap`), a dict of figures; a ``"score"`` in [0, 1] is the
   fraction of the render the map vouches for. The MPI gives its distance from the reference view and from
@@ -26,8 +32,8 @@ them with confidence. This module measures, on every frame, how well the map sup
 ``map_failure`` turns them into "cannot verify: the map is unreliable here (...)" with the figure that
 failed. Every bound was chosen on development sources with known truth (the built-in room and terrain,
 the room's bad maps, LLFF fern with a full and a short fit; ``benchmarks/map_reliability.py``, seed 1),
-never on the tables they are scored on (seed 0). Only the PnP support binds by default; the others are
-measured and reported in every verdict's ``extras["reliability"]``, and a caller may bound them.
+never on the tables they are scored on (seed 0). Only the PnP support and inlier fraction bind by default; the
+others are measured and reported in every verdict's ``extras["reliability"]``, and a caller may bound them.
 """
 
 from __future__ import annotations
@@ -65,10 +71,14 @@ class ReliabilityConfig:
     """Fewest grid cells holding an agreeing match, as a fraction of the cells holding a good feature (not checked by
     default, as ``min_median_ncc``)."""
     min_pnp_support: float | None = 0.25
-    """Fewest good features that are inliers of the pose solved from the map's depth, as a fraction. 0.25: the
-    strictest bound on a grid that cost the development sources' good maps at most 1 % of their verified tests (1 of
-    592) and left no bad-map estimate 1.25 epsilon off accepted (benchmarks/map_reliability.py choose, seed 1). Good
-    maps give a median of 0.67-0.97; the ghosted real capture of issue 19 gave 0.09-0.20."""
+    """Fewest good features that are inliers of the pose solved from the map's depth, as a fraction. Good maps give a
+    median of 0.67-0.97; the ghosted real capture of issue 19 gave 0.09-0.20. Chosen with ``min_pnp_inliers``
+    (below)."""
+    min_pnp_inliers: float | None = 0.65
+    """Fewest of the points placed on the map's depth that are inliers of the pose solved from them, as a fraction.
+    0.25 and 0.65 (with ``min_pnp_support``): the strictest pair on a grid that cost the development sources' good
+    maps at most 1 % of their verified tests and left the fewest bad-map estimates 1.25 epsilon off accepted (none)
+    (benchmarks/map_reliability.py choose, seed 1; the figures are in benchmarks/results/map_reliability.json)."""
     min_map_score: float | None = 0.5
     """Fewest of the render the map itself vouches for (its ``reliability`` hook's ``score``), when a caller
     measured it (``verf map-check``)."""
@@ -78,7 +88,8 @@ class ReliabilityConfig:
     def __post_init__(self) -> None:
         check_types(self)
         check_config(self, fractions=tuple(k for k in ("min_support", "min_spread", "min_pnp_support",
-                                                        "min_map_score") if getattr(self, k) is not None))
+                                                        "min_pnp_inliers", "min_map_score")
+                                           if getattr(self, k) is not None))
         if self.min_median_ncc is not None and not -1.0 <= self.min_median_ncc <= 1.0:
             from verf.errors import InvalidInputError
 
@@ -159,6 +170,8 @@ def map_failure(signals: dict, config: ReliabilityConfig) -> str | None:
          "{pb:.0f} % needed"),
         ("pnp_support", config.min_pnp_support, "only {p:.0f} % of the render's features fit one pose on the map's "
          "depth, at least {pb:.0f} % needed"),
+        ("pnp_inliers", config.min_pnp_inliers, "only {p:.0f} % of the points placed on the map's depth fit the "
+         "pose solved from them, at least {pb:.0f} % needed: the map's geometry is off here"),
         ("map_score", config.min_map_score, "the map vouches for only {p:.0f} % of its render here, at least {pb:.0f} "
          "% needed"),
     )
@@ -178,12 +191,19 @@ def pnp_support(n_features: int, depth) -> float | None:
     return float(depth.solution.inliers.sum()) / n_features
 
 
+def pnp_inliers(depth) -> float | None:
+    """Inliers of the map-depth pose over the points it was solved from, or None when no pose was solved."""
+    if depth is None or depth.solution is None or depth.n_valid <= 0:
+        return None
+    return float(depth.solution.inliers.sum()) / depth.n_valid
+
+
 def assess(obs, depth, config: ReliabilityConfig) -> tuple[dict, str | None]:
     """The signals of an observation (``observe`` measured the map-agnostic ones) with the map-depth pose's support
     added when ``depth`` was solved, and why the map cannot support a verdict here (None: it can, or the gate is
     off)."""
     signals = dict(obs.extras.get("reliability", {}))
-    s = pnp_support(obs.n_features, depth)
-    if s is not None:
-        signals["pnp_support"] = s
+    for key, s in (("pnp_support", pnp_support(obs.n_features, depth)), ("pnp_inliers", pnp_inliers(depth))):
+        if s is not None:
+            signals[key] = s
     return signals, (map_failure(signals, config) if config.gate and signals else None)

@@ -1,0 +1,52 @@
+"""``--data.*``: one reading of a dataset for every command (stride, TUM RGB-D pairing, COLMAP's images folder)."""
+
+from pathlib import Path
+
+import pytest
+
+from verf.cli import main
+from verf.datasets.options import DatasetOptions, read_dataset
+from verf.errors import InvalidInputError
+
+from test_tum_rgbd import write_folder
+
+
+def test_a_tum_folder_is_read_at_the_stride_and_its_options_reach_the_reader(tmp_path):
+    info = write_folder(tmp_path / "run", n=20)
+    ds = read_dataset(tmp_path / "run", DatasetOptions(stride=4))
+    assert len(ds) == 5 and list(ds.timestamps) == pytest.approx(info["rgb_t"][::4])
+    (tmp_path / "run" / "intrinsics.json").rename(tmp_path / "cam.json")
+    ds = read_dataset(tmp_path / "run", DatasetOptions(intrinsics=tmp_path / "cam.json", depth_scale=2500.0))
+    assert ds.depths[0][10, 10] == pytest.approx(2 * 5050 / 5000)  # 2500 per metre: twice the depth
+
+
+def test_options_a_format_does_not_take_are_refused_not_ignored(tmp_path):
+    from verf.scenes import build_scene
+    from verf.scenes.export import export_colmap
+
+    folder = export_colmap(build_scene("tiny"), tmp_path / "colmap", n_images=6, n_points=100)
+    with pytest.raises(InvalidInputError, match="--data.trajectory only apply to a TUM RGB-D folder"):
+        read_dataset(folder, DatasetOptions(trajectory=tmp_path / "gt.txt"))
+    assert len(read_dataset(folder, DatasetOptions(stride=2))) == 3
+    write_folder(tmp_path / "run", n=4)
+    with pytest.raises(InvalidInputError, match="--data.images is for a COLMAP model"):
+        read_dataset(tmp_path / "run", DatasetOptions(images=folder / "images"))
+    with pytest.raises(InvalidInputError, match="stride"):
+        DatasetOptions(stride=0)
+
+
+def test_data_options_without_a_dataset_are_refused(tmp_path, capsys):
+    assert main(["evaluate", str(tmp_path / "out"), "--data.stride", "2"]) == 1
+    assert "--data.* options say how --dataset is read" in capsys.readouterr().err
+
+
+def test_the_command_line_prints_verf_warnings_as_one_plain_line():
+    """The CLI's warning format: a dropped-frame count from verf's readers is one 'verf: warning:' line; another
+    library's warning keeps Python's form."""
+    from verf.cli import _format_warning
+
+    line = _format_warning(UserWarning("run: dropped 3 of 20 colour frames"), UserWarning,
+                           str(Path(__file__).resolve().parents[2] / "verf" / "datasets" / "options.py"), 70)
+    assert line == "verf: warning: run: dropped 3 of 20 colour frames\n"
+    other = _format_warning(UserWarning("x"), UserWarning, "/usr/lib/python3/site-packages/torch/nn.py", 3)
+    assert other.startswith("/usr/lib/python3/site-packages/torch/nn.py:3: UserWarning")
