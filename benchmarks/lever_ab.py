@@ -38,6 +38,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -97,26 +98,36 @@ def _offset_bias(rows) -> dict:
             "median_near_epsilon": float(np.median(near)) if near else None, "n_near": len(near)}
 
 
+class Lever(NamedTuple):
+    """A change under paired A/B: what it is, the results file and the commands that make it."""
+
+    what: str
+    out_name: str
+    command: str
+    a_is_prior_code: bool = False
+    """The A arm is a run of the code before the change (recorded in the file, not held to today's code)."""
+    held_sources: tuple[str, ...] | None = None
+    """Only these sources' cells are held to the rule (a change meant to alter verdicts on bad maps: issue 19, every
+    good-map cell within 1 point); the others are reported beside them. None: every cell."""
+
+
 LEVERS = {
-    "map-depth": ("FlowSettings.between_renders: map-depth (B) against flow (A)", "lever_map_depth_ab.json",
-                  "python benchmarks/lever_ab.py run map-depth SOURCE... && python benchmarks/lever_ab.py run flow "
-                  "SOURCE (those bad_maps.py does not run) && python benchmarks/lever_ab.py collect"),
-    "threads": ("verf.parallel (the two-cores lever) on (B: this code) against the previous round's code (A)",
-                "lever_threads_ab.json",
-                "cp -r runs/bad-maps runs/bad-maps-r9 (before the lever) && python benchmarks/bad_maps.py run ... && "
-                "python benchmarks/lever_ab.py collect --lever threads --a-runs runs/bad-maps-r9 --b-runs runs/bad-maps"),
-    "pnp-inliers-gate": ("the map-reliability gate with its bound on the map-depth pose's inlier fraction "
-                         "(ReliabilityConfig.min_pnp_inliers, issue 19; B: this code) against round 10's code (A)",
-                         "gate_pnp_inliers_ab.json",
-                         "cp -r runs/bad-maps runs/bad-maps-r10 (before the bound) && python benchmarks/bad_maps.py "
-                         "run ... && python benchmarks/lever_ab.py collect --lever pnp-inliers-gate --a-runs "
-                         "runs/bad-maps-r10 --b-runs runs/bad-maps"),
+    "map-depth": Lever("FlowSettings.between_renders: map-depth (B) against flow (A)", "lever_map_depth_ab.json",
+                       "python benchmarks/lever_ab.py run map-depth SOURCE... && python benchmarks/lever_ab.py run "
+                       "flow SOURCE (those bad_maps.py does not run) && python benchmarks/lever_ab.py collect"),
+    "threads": Lever("verf.parallel (the two-cores lever) on (B: this code) against the previous round's code (A)",
+                     "lever_threads_ab.json",
+                     "cp -r runs/bad-maps runs/bad-maps-r9 (before the lever) && python benchmarks/bad_maps.py run ... "
+                     "&& python benchmarks/lever_ab.py collect --lever threads --a-runs runs/bad-maps-r9 --b-runs "
+                     "runs/bad-maps", a_is_prior_code=True),
+    "pnp-inliers-gate": Lever("the map-reliability gate with its bound on the map-depth pose's inlier fraction "
+                              "(ReliabilityConfig.min_pnp_inliers, issue 19; B: this code) against round 10's code (A)",
+                              "gate_pnp_inliers_ab.json",
+                              "cp -r runs/bad-maps runs/bad-maps-r10 (before the bound) && python benchmarks/bad_maps.py "
+                              "run ... && python benchmarks/lever_ab.py collect --lever pnp-inliers-gate --a-runs "
+                              "runs/bad-maps-r10 --b-runs runs/bad-maps", a_is_prior_code=True,
+                              held_sources=("room", "terrain", "fern")),
 }
-PRIOR_CODE_A = ("threads", "pnp-inliers-gate")
-"""Levers whose A arm is a run of the code before the change (recorded in the file, not held to today's code)."""
-GOOD_ONLY = {"pnp-inliers-gate": ("room", "terrain", "fern")}
-"""Changes meant to alter verdicts on bad maps: only the good maps' cells are held to the rule (issue 19: every
-good-map cell within 1 point); the bad maps' cells are reported beside them."""
 
 
 def _differing_verdicts(ta, tb) -> int:
@@ -130,7 +141,8 @@ def collect(a_runs: Path, lever: str = "map-depth", b_runs: Path | None = None) 
     from verf.evaluation.metrics import mcnemar, wilson
     from verf.evaluation.provenance import input_provenance, loaded_sources, write_results
 
-    what, out_name, command = LEVERS[lever]
+    spec = LEVERS[lever]
+    what, out_name, command = spec.what, spec.out_name, spec.command
     b_runs = b_runs or RUNS / "map-depth"
     cells, inputs, times, bias, differing, a_arms = [], [], {}, {}, {}, []
     for b_dir in sorted(p for p in b_runs.iterdir() if (p / "results.json").is_file()):
@@ -140,7 +152,7 @@ def collect(a_runs: Path, lever: str = "map-depth", b_runs: Path | None = None) 
         if not (a_dir / "results.json").is_file():
             print(f"{b_dir.name}: no flow run; skipped")
             continue
-        if lever in PRIOR_CODE_A:  # A ran on the code before the lever by design: recorded, not held to today's code
+        if spec.a_is_prior_code:  # A ran on the code before the lever by design: recorded, not held to today's code
             a_arms.append(input_provenance(a_dir))
             inputs.append(input_provenance(b_dir))
         else:
@@ -164,13 +176,14 @@ def collect(a_runs: Path, lever: str = "map-depth", b_runs: Path | None = None) 
                               "accuracy_ci_b": wilson(int(ok_b.sum()), len(ok_b)),
                               "difference_points": diff, "false_accepts_a": fa_a, "false_accepts_b": fa_b,
                               **test, "passes": test["p_value"] >= 0.05 and diff >= -1.0 - 1e-9,  # -1.0: 2 of 200
-                              "held_to_rule": lever not in GOOD_ONLY or a_dir.name in GOOD_ONLY[lever]})
+                              "held_to_rule": spec.held_sources is None or a_dir.name in spec.held_sources})
             for arm, rows in (("A", ta), ("B", tb)):
                 t = [r.methods["verf-light"].t_total + r.methods["verf-pnp"].t_total for r in rows]
                 times.setdefault(a_dir.name, {})[f"{variant} {arm}"] = float(np.median(t))
                 bias.setdefault(a_dir.name, {})[f"{variant} {arm}"] = _offset_bias(rows)
     failing = [c for c in cells if c["held_to_rule"] and not c["passes"]]
-    held = "every cell" if lever not in GOOD_ONLY else f"every cell of the good maps ({', '.join(GOOD_ONLY[lever])})"
+    held = "every cell" if spec.held_sources is None else \
+        f"every cell of the good maps ({', '.join(spec.held_sources)})"
     out = {"lever": what, "command": command,
            "rule": f"kept only if {held} has McNemar p >= 0.05 and B loses at most 1 point",
            "kept": not failing and bool(cells), "cells": cells, "failing_cells": failing,
