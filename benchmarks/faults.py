@@ -3,8 +3,8 @@
 Protocol tests (both regimes, translation variant) on the built-in `room` and `terrain`
 scenes and, with a learned map, on LLFF photos. Each test's sensor image is corrupted by
 each fault in turn and checked by all three monitors, and by verf-fused from the same VERF-Light
-and VERF-PnP verdicts, at its calibrated cut-off and at its conformal threshold (the operating
-point with a false-accept bound). Per fault and monitor it reports the
+and VERF-PnP verdicts, at its calibrated cut-off and at its safe operating point (verf-fused-safe,
+what ``verf check`` decides with). Per fault and monitor it reports the
 false-accept rate (accepted while the error is at least epsilon), the cannot-verify rate and
 the accuracy on the verified tests, beside the clean figures. For the faults that show
 another place or nothing at all (constant frames, a photo of a different place) the truth
@@ -126,8 +126,8 @@ def _init(specs: list[str]) -> None:
     from verf.monitors.fused import FusedConfig, VerfFused
 
     _W["monitors"] = [VerfLight(), VerfPnP(), DisparityCheck()]
-    # verf-fused from the same two verdicts, at its calibrated cut-off and at the conformal threshold
-    _W["fused"] = {"verf-fused": VerfFused(), "verf-fused-conformal": VerfFused(FusedConfig(operating_point="conformal"))}
+    # verf-fused from the same two verdicts, at its calibrated cut-off, and verf-fused-safe (verf check's default)
+    _W["fused"] = {"verf-fused": VerfFused(), "verf-fused-safe": VerfFused(FusedConfig(operating_point="safe"))}
 
 
 def _resized(img: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -214,19 +214,50 @@ def table_markdown(summary: dict) -> str:
     return "\n".join(markdown_table(head, rows))
 
 
-def bar_check(summary: dict) -> dict:
-    """The issue's bar: no fault raises the false-accept rate above the clean rate; no-scene faults never accepted."""
+DOCUMENTED_LIMITS = {("terrain", "wrong-intrinsics")}
+"""(source, fault) pairs outside the bar, as the map-reliability issue states: a 15 % zoom of near-planar terrain
+looks, in one frame, like the camera being 15 % nearer (docs/design.md); reported, not pooled."""
+
+
+def _pooled_bar(clean_fa: int, clean_n: int, fa: int, n: int) -> dict:
+    from verf.evaluation.metrics import wilson
+
+    bound = wilson(clean_fa, clean_n)[1] if clean_n else 0.0
+    return {"ok": bool(n == 0 or fa / n <= bound + 1e-12), "false_accepts": fa, "over_epsilon": n,
+            "rate": fa / n if n else None, "rate_ci": list(wilson(fa, n)) if n else None,
+            "clean_false_accepts": clean_fa, "clean_over_epsilon": clean_n,
+            "clean_rate": clean_fa / clean_n if clean_n else None, "clean_upper_95": bound}
+
+
+def _pooled_counts(summary: dict, source: str, m: str) -> tuple[int, int, int, int]:
+    """(clean false accepts, clean over-epsilon tests, faulted false accepts, faulted over-epsilon tests) of one
+    method over the faults that still show the scene, without the documented limits."""
+    clean = summary["clean"][m]
+    pooled = [summary[f][m] for f in summary if f != "clean" and f not in NO_SCENE_FAULTS
+              and (source, f) not in DOCUMENTED_LIMITS]
+    return (clean["false_accepts"], clean["n_over_epsilon"], sum(s["false_accepts"] for s in pooled),
+            sum(s["n_over_epsilon"] for s in pooled))
+
+
+def bar_over_sources(per_source: dict) -> dict:
+    """The same bar with every source's clean and faulted tests pooled: the clean rate's interval is narrower."""
     out = {}
-    for fault, per in summary.items():
-        if fault == "clean":
-            continue
-        for m, s in per.items():
-            clean = summary["clean"][m]["false_accept_rate"] or 0.0
-            if fault in NO_SCENE_FAULTS:
-                ok = s["accept_rate"] == 0.0
-            else:
-                ok = (s["false_accept_rate"] or 0.0) <= clean
-            out[f"{fault}/{m}"] = bool(ok)
+    for m in next(iter(per_source.values()))["summary"]["clean"]:
+        counts = np.sum([_pooled_counts(v["summary"], src, m) for src, v in per_source.items()], axis=0)
+        out[f"pooled/{m}"] = _pooled_bar(*(int(c) for c in counts))
+    return out
+
+
+def bar_check(summary: dict, source: str = "") -> dict:
+    """The map-reliability issue's bar, per method: pooled over the faults that still show the scene (without the
+    documented limits), the false-accept rate is not above the clean frames' by more than their 95 % interval (at
+    most the upper Wilson bound of the clean rate); and a fault that no longer shows the scene is never accepted
+    (``no-scene/METHOD``, each such fault's accepts pooled)."""
+    out = {}
+    for m in summary["clean"]:
+        out[f"pooled/{m}"] = _pooled_bar(*_pooled_counts(summary, source, m))
+        accepted = sum(round(summary[f][m]["accept_rate"] * summary[f][m]["n"]) for f in NO_SCENE_FAULTS if f in summary)
+        out[f"no-scene/{m}"] = {"ok": accepted == 0, "accepted": int(accepted)}
     return out
 
 
@@ -311,8 +342,10 @@ def main() -> None:
     for spec in specs:
         name = spec.split(":")[1] if spec.startswith("llff:") else spec
         s = summarise([r for r in rows if r["source"] == spec])
-        per_source[name] = {"summary": s, "table_markdown": table_markdown(s), "bar": bar_check(s)}
-    failed = {src: [k for k, ok in v["bar"].items() if not ok] for src, v in per_source.items()}
+        per_source[name] = {"summary": s, "table_markdown": table_markdown(s), "bar": bar_check(s, name)}
+    failed = {src: [k for k, b in v["bar"].items() if not b["ok"]] for src, v in per_source.items()}
+    over_sources = bar_over_sources(per_source)
+    failed["all sources"] = [k for k, b in over_sources.items() if not b["ok"]]
     # every false accept that the clean frame of the same test did not make: how far over epsilon it was
     clean_fa = clean_false_accepts(rows)
     fault_only = [{k: r[k] for k in ("source", "fault", "method", "test", "error_over_epsilon", "confidence")}
@@ -320,7 +353,10 @@ def main() -> None:
                   and (r["source"], r["test"], r["method"]) not in clean_fa]
     res = {"command": "python " + " ".join(sys.argv), "machine": machine_info(), "n_tests_per_source": args.n_tests,
            "faults": list(FAULTS), "wall_seconds": time.time() - t0, "per_source": per_source,
-           "bar_failures": failed, "fault_only_false_accepts": fault_only}
+           "bar": "pooled over the faults that still show the scene, the false-accept rate is at most the clean rate's "
+                  "upper 95 % Wilson bound; faults that no longer show it are never accepted; outside the bar (a "
+                  f"documented limit): {sorted(DOCUMENTED_LIMITS)}",
+           "bar_over_sources": over_sources, "bar_failures": failed, "fault_only_false_accepts": fault_only}
     from verf.evaluation.provenance import EVALUATION, write_results
     res = write_results(args.out, res, EVALUATION, script=__file__)
     plot(res, args.figure)

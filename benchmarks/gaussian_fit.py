@@ -1,7 +1,8 @@
 """3D Gaussian maps fitted on the CPU (``verf map-fit --representation gaussians``), and how verf verifies with them.
 
-    .venv/bin/python benchmarks/gaussian_fit.py fit fox|fern|room     (one at a time, on a quiet machine)
-    .venv/bin/python benchmarks/gaussian_fit.py evaluate fox|fern     (after the fits; fern needs runs/bad-maps/fern)
+    .venv/bin/python benchmarks/gaussian_fit.py fit fox|fern|horns|room     (one at a time, on a quiet machine)
+    .venv/bin/python benchmarks/gaussian_fit.py evaluate fox|fern|horns     (after the fits; an LLFF scene needs
+                                                                            runs/bad-maps/NAME, its MPI's run)
     .venv/bin/python benchmarks/gaussian_fit.py collect               (writes results/gaussian_fit.json)
 
 ``fit`` runs the command a user runs, ``verf map-fit DATASET runs/gaussian_fit/NAME/map.ply ...``, timed from the
@@ -10,18 +11,19 @@ provenance of the fitting code in ``runs/gaussian_fit/NAME/results.json``:
 
 - fox: ``../shared/data/instant_ngp/fox`` (50 photos around the object, 1080x1920), ``--minutes 27`` and the
   default representation (auto picks Gaussians: the capture is not forward-facing); the issue's bar is 30 minutes.
-- fern: ``../shared/data/llff/fern`` (504x378), ``--representation gaussians --minutes 10``: the time budget of its
-  MPI (``runs/maps/fern.pt``, ``verf map-fit ... --minutes 10``).
+- fern, a development scene, and horns, a test scene (``../shared/data/llff/NAME``, 504x378):
+  ``--representation gaussians --minutes 10``, the time budget of their MPIs (``runs/maps/NAME.pt``,
+  ``verf map-fit ... --minutes 10``). Horns was fitted and evaluated once, after every setting was fixed.
 - room: the built-in room exported as a COLMAP model of its renders (``verf scene-export room ... --format colmap``),
   ``--representation gaussians --minutes 6``.
 
 Every 8th view is held out of every fit. ``evaluate`` runs ``verf evaluate --dataset ... --map NAME/map.ply
 --sensor-views held-out`` (seed 0, 200 tests per variant, the default methods) into ``runs/gaussian_fit/NAME/evaluate``:
 for the fox with ``--max-side 504 --epsilon 0.1`` (the photos shrunk to LLFF's size; 0.1 units is about 3 % of the
-camera's distance to the fox, as LLFF's 0.05 is of its nearest depth); for fern exactly as
-``benchmarks/bad_maps.py`` evaluates the fern MPI, so the two tables are paired test by test. ``collect`` measures the
-held-out PSNR of every map at the photos' full loaded size (Gaussians and the fern MPI on the same views) and writes
-``results/gaussian_fit.json`` with the fits, the tables, and McNemar's test between the Gaussian and the MPI fern.
+camera's distance to the fox, as LLFF's 0.05 is of its nearest depth); for an LLFF scene exactly as
+``benchmarks/bad_maps.py`` evaluates its MPI, so the two tables are paired test by test. ``collect`` measures the
+held-out PSNR of every map at the photos' full loaded size (Gaussians and the scene's MPI on the same views) and writes
+``results/gaussian_fit.json`` with the fits, the tables, and McNemar's test between the Gaussian map and the MPI.
 """
 
 from __future__ import annotations
@@ -40,8 +42,9 @@ ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).parent / "results"
 RUNS = ROOT / "runs" / "gaussian_fit"
 DATA = Path(os.environ.get("VERF_SHARED_DATA", ROOT.parent / "shared" / "data"))
-MPI_FERN = ROOT / "runs" / "maps" / "fern.pt"
-MPI_FERN_EVAL = ROOT / "runs" / "bad-maps" / "fern"
+LLFF = ("fern", "horns")
+"""LLFF scenes fitted as Gaussians beside their MPIs: ``runs/maps/NAME.pt``, evaluated by bad_maps.py into
+``runs/bad-maps/NAME``."""
 METHODS = ("disparity", "verf-pnp", "verf-light", "verf-fused", "verf-fused-safe")
 FIT_CODE = ("verf/__init__.py", "verf/errors.py", "verf/camera.py", "verf/poses.py", "verf/io.py",
             "verf/config_checks.py", "verf/progress.py", "verf/datasets/base.py", "verf/datasets/detect.py",
@@ -50,7 +53,7 @@ FIT_CODE = ("verf/__init__.py", "verf/errors.py", "verf/camera.py", "verf/poses.
             "verf/maps/gaussians.py")
 """The code a Gaussian fit runs: the readers, the fit and its rasteriser (recorded with each fit; the collected
 file is current only while it is). ``verf map-fit`` in verf/cli.py only passes its options on."""
-EVAL = {"fox": dict(epsilon=0.1, max_side=504), "fern": dict(epsilon=0.05, max_side=None)}
+EVAL = {"fox": dict(epsilon=0.1, max_side=504), **{n: dict(epsilon=0.05, max_side=None) for n in LLFF}}
 
 
 def fit_spec(name: str) -> tuple[list[str], Path]:
@@ -59,13 +62,13 @@ def fit_spec(name: str) -> tuple[list[str], Path]:
     if name == "fox":
         data = DATA / "instant_ngp" / "fox"
         return ["verf", "map-fit", str(data), str(out), "--minutes", "27"], data
-    if name == "fern":
-        data = DATA / "llff" / "fern"
+    if name in LLFF:
+        data = DATA / "llff" / name
         return ["verf", "map-fit", str(data), str(out), "--representation", "gaussians", "--minutes", "10"], data
     if name == "room":
         data = RUNS / "room" / "colmap"
         return ["verf", "map-fit", str(data), str(out), "--representation", "gaussians", "--minutes", "6"], data
-    raise SystemExit(f"unknown fit {name!r}: fox, fern or room")
+    raise SystemExit(f"unknown fit {name!r}: fox, {', '.join(LLFF)} or room")
 
 
 def fit(name: str) -> None:
@@ -129,7 +132,7 @@ def collect() -> None:
     from verf.io import load_map
 
     fits, inputs = {}, []
-    for name in ("fox", "fern", "room"):
+    for name in ("fox", *LLFF, "room"):
         folder = RUNS / name
         if not (folder / "results.json").is_file():
             print(f"{name}: no fit in {folder}; skipped")
@@ -145,16 +148,18 @@ def collect() -> None:
                  "heldout_psnr_db": _psnr_at(m, ds, held)}
         entry["heldout_psnr_db_mean"] = float(np.mean(entry["heldout_psnr_db"]))
         inputs.append(input_provenance(folder))
-        if name == "fern" and MPI_FERN.is_file():
-            mpi_psnr = _psnr_at(load_map(str(MPI_FERN)), ds, held)
-            entry["mpi"] = {"map": str(MPI_FERN), "fit": "verf map-fit ../shared/data/llff/fern runs/maps/fern.pt "
-                            "--minutes 10", "heldout_psnr_db": mpi_psnr, "heldout_psnr_db_mean": float(np.mean(mpi_psnr))}
+        mpi_map, mpi_eval = ROOT / "runs" / "maps" / f"{name}.pt", ROOT / "runs" / "bad-maps" / name
+        if name in LLFF and mpi_map.is_file():
+            mpi_psnr = _psnr_at(load_map(str(mpi_map)), ds, held)
+            entry["mpi"] = {"map": str(mpi_map.relative_to(ROOT)),
+                            "fit": f"verf map-fit ../shared/data/llff/{name} runs/maps/{name}.pt --minutes 10",
+                            "heldout_psnr_db": mpi_psnr, "heldout_psnr_db_mean": float(np.mean(mpi_psnr))}
         if (folder / "evaluate" / "results.json").is_file():
             entry["evaluate"] = _table(folder / "evaluate")
             inputs.append(input_provenance(folder / "evaluate"))
-            if name == "fern" and (MPI_FERN_EVAL / "results.json").is_file():
-                mpi = _table(MPI_FERN_EVAL)
-                inputs.append(input_provenance(MPI_FERN_EVAL))
+            if name in LLFF and (mpi_eval / "results.json").is_file():
+                mpi = _table(mpi_eval)
+                inputs.append(input_provenance(mpi_eval))
                 paired = {}
                 for variant, g in entry["evaluate"].items():
                     paired[variant] = {}
@@ -166,15 +171,16 @@ def collect() -> None:
                             "difference_points": 100 * (g["summary"][meth]["accuracy"]
                                                         - mpi[variant]["summary"][meth]["accuracy"]),
                             **mcnemar(ok_m, ok_g)}  # a: the MPI, b: the Gaussians
-                entry["vs_mpi"] = {"mpi_run": str(MPI_FERN_EVAL), "tables": paired}
+                entry["vs_mpi"] = {"mpi_run": str(mpi_eval.relative_to(ROOT)), "tables": paired}
             for v in entry["evaluate"].values():
                 v.pop("correct")
         fits[name] = entry
         print(name, {k: entry[k] for k in ("wall_s", "n_gaussians", "heldout_psnr_db_mean")})
     out = {"what": "3D Gaussian maps fitted on this machine's CPU by verf map-fit, their held-out PSNR at the photos' "
                    "loaded size, and verf evaluate against them on the held-out views",
-           "command": "python benchmarks/gaussian_fit.py fit NAME (fox, fern, room); python benchmarks/gaussian_fit.py "
-                      "evaluate NAME (fox, fern); python benchmarks/gaussian_fit.py collect",
+           "command": f"python benchmarks/gaussian_fit.py fit NAME (fox, {', '.join(LLFF)}, room); "
+                      f"python benchmarks/gaussian_fit.py evaluate NAME (fox, {', '.join(LLFF)}); "
+                      "python benchmarks/gaussian_fit.py collect",
            "machine": _machine(), "fits": fits}
     write_results(RESULTS / "gaussian_fit.json", out, (*loaded_sources(), *FIT_CODE), script=__file__, inputs=inputs)
     print(f"wrote {RESULTS / 'gaussian_fit.json'}")

@@ -113,11 +113,27 @@ def round_two() -> list[str]:
                 f"{f['wall_seconds'] / 60:.0f} min.", "",
                 "FAR: accepted while the error is at least epsilon, over those tests; for faults marked (any), the "
                 "image no longer shows the true pose, so the figure is the accept rate over all tests. The bar: "
-                "no fault raises the false-accept rate above the clean one, and (any) faults are never accepted.", ""]
+                + f.get("bar", "no fault raises the false-accept rate above the clean one, and (any) faults are never "
+                        "accepted") + ".", ""]
         out += ["![faults](results/figures/faults.png)", ""]
         for src, v in f["per_source"].items():
-            out += [f"### {src}", "", v["table_markdown"], "",
-                    f"Bar failures: {', '.join(f['bar_failures'][src]) or 'none'}", ""]
+            out += [f"### {src}", "", v["table_markdown"], ""]
+            pooled = [[k.split("/", 1)[1], f"{b['false_accepts']} / {b['over_epsilon']} ({pct(b['rate'])})",
+                       f"{pct(b['clean_rate'])} (upper 95 %: {pct(b['clean_upper_95'])})", "yes" if b["ok"] else "**no**"]
+                      for k, b in v["bar"].items() if isinstance(b, dict) and k.startswith("pooled/")]
+            if pooled:
+                out += table(["method", "faulted false accepts (pooled)", "clean false-accept rate", "bar met"],
+                             pooled) + [""]
+            out += [f"Bar failures: {', '.join(f['bar_failures'][src]) or 'none'}", ""]
+        if f.get("bar_over_sources"):
+            out += ["The bar with every source pooled:", ""]
+            out += table(["method", "faulted false accepts [95 %]", "clean false accepts", "bar met"],
+                         [[k.split("/", 1)[1], f"{b['false_accepts']} / {b['over_epsilon']} ({pct(b['rate'])}) "
+                           f"{_ci(b['rate_ci']) if b['rate_ci'] else ''}",
+                           f"{b['clean_false_accepts']} / {b['clean_over_epsilon']} ({pct(b['clean_rate'])}; upper 95 %: "
+                           f"{pct(b['clean_upper_95'])})",
+                           "yes" if b["ok"] else "**no**"] for k, b in f["bar_over_sources"].items()]) + [""]
+            out += [f"Bar failures, all sources: {', '.join(f['bar_failures'].get('all sources', [])) or 'none'}", ""]
         out += _faults_pooled(f) + [""]
         fo = f.get("fault_only_false_accepts")
         if fo is not None:
@@ -471,7 +487,7 @@ ARCHIVE_NOTES = {  # file stem (prefix) -> what it measured, one line
     "mutation_check_r8": "round 8's mutation check, 145 of 145 mutants killed; not rerun in round 9 (4 mutants of its "
                          "new code are listed in benchmarks/mutation_check.py)",
     "essential_study": "VERF-Light's essential matrix estimated several ways",
-    "faults": "fault injection: false accepts on faulted frames against clean ones",
+    "faults": "round 6's fault injection (60 tests per source, the strict bar); rerun in round 12 (faults.json)",
     "flow_backends": "dense flow backends: accuracy and time",
     "flow_levers": "DIS settings against the exact flow of the mesh map",
     "flow_settings_ab": "paired A/B of flow settings (200-test evaluate folders)",
