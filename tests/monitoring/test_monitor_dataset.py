@@ -146,3 +146,31 @@ def test_dataset_without_frames(tmp_path):
         dataset_run(folder, tmp_path / "est.tum", 0.05, "builtin:tiny", 0.02)
     with pytest.raises(DatasetError, match="cannot tell the dataset format"):
         dataset_run(tmp_path, tmp_path / "est.tum", 0.05, "builtin:tiny", 0.02)
+
+
+@pytest.mark.parametrize("map_spec, match", [
+    ("missing.ply", "map file not found"),
+    ("notes.txt", "unknown map format"),
+    ("builtin:nowhere", "no built-in scene 'nowhere'"),
+])
+def test_a_map_that_names_nothing_is_refused_before_the_run_is_read(tmp_path, capsys, map_spec, match):
+    (tmp_path / "notes.txt").write_text("not a map")
+    spec = map_spec if map_spec.startswith("builtin:") else str(tmp_path / map_spec)
+    # the dataset folder does not exist either: the map is checked first, before a read that can take minutes
+    argv = ["--dataset", str(tmp_path / "no-such-run"), "--trajectory", str(tmp_path / "est.tum"), "--map", spec,
+            "--epsilon", "0.05"]
+    assert main(["monitor", str(tmp_path / "out"), *argv]) == 1
+    assert match in capsys.readouterr().err
+
+
+def test_a_map_file_that_cannot_be_loaded_is_a_typed_error_from_the_workers(tmp_path, room, tum):
+    """A .ply that is not a splat file passes the early check (its suffix is a map's); the workers' load fails. The
+    caller gets that MapLoadError, not a broken process pool."""
+    from verf.errors import MapLoadError
+
+    gt = read_tum(tum / "groundtruth.txt")
+    write_tum(tmp_path / "est.tum", gt.timestamps, gt.world_from_cam)
+    (tmp_path / "broken.ply").write_bytes(b"ply\nformat ascii 1.0\nend_header\n")
+    with pytest.raises(MapLoadError, match="broken.ply"):
+        monitor(tmp_path / "out", dataset=tum, trajectory=tmp_path / "est.tum", map=str(tmp_path / "broken.ply"),
+                epsilon=room.epsilon, workers=2)

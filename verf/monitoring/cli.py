@@ -88,7 +88,7 @@ def monitor(
         pose_topic: With --bag: the estimate's topic (found by type when there is one).
         camera_info_topic: With --bag: the sensor_msgs/CameraInfo topic (found by type when there is one).
         intrinsics: A JSON file {fx, fy, cx, cy, width, height} or 'fx,fy,cx,cy,width,height'; required with --images, overrides the bag's CameraInfo; not taken with --dataset (its own camera is used).
-        map: The scene map: a .npz mesh map, a .pt learned map, or builtin:NAME. Required with --images, --dataset and --bag.
+        map: The scene map: a .npz mesh map (from `verf scene-export`), a .pt learned map (from `verf map-fit`), a 3D Gaussian Splatting .ply (INRIA format, from `verf map-fit` or your own training) or .splat, or builtin:NAME. Required with --images, --dataset and --bag.
         epsilon: Position tolerance in the map's units. Required with --images, --dataset and --bag.
         ground_truth: Optional TUM file of the true poses (same frame as the estimate), for scoring; with --dataset it replaces the dataset's poses as the truth.
         cam_from_body: Optional 4x4 (a file, or 16 numbers row-major) when the estimate and truth are body poses: world_from_cam = world_from_body @ inv(cam_from_body) (with --dataset: applied to the estimate and --ground-truth, not to the dataset's own camera poses).
@@ -148,6 +148,7 @@ def monitor(
 
         if map is None or epsilon is None:
             raise InvalidInputError("--images, --dataset and --bag need --map and --epsilon")
+        _check_map_spec(map)  # before the run is read, which can take minutes; the workers load the map
         eps = check_epsilon(epsilon)
         intr = read_intrinsics(intrinsics) if intrinsics else None
         if dataset is not None:
@@ -188,3 +189,18 @@ def monitor(
     if rerun is not None:
         print(f"rerun recording: {rerun} (open it with `rerun {rerun}`)")
     return 2 if summary["alert_raised"] else 0
+
+
+def _check_map_spec(spec: str) -> None:
+    """Refuse a --map that names no map verf reads: a missing file, an unknown format, an unknown built-in scene."""
+    if spec.startswith("builtin:"):
+        from verf.scenes import SCENES
+
+        name = spec.split(":", 1)[1]
+        if name not in SCENES:
+            raise InvalidInputError(f"--map {spec}: no built-in scene {name!r}; built-in maps: "
+                                    + ", ".join(f"builtin:{n}" for n in SCENES))
+        return
+    from verf.maps import detect_map_format
+
+    detect_map_format(spec)

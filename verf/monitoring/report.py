@@ -152,7 +152,7 @@ def plot_timeline(results: Sequence[FrameResult], methods: Sequence[str], epsilo
     axd.legend(loc="upper left", bbox_to_anchor=(1.005, 1.4), fontsize=8.5, frameon=False, ncol=1)
     axd.set_xlim(t[0] - 0.5 * (t[1] - t[0] if len(t) > 1 else 1), t[-1] + 0.5 * (t[1] - t[0] if len(t) > 1 else 1))
     fig.subplots_adjust(left=0.08, right=0.8, top=0.94, bottom=0.08)
-    fig.savefig(path, dpi=110)
+    fig.savefig(path, dpi=110, bbox_inches="tight")  # the legends sit outside the axes
     plt.close(fig)
 
 

@@ -20,6 +20,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
+from verf.errors import VerfError
 from verf.monitoring.frames import FrameChecker, FrameResult, MonitoringConfig
 from verf.monitoring.recorded import RecordedRun
 from verf.monitoring.stream import RealtimeMonitor, RunRecorder, TrajectoryMonitor
@@ -43,7 +44,12 @@ def _init(map_spec, intrinsics, epsilon, config, images, capture: bool = False) 
     torch = sys.modules.get("torch")  # only if a backend already loaded it: importing torch costs seconds
     if torch is not None:
         torch.set_num_threads(1)
-    _W.update(checker=FrameChecker(_resolve_map(map_spec), intrinsics, epsilon, config), images=images, capture=None)
+    try:
+        checker = FrameChecker(_resolve_map(map_spec), intrinsics, epsilon, config)
+    except VerfError as e:  # a map that cannot be loaded: raised by the first frame's task, in the caller's process
+        _W.update(setup_error=e)
+        return
+    _W.update(checker=checker, images=images, capture=None)
     if capture:  # --rerun: the checker runs as it is; its monitors leave what the recording shows
         from verf.monitoring.rerun_log import ViewCapture
 
@@ -51,6 +57,8 @@ def _init(map_spec, intrinsics, epsilon, config, images, capture: bool = False) 
 
 
 def _check(task):
+    if "setup_error" in _W:
+        raise _W["setup_error"]
     i, T = task
     t0 = time.perf_counter()
     image = _W["images"].load(i)
@@ -84,7 +92,7 @@ def _ordered(run: RecordedRun, config: MonitoringConfig, workers: int, capture: 
             if len(pending) >= 2 * workers:
                 break
         while pending:
-            res = pending.popleft().result()
+            res = pending.popleft().result()  # a worker's VerfError (its setup's included) is raised here
             nxt = next(it, None)
             if nxt is not None:
                 pending.append(ex.submit(_check, nxt))
