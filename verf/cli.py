@@ -15,7 +15,8 @@ import numpy as np
 import tyro
 
 from verf.datasets.options import DatasetOptions
-from verf.errors import VerfError
+from verf.errors import InvalidInputError, VerfError
+from verf.folders import check_run_folder
 from verf.evaluation import EvaluateConfig
 from verf.evaluation.runner import METHODS, MonitorSet
 from verf.monitors import DisparityConfig, LightConfig, PnPMonitorConfig
@@ -116,11 +117,12 @@ def evaluate(
         max_side: With --dataset: shrink the photos (and their intrinsics) so that their long side is at most this many pixels before the tests run (e.g. 480 for a 1920x1080 capture: flow and renders cost about the pixel count). None: as loaded.
         data: With --dataset: how it is read (a frame stride, TUM RGB-D pairing, another trajectory or intrinsics file, COLMAP's images folder); give the same options `verf map-fit` had, so that the held-out views are the same frames.
         config: The tests, how they run, and the monitors.
-        overwrite: Replace an existing run folder.
+        overwrite: Replace an existing run folder (only one that holds an earlier verf run).
     """
     from verf.evaluation import SceneSource, evaluate as run
 
     config.monitors.build()  # fail early on a bad monitor set or flow backend
+    check_run_folder(out, replace=overwrite)  # and on a run folder it cannot create or may not replace
     view_indices = None
     if dataset is None and data != DatasetOptions():
         raise VerfError("--data.* options say how --dataset is read; give --dataset, or drop them")
@@ -166,7 +168,7 @@ def demo(out: Path = Path("runs/demo"), n_tests: int = 40, seed: int = 0, worker
     `verf evaluate runs/room --scene room --n-tests 1000` (about 25 minutes on two cores).
 
     Args:
-        out: Run folder (replaced if it exists).
+        out: Run folder (replaced if it holds an earlier run; a folder with other files is refused).
         n_tests: Tests per variant (translation error only, and with up to 1 deg of rotation error too).
         seed: Seed of the tests and the sensor noise.
         workers: Parallel processes (0: every core).
@@ -178,6 +180,7 @@ def demo(out: Path = Path("runs/demo"), n_tests: int = 40, seed: int = 0, worker
 
     t0 = time.time()
     print("verf demo: building the built-in room scene (a textured mesh with exact ground truth) ...")
+    check_run_folder(out, replace=True)  # before the work: a demo replaces only an earlier run
     source = SceneSource(build_scene("room"))
     res = run(source, EvaluateConfig(n_tests=n_tests, seed=seed, workers=workers), out, command=_command_line(),
               overwrite=True)
@@ -204,6 +207,7 @@ def altitude(out: Path = Path("runs/altitude"), error_m: float = 15.0, seed: int
     """
     from verf.evaluation.altitude import altitude_experiment
 
+    check_run_folder(out, replace=overwrite)
     altitude_experiment(out, error_m=error_m, seed=seed, workers=workers, command=_command_line(), overwrite=overwrite)
     print(f"figure: {out / 'altitude.png'}\nreport: {out / 'report.md'}")
     return 0
@@ -287,6 +291,8 @@ def _map_fit_command():
         from verf.maps.mpi_fit import fit_mpi
 
         t_start = time.perf_counter()
+        _check_fit_budget(fit.minutes, fit.steps)
+        _check_map_out(out)  # before the fit: a fit that cannot be written is minutes lost
         ds = read_dataset(dataset, data)
         train = ds.train_indices() if held_out else list(range(len(ds.world_from_cam)))
         if representation == "auto":
@@ -400,6 +406,25 @@ def _format_warning(message, category, filename, lineno, line=None) -> str:
     return _PYTHON_FORMAT(message, category, filename, lineno, line)
 
 
+def _check_fit_budget(minutes: float | None, steps: int | None) -> None:
+    """--minutes and --steps bound a fit; a budget that never ends or ends before it starts is refused."""
+    import math
+
+    if minutes is not None and not (math.isfinite(minutes) and minutes > 0):
+        raise InvalidInputError(f"--minutes must be a positive, finite number of minutes, got {minutes}")
+    if steps is not None and steps < 1:
+        raise InvalidInputError(f"--steps must be at least 1, got {steps}")
+
+
+def _check_map_out(out: Path) -> None:
+    """The map file ``verf map-fit`` will write: not a folder, and not under a file."""
+    if out.is_dir():
+        raise InvalidInputError(f"{out} is a folder: give the map file to write, e.g. {out / 'map.ply'}")
+    existing = next((p for p in out.parents if p.exists()), None)
+    if existing is not None and not existing.is_dir():
+        raise InvalidInputError(f"{out} lies under {existing}, which is a file: give a map path in a folder")
+
+
 def main(argv: list[str] | None = None) -> int:
     warnings.formatwarning = _format_warning
     args = sys.argv[1:] if argv is None else list(argv)
@@ -420,6 +445,10 @@ def main(argv: list[str] | None = None) -> int:
     except VerfError as e:
         print(f"verf: error: {e}", file=sys.stderr)
         return 1
+    except SystemExit as e:
+        if e.code == 2:  # a usage error (tyro): 1 like every other error, so that 2 stays "rejected" / "alert"
+            return 1
+        raise
     except KeyboardInterrupt:
         print("verf: interrupted", file=sys.stderr)
         return 130

@@ -712,7 +712,7 @@ def examine_cli(argv: list[str]) -> list[str]:
     OUTCOMES[f"cli exit {rc}"] += 1
     if "Traceback (most recent call last)" in err.getvalue() + out.getvalue():
         problems.append(f"cli traceback: printed by main({argv!r:.400}):\n{err.getvalue()[-2000:]}")
-    if rc not in (0, 1, 2):
+    if rc not in (0, 1, 2, 3):
         problems.append(f"cli exit: main({argv!r:.400}) returned {rc!r}")
     if rc in (0, 2) and "--json" in argv and "--help" not in argv and out.getvalue().strip().startswith("["):
         try:

@@ -275,7 +275,8 @@ def test_monitor_a_profile_from_the_command_line(tmp_path, monkeypatch):
     monkeypatch.setattr(drift, "make_drift_run", tiny_instead)
     rc = main(["monitor", str(tmp_path / "out"), "--scene", "room-intermittent", "--frames", "20", "--workers", "1",
                "--seed", "1"])
-    assert rc in (0, 2)
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert rc == (2 if summary["alert_raised"] else 3 if summary["blind_spans"] else 0)  # its black frames: blind
     records = [json.loads(line) for line in (tmp_path / "out" / "frames.jsonl").read_text().splitlines()]
     assert len(records) == 20
     faulty = {int(k): v for k, v in made["run"].events["faulty"].items()}

@@ -174,3 +174,37 @@ def test_a_map_file_that_cannot_be_loaded_is_a_typed_error_from_the_workers(tmp_
     with pytest.raises(MapLoadError, match="broken.ply"):
         monitor(tmp_path / "out", dataset=tum, trajectory=tmp_path / "est.tum", map=str(tmp_path / "broken.ply"),
                 epsilon=room.epsilon, workers=2)
+
+
+def test_a_trajectory_that_matches_no_image_is_refused_not_a_clean_run(tmp_path, capsys, room, tum):
+    """Time stamps in nanoseconds, or relative to the start: no image pairs with any estimate. A run in which nothing
+    is checked must not print "no alert" and exit 0."""
+    gt = read_tum(tum / "groundtruth.txt")
+    for name, stamps in (("nanoseconds", gt.timestamps * 1e9), ("relative", gt.timestamps - gt.timestamps[0])):
+        write_tum(tmp_path / f"{name}.tum", stamps, gt.world_from_cam)
+        argv = ["--dataset", str(tum), "--trajectory", str(tmp_path / f"{name}.tum"), "--map", str(tum / "map.npz"),
+                "--epsilon", str(room.epsilon), "--workers", "1"]
+        assert main(["monitor", str(tmp_path / name), *argv]) == 1
+        err = capsys.readouterr().err
+        assert "--trajectory: no image has an estimate within --tolerance" in err and "the images span" in err
+    write_tum(tmp_path / "est.tum", gt.timestamps, gt.world_from_cam)
+    write_tum(tmp_path / "gt.tum", gt.timestamps + 100.0, gt.world_from_cam)
+    with pytest.raises(InvalidInputError, match="--ground-truth: no image has a ground-truth pose"):
+        dataset_run(tum, tmp_path / "est.tum", room.epsilon, str(tum / "map.npz"), 0.02, ground_truth=tmp_path / "gt.tum")
+
+
+def test_a_run_that_went_blind_exits_3(tmp_path, room, tum):
+    """Quaternions written w first (a common slip): every frame's rotation is far off and cannot be verified. No
+    alert is raised, but the run was not monitored: exit 3, not 0."""
+    gt = read_tum(tum / "groundtruth.txt")
+    lines = [x for x in (tum / "groundtruth.txt").read_text().splitlines() if x and not x.startswith("#")]
+    swapped = []
+    for x in lines:
+        t, *xyz, qx, qy, qz, qw = x.split()
+        swapped.append(" ".join([t, *xyz, qw, qx, qy, qz]))
+    (tmp_path / "wxyz.tum").write_text("\n".join(swapped) + "\n")
+    rc = main(["monitor", str(tmp_path / "out"), "--dataset", str(tum), "--trajectory", str(tmp_path / "wxyz.tum"),
+               "--map", str(tum / "map.npz"), "--epsilon", str(room.epsilon), "--workers", "1"])
+    summary = json.loads((tmp_path / "out" / "summary.json").read_text())
+    assert summary["blind_spans"] and not summary["alert_raised"] and rc == 3
+    assert len(gt) == N_EXPORT

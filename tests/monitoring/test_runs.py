@@ -92,10 +92,9 @@ def test_image_folder_with_tum_files(tmp_path, tiny_scene):
                "--speed", "20"])
     s = json.loads((tmp_path / "rt" / "summary.json").read_text())
     assert rc == 2 and s["frames_checked"] == n and s["frames_skipped"] == 0 and s["realtime"]["max_queue_seen"] <= 8
-    # too tight a tolerance: every frame is reported without an estimate, none dropped
+    # too tight a tolerance: no frame pairs with an estimate, and a run in which nothing is checked is refused
     rc = main(["monitor", str(tmp_path / "tight"), *args, "--tolerance", "0.001"])
-    s = json.loads((tmp_path / "tight" / "summary.json").read_text())
-    assert rc == 0 and s["frames"] == n and s["frames_without_estimate"] == n
+    assert rc == 1 and not (tmp_path / "tight" / "summary.json").exists()
 
 
 def test_image_folder_names(tmp_path):

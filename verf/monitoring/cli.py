@@ -4,6 +4,7 @@ write its run folder."""
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 from typing import Annotated, Literal
@@ -12,6 +13,7 @@ import tyro
 
 from verf.datasets.options import DatasetOptions
 from verf.errors import InvalidInputError
+from verf.folders import check_run_folder
 
 
 def _read_matrix(spec: str):
@@ -75,7 +77,9 @@ def monitor(
     dataset), or --bag.
     Poses are world_from_cam in the OpenCV camera frame (x right, y down, z forward), which is the ROS
     optical frame. Writes OUT/frames.jsonl, frames.csv, summary.json, timeline.png and report.md.
-    Exit code 0 when no alert was raised, 2 when one was.
+    Exit code 0 when no alert was raised and every frame with an estimate was verified or refused, 2 when an alert
+    was raised, 3 when none was but the run went blind (frames that could not be verified: localisation unmonitored
+    there, which is not "fine").
 
     Args:
         out: Run folder to create (refused if it exists and is not empty, unless --overwrite).
@@ -108,7 +112,7 @@ def monitor(
         frames: With --scene: number of frames (default 100 for room-drift, 80 for terrain-drift, 60 for room-slow-drift, 50 for the other profiles). With --dataset: monitor only its first N frames (default all).
         data: With --dataset: how it is read (a frame stride, TUM RGB-D pairing, another ground-truth trajectory or intrinsics file, COLMAP's images folder), as `verf evaluate --data.*` reads it.
         seed: With --scene: seed of the drift and the sensor noise.
-        overwrite: Replace an existing run folder.
+        overwrite: Replace an existing run folder (only one that holds an earlier verf run).
         rerun: Also write a Rerun recording (.rrd, e.g. OUT/run.rrd) of the run: per frame the photo, the render at the estimate, the consistent matches and the verdict; over time the confidences, alerts and blind spans; in 3D the estimate, VERF-PnP's corrected pose and the truth beside the map as a point cloud. Open it with `rerun FILE.rrd`.
     """
     from verf.cli import _command_line
@@ -126,6 +130,11 @@ def monitor(
                                     "COLMAP cameras) and undistorts the images onto it: drop --intrinsics")
     if dataset is None and data != DatasetOptions():
         raise InvalidInputError("--data.* options say how --dataset is read; give --dataset, or drop them")
+    check_run_folder(out, replace=overwrite)
+    if not (math.isfinite(speed) and speed > 0):
+        raise InvalidInputError(f"--speed must be a positive replay speed (1: as recorded), got {speed}")
+    if workers < 0:
+        raise InvalidInputError(f"--workers must be 0 (every core) or a number of processes, got {workers}")
     sources = [x for x in (scene, images, dataset, bag) if x is not None]
     if len(sources) != 1:
         raise InvalidInputError("give exactly one of --scene, --images (with --trajectory), --dataset (with "
@@ -188,7 +197,9 @@ def monitor(
     print(f"report: {out / 'report.md'}\ntimeline: {out / 'timeline.png'}")
     if rerun is not None:
         print(f"rerun recording: {rerun} (open it with `rerun {rerun}`)")
-    return 2 if summary["alert_raised"] else 0
+    if summary["alert_raised"]:
+        return 2
+    return 3 if summary["blind_spans"] else 0
 
 
 def _check_map_spec(spec: str) -> None:

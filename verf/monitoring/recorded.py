@@ -238,16 +238,31 @@ def dataset_run(dataset: Path, trajectory: Path, epsilon: float, map_spec: str, 
     return run
 
 
+def _refuse_unmatched(times, traj: Trajectory, idx: np.ndarray, tolerance: float, what: str, option: str) -> None:
+    """No image paired with any pose of a trajectory: its time stamps are not the images' (another clock, another
+    unit, another run). A run in which nothing can be checked must not look like a clean one."""
+    if len(times) == 0 or np.any(idx >= 0):
+        return
+    t, s = np.asarray(times, float), traj.timestamps
+    raise InvalidInputError(
+        f"{option}: no image has {what} within --tolerance {tolerance:g} s: the images span {t.min():.6f}-"
+        f"{t.max():.6f} s and the trajectory {s.min():.6f}-{s.max():.6f} s. Its time stamps must be the images' "
+        "(seconds, the same clock; for a dataset without time stamps, the frame index)")
+
+
 def _assemble(name, times, images, est: Trajectory, intrinsics, epsilon, map_spec, tolerance, ground_truth,
               cam_from_body, source) -> RecordedRun:
     poses, reasons, idx = associate_run(times, est, tolerance)
+    _refuse_unmatched(times, est, idx, tolerance, "an estimate", "--trajectory")
     notes = []
     used = idx[idx >= 0]
     if len(used) != len(np.unique(used)):
         notes.append(f"{len(used) - len(np.unique(used))} estimates were paired with more than one image")
     gt = None
     if ground_truth is not None:
-        gt, _, _ = associate_run(times, read_tum(ground_truth), tolerance, "ground truth")
+        truth = read_tum(ground_truth)
+        gt, _, gt_idx = associate_run(times, truth, tolerance, "ground truth")
+        _refuse_unmatched(times, truth, gt_idx, tolerance, "a ground-truth pose", "--ground-truth")
         gt = apply_cam_from_body(gt, cam_from_body)
     return RecordedRun(name=name, timestamps=np.asarray(times, float), images=images,
                        world_from_est=apply_cam_from_body(poses, cam_from_body), intrinsics=intrinsics, epsilon=epsilon,

@@ -1,0 +1,89 @@
+"""Run folders the command line creates or replaces (verf.folders): --overwrite and `verf demo` replace only an
+earlier verf run, never the working folder or the user's own files."""
+
+import json
+
+import pytest
+
+from verf.cli import main
+from verf.errors import InvalidInputError
+from verf.folders import check_run_folder, is_verf_run
+
+
+def _run_folder(path, results="results.json"):
+    path.mkdir(parents=True)
+    (path / "report.md").write_text("# a run\n")
+    (path / results).write_text(json.dumps({}))
+    return path
+
+
+def test_new_empty_and_earlier_run_folders_are_accepted(tmp_path):
+    assert check_run_folder(tmp_path / "new", replace=True) == tmp_path / "new"
+    (tmp_path / "empty").mkdir()
+    check_run_folder(tmp_path / "empty", replace=True)
+    for results in ("results.json", "summary.json"):
+        run = _run_folder(tmp_path / f"run-{results}", results)
+        assert is_verf_run(run)
+        check_run_folder(run, replace=True)
+
+
+def test_a_folder_of_other_files_is_never_replaced(tmp_path):
+    own = tmp_path / "mine"
+    own.mkdir()
+    (own / "precious.txt").write_text("keep")
+    (own / "report.md").write_text("a report of mine, without verf's results beside it")
+    with pytest.raises(InvalidInputError, match="not a verf run"):
+        check_run_folder(own, replace=True)
+    check_run_folder(own, replace=False)  # not replacing: the run itself refuses a non-empty folder
+
+
+def test_the_working_folder_and_its_parents_are_never_replaced(tmp_path, monkeypatch):
+    run = _run_folder(tmp_path / "run")
+    (run / "inner").mkdir()
+    monkeypatch.chdir(run / "inner")
+    for target in (".", "..", str(run)):
+        with pytest.raises(InvalidInputError, match="working folder"):
+            check_run_folder(target, replace=True)
+
+
+def test_a_file_in_the_way_is_refused(tmp_path):
+    f = tmp_path / "afile"
+    f.write_text("x")
+    with pytest.raises(InvalidInputError, match="is a file"):
+        check_run_folder(f, replace=False)
+    with pytest.raises(InvalidInputError, match="lies under .*afile, which is a file"):
+        check_run_folder(f / "sub" / "run", replace=False)
+
+
+def test_demo_and_evaluate_refuse_before_any_work(tmp_path, capsys):
+    own = tmp_path / "mine"
+    own.mkdir()
+    (own / "precious.txt").write_text("keep")
+    assert main(["demo", "--out", str(own), "--n-tests", "1"]) == 1
+    assert "not a verf run" in capsys.readouterr().err and (own / "precious.txt").read_text() == "keep"
+    assert main(["evaluate", str(own), "--scene", "tiny", "--n-tests", "2", "--overwrite"]) == 1
+    assert (own / "precious.txt").is_file()
+    assert main(["monitor", str(own), "--scene", "room-drift", "--overwrite"]) == 1
+    assert "not a verf run" in capsys.readouterr().err and (own / "precious.txt").is_file()
+
+
+def test_usage_errors_exit_1_not_2(capsys):
+    assert main(["check"]) == 1  # 2 means "not accepted"
+    assert main(["evaluate", "out", "--n-tests", "many"]) == 1
+
+
+@pytest.mark.parametrize("extra, match", [
+    (["--minutes", "0"], "--minutes must be a positive"),
+    (["--minutes", "nan"], "--minutes must be a positive"),
+    (["--minutes", "-1"], "--minutes must be a positive"),
+    (["--steps", "0"], "--steps must be at least 1"),
+])
+def test_map_fit_refuses_a_budget_that_never_ends_or_never_starts(tmp_path, capsys, extra, match):
+    assert main(["map-fit", str(tmp_path / "no-such-dataset"), str(tmp_path / "m.pt"), *extra]) == 1
+    assert match in capsys.readouterr().err
+
+
+def test_map_fit_refuses_an_output_it_cannot_write_before_fitting(tmp_path, capsys):
+    (tmp_path / "adir").mkdir()
+    assert main(["map-fit", str(tmp_path / "no-such-dataset"), str(tmp_path / "adir")]) == 1
+    assert "is a folder" in capsys.readouterr().err
