@@ -50,15 +50,15 @@ def pct(x) -> str:
 def _faults_pooled(f: dict) -> list[str]:
     """Per method, over every source and every fault that still shows the scene: the false-accept rate of the faulted
     over-epsilon tests against the clean one, and the false accepts that only a fault made."""
-    from faults import NO_SCENE_FAULTS as no_scene  # benchmarks/faults.py, beside this script
+    from faults import DOCUMENTED_LIMITS, NO_SCENE_FAULTS as no_scene  # benchmarks/faults.py, beside this script
     rows = []
     methods = sorted({m for v in f["per_source"].values() for m in v["summary"]["clean"]})
     for m in methods:
         clean_fa = clean_n = fa = n = only = avoided = 0
-        for v in f["per_source"].values():
+        for src, v in f["per_source"].items():
             for fault, per in v["summary"].items():
                 s = per.get(m)
-                if s is None or fault in no_scene:
+                if s is None or fault in no_scene or (src, fault) in DOCUMENTED_LIMITS:  # the tests the bar pools
                     continue
                 if fault == "clean":
                     clean_fa, clean_n = clean_fa + s["false_accepts"], clean_n + s["n_over_epsilon"]
@@ -67,7 +67,8 @@ def _faults_pooled(f: dict) -> list[str]:
                     only, avoided = only + s["false_accepts_not_clean"], avoided + s["clean_false_accepts_not_here"]
         rows.append([m, f"{clean_fa} / {clean_n} ({pct(clean_fa / max(clean_n, 1))})",
                      f"{fa} / {n} ({pct(fa / max(n, 1))})", str(only), str(avoided)])
-    return (["Pooled over the sources and every fault that still shows the scene (the over-epsilon tests):", ""]
+    return (["Pooled over the sources and every fault that still shows the scene, without the documented limit (the "
+             "over-epsilon tests the bar pools), with the false accepts a fault made or avoided:", ""]
             + table(["method", "clean false accepts", "faulted false accepts", "made only under a fault",
                      "clean ones a fault avoided"], rows))
 
