@@ -87,3 +87,12 @@ def test_map_fit_refuses_an_output_it_cannot_write_before_fitting(tmp_path, caps
     (tmp_path / "adir").mkdir()
     assert main(["map-fit", str(tmp_path / "no-such-dataset"), str(tmp_path / "adir")]) == 1
     assert "is a folder" in capsys.readouterr().err
+
+
+def test_an_output_file_under_a_file_is_refused(tmp_path):
+    from verf.folders import check_output_file
+
+    (tmp_path / "afile").write_text("x")
+    with pytest.raises(InvalidInputError, match="lies under .*afile, which is a file"):
+        check_output_file(tmp_path / "afile" / "map.ply")
+    assert check_output_file(tmp_path / "new" / "map.ply") == tmp_path / "new" / "map.ply"

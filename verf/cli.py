@@ -16,7 +16,7 @@ import tyro
 
 from verf.datasets.options import DatasetOptions
 from verf.errors import InvalidInputError, VerfError
-from verf.folders import check_run_folder
+from verf.folders import check_output_file, check_run_folder
 from verf.evaluation import EvaluateConfig
 from verf.evaluation.runner import METHODS, MonitorSet
 from verf.monitors import DisparityConfig, LightConfig, PnPMonitorConfig
@@ -292,7 +292,7 @@ def _map_fit_command():
 
         t_start = time.perf_counter()
         _check_fit_budget(fit.minutes, fit.steps)
-        _check_map_out(out)  # before the fit: a fit that cannot be written is minutes lost
+        check_output_file(out)  # before the fit: a fit that cannot be written is minutes lost
         ds = read_dataset(dataset, data)
         train = ds.train_indices() if held_out else list(range(len(ds.world_from_cam)))
         if representation == "auto":
@@ -414,15 +414,6 @@ def _check_fit_budget(minutes: float | None, steps: int | None) -> None:
         raise InvalidInputError(f"--minutes must be a positive, finite number of minutes, got {minutes}")
     if steps is not None and steps < 1:
         raise InvalidInputError(f"--steps must be at least 1, got {steps}")
-
-
-def _check_map_out(out: Path) -> None:
-    """The map file ``verf map-fit`` will write: not a folder, and not under a file."""
-    if out.is_dir():
-        raise InvalidInputError(f"{out} is a folder: give the map file to write, e.g. {out / 'map.ply'}")
-    existing = next((p for p in out.parents if p.exists()), None)
-    if existing is not None and not existing.is_dir():
-        raise InvalidInputError(f"{out} lies under {existing}, which is a file: give a map path in a folder")
 
 
 def main(argv: list[str] | None = None) -> int:

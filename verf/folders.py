@@ -22,14 +22,33 @@ def is_verf_run(folder: Path) -> bool:
     return (folder / "report.md").is_file() and any((folder / name).is_file() for name in RUN_RESULTS)
 
 
+def _file_above(path: Path) -> Path | None:
+    """The nearest existing parent of ``path`` when it is a file (so nothing can be made under it), else None."""
+    existing = next((p for p in path.parents if p.exists()), None)
+    return existing if existing is not None and not existing.is_dir() else None
+
+
+def check_output_file(out: str | os.PathLike) -> Path:
+    """``out`` as a file to write (a map): InvalidInputError when it is a folder or lies under a file."""
+    out = Path(out)
+    if out.is_dir():
+        raise InvalidInputError(f"{out} is a folder: give the file to write, e.g. {out / 'map.ply'}")
+    above = _file_above(out)
+    if above is not None:
+        raise InvalidInputError(f"{out} lies under {above}, which is a file: give a path in a folder")
+    return out
+
+
 def check_run_folder(out: str | os.PathLike, replace: bool) -> Path:
     """``out`` as a run folder to create (``replace``: or to replace); InvalidInputError that says what to do when it
     is a file, lies under a file, or is a folder whose replacement would lose something other than an earlier run."""
     out = Path(out)
-    existing = next((p for p in (out, *out.parents) if p.exists()), None)
-    if existing is not None and not existing.is_dir():
-        where = "is a file" if existing == out else f"lies under {existing}, which is a file"
-        raise InvalidInputError(f"run folder {out} {where}: give a folder path, e.g. runs/NAME")
+    if out.exists() and not out.is_dir():
+        raise InvalidInputError(f"run folder {out} is a file: give a folder path, e.g. runs/NAME")
+    above = _file_above(out)
+    if above is not None:
+        raise InvalidInputError(f"run folder {out} lies under {above}, which is a file: give a folder path, e.g. "
+                                "runs/NAME")
     here = Path.cwd().resolve()
     if out.is_dir() and (out.resolve() == here or out.resolve() in here.parents):
         raise InvalidInputError(f"run folder {out} is the working folder or one of its parents; a run replaces its "
@@ -44,4 +63,4 @@ def check_run_folder(out: str | os.PathLike, replace: bool) -> Path:
     return out
 
 
-__all__ = ["check_run_folder", "is_verf_run", "RUN_RESULTS"]
+__all__ = ["check_output_file", "check_run_folder", "is_verf_run", "RUN_RESULTS"]
