@@ -279,6 +279,9 @@ def test_monitor_a_profile_from_the_command_line(tmp_path, monkeypatch):
     assert rc == (2 if summary["alert_raised"] else 3 if summary["blind_spans"] else 0)  # its black frames: blind
     records = [json.loads(line) for line in (tmp_path / "out" / "frames.jsonl").read_text().splitlines()]
     assert len(records) == 20
+    # the room-drift bar scores a drift run's jump and dropout; this run has neither, so it gets no such bar
+    assert summary["score"] is not None and summary["bar"] is None
+    assert "room-drift" not in (tmp_path / "out" / "report.md").read_text()
     faulty = {int(k): v for k, v in made["run"].events["faulty"].items()}
     for f, kind in faulty.items():
         if kind == "black":

@@ -57,6 +57,8 @@ def test_drift_run_in_a_pool_matches_one_process(tmp_path, tiny_scene):
     summary = json.loads((tmp_path / "out" / "summary.json").read_text(),
                          parse_constant=lambda c: (_ for _ in ()).throw(ValueError(c)))
     assert summary["score"]["n_bad_spans"] >= 1 and summary["machine"]["cores"] >= 1 and summary["command"] == "test"
+    assert set(summary["bar"]) >= {"alert_within_3_frames_of_crossing", "dropout_reported_blind", "passed"}
+    assert "The issue's bar (room-drift)" in (tmp_path / "out" / "report.md").read_text()
     assert len((tmp_path / "out" / "frames.csv").read_text().splitlines()) == 13
 
 

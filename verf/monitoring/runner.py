@@ -207,7 +207,7 @@ def monitor_to_folder(run: RecordedRun, config: MonitoringConfig, out, workers: 
     from verf.evaluation.provenance import MONITORING, provenance, relative_paths
     from verf.evaluation.report import run_folder
     from verf.monitoring import report as rep
-    from verf.monitoring.scoring import bar_room_drift, run_summary, score_run
+    from verf.monitoring.scoring import bar_room_drift, has_room_drift_phases, run_summary, score_run
 
     t0 = time.perf_counter()
     rt_stats = None
@@ -229,7 +229,7 @@ def monitor_to_folder(run: RecordedRun, config: MonitoringConfig, out, workers: 
                        workers=1 if realtime_budget_s is not None else (workers or os.cpu_count() or 1),
                        realtime=rt_stats, intrinsics=run.intrinsics.to_dict())
         score = score_run(results, run.epsilon, run.events, config.alert.blind_after)
-        bar = bar_room_drift(score) if score is not None and run.events else None
+        bar = bar_room_drift(score) if score is not None and has_room_drift_phases(run.events) else None
         summary["score"], summary["bar"] = score, bar
         rep.write_jsonl(results, tmp / "frames.jsonl")
         rep.write_frames_csv(results, config.methods, tmp / "frames.csv")

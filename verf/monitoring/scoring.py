@@ -129,6 +129,12 @@ def score_run(results: Sequence[FrameResult], epsilon: float, events: dict | Non
     return out
 
 
+def has_room_drift_phases(events: dict | None) -> bool:
+    """Whether a run holds the phases :func:`bar_room_drift` scores: the ``drift`` profile's jump and dropout
+    (the other profiles, and recorded runs, have their own events or none, and no such bar)."""
+    return bool(events) and "jump" in events and "dropout" in events
+
+
 def bar_room_drift(score: dict, max_delay: int = 3, max_clear: int = 3) -> dict:
     """The issue's bar: alert within 3 frames of the crossing, no false alarm before it, cleared within
     3 frames of the relocalisation, and the dropout reported as blind."""
