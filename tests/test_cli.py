@@ -166,3 +166,48 @@ def test_evaluate_bad_paths_fail_clearly_and_leave_no_folder(tmp_path, capsys, a
     err = capsys.readouterr().err
     assert rc == 1 and message in err and "Traceback" not in err
     assert not out.exists() and not list(tmp_path.iterdir())
+
+
+def _distort(image, K, dist):
+    """The photo a lens with OpenCV distortion ``dist`` would take of the pinhole ``image`` (K shared): each distorted
+    pixel samples the pinhole image where cv2.undistortPoints puts it."""
+    import cv2
+    import numpy as np
+
+    u, v = np.meshgrid(np.arange(K.width, dtype=np.float32), np.arange(K.height, dtype=np.float32))
+    at = cv2.undistortPoints(np.stack([u.ravel(), v.ravel()], 1).reshape(-1, 1, 2), K.K, dist, P=K.K)
+    at = at.reshape(K.height, K.width, 2)
+    return cv2.remap(image, at[..., 0], at[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE)
+
+
+def test_check_undistorts_the_photo_with_the_intrinsics_files_distortion(exported, tmp_path, capsys):
+    """An intrinsics.json with OpenCV k1 k2 p1 p2 k3 (as a TUM folder's carries): the photo is undistorted before the
+    check, so a distorted photo at the near pose gets the clean photo's verdicts; ignoring the distortion, the
+    render and the photo disagree radially and nothing verifies."""
+    import numpy as np
+
+    from verf.cli import read_camera
+    from verf.io import read_image, write_image
+
+    d = exported
+    K, none = read_camera(str(d / "intrinsics.json"))
+    assert not np.any(none) and not np.any(read_camera("400,400,250.3,190.1,504,378")[1])
+    dist = np.array([-0.25, 0.08, 0.001, -0.001, 0.0])
+    write_image(tmp_path / "distorted.png", _distort(read_image(d / "sensor_0.png"), K, dist))
+    (tmp_path / "K.json").write_text(json.dumps({**K.to_dict(), **dict(zip(("k1", "k2", "p1", "p2", "k3"), dist))}))
+    np.testing.assert_array_equal(read_camera(str(tmp_path / "K.json"))[1], dist)
+
+    def verdicts(photo, intrinsics):
+        rc = main(["check", str(photo), str(d / "pose_near_0.json"), str(intrinsics), "0.05", str(d / "map.npz"),
+                   "--json"])
+        return rc, json.loads(capsys.readouterr().out)
+
+    rc_clean, clean = verdicts(d / "sensor_0.png", d / "intrinsics.json")
+    rc, got = verdicts(tmp_path / "distorted.png", tmp_path / "K.json")
+    assert rc == rc_clean == 0 and all(v["accepted"] for v in got)
+    for a, b in zip(got, clean):
+        assert a["method"] == b["method"] and abs(a["confidence"] - b["confidence"]) < 0.05
+    (tmp_path / "bad.json").write_text(json.dumps({**K.to_dict(), "k1": "strong"}))
+    assert main(["check", str(tmp_path / "distorted.png"), str(d / "pose_near_0.json"), str(tmp_path / "bad.json"),
+                 "0.05", str(d / "map.npz")]) == 1
+    assert "bad.json: distortion k1 must be a finite number" in capsys.readouterr().err

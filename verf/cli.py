@@ -46,7 +46,7 @@ def check(
     Args:
         image: The sensor image (PNG/JPEG), taken at the unknown true pose.
         pose: The estimate, world_from_cam 4x4 in the OpenCV camera frame: a .json ({"world_from_cam": [[...]]}) or a text file of 16 numbers.
-        intrinsics: A JSON file {fx, fy, cx, cy, width, height} or "fx,fy,cx,cy,width,height" (pixels, OpenCV centres).
+        intrinsics: A JSON file {fx, fy, cx, cy, width, height}, optionally with OpenCV distortion k1 k2 p1 p2 k3 (the photo is then undistorted onto the pinhole camera with the same K before the check), or "fx,fy,cx,cy,width,height" (pixels, OpenCV centres; no distortion).
         epsilon: Position tolerance, in the map's units.
         map: The scene map: a .npz mesh map (from `verf scene-export`), a .pt learned map (from `verf map-fit`), a 3D Gaussian Splatting .ply (INRIA format) or .splat, or builtin:NAME.
         method: Which monitor(s) decide: verf-fused-safe (the default) runs verf-light and verf-pnp and accepts only when both verified and are confident the error is below epsilon (a call too close to make is a reject, and says so); verf-fused combines the two at the paper's 0.5 cut-off; all is verf-light, verf-pnp and disparity, each deciding.
@@ -56,7 +56,8 @@ def check(
         json_output: Print the verdicts as JSON instead of text.
         rerun: Also write a Rerun recording (.rrd) of the check: the photo, the render at the estimate, the consistent matches, the verdicts, and the estimate and VERF-PnP's corrected pose beside the map as a point cloud. Open it with `rerun FILE.rrd`.
     """
-    from verf.io import load_map, read_image, read_intrinsics, read_pose
+    from verf.datasets.transforms_json import undistort
+    from verf.io import load_map, read_image, read_pose
     from verf.monitors.base import strict_jsonable
 
     methods = {"all": METHODS, "verf-fused": ("verf-light", "verf-pnp", "verf-fused"),
@@ -66,8 +67,8 @@ def check(
 
         require_rerun()  # before the work: rerun-sdk is an optional import
     monitors = MonitorSet(light=light, pnp=pnp, disparity=disparity, methods=methods).build()
-    intr = read_intrinsics(intrinsics)
-    img = read_image(image)
+    intr, distortion = read_camera(intrinsics)
+    img = undistort(read_image(image), intr, distortion)
     T = read_pose(str(pose))
     scene_map = load_map(map)
     by_method = monitors.verdicts(img, T, intr, epsilon, scene_map)
@@ -404,6 +405,21 @@ def _format_warning(message, category, filename, lineno, line=None) -> str:
     if _PACKAGE in Path(filename).resolve().parents:
         return f"verf: warning: {message}\n"
     return _PYTHON_FORMAT(message, category, filename, lineno, line)
+
+
+def read_camera(spec: str):
+    """(pinhole Intrinsics, OpenCV distortion (5,): k1 k2 p1 p2 k3) of a command's INTRINSICS: a JSON file, whose
+    distortion keys (as in a TUM RGB-D folder's intrinsics.json) are read, not ignored, or the six numbers
+    'fx,fy,cx,cy,width,height', which have none."""
+    import numpy as np
+
+    from verf.datasets.tum_rgbd import read_intrinsics as read_camera_file
+    from verf.io import read_intrinsics
+
+    if Path(spec).is_file():
+        intr, distortion, _depth_scale = read_camera_file(Path(spec))
+        return intr, distortion
+    return read_intrinsics(spec), np.zeros(5)
 
 
 def _check_fit_budget(minutes: float | None, steps: int | None) -> None:

@@ -231,3 +231,22 @@ def test_image_encodings():
     with pytest.raises(InvalidImageError, match="truncated"):
         decode_image_msg(Image(header=h, height=4, width=3, encoding="rgb8", is_bigendian=0, step=9,
                                data=np.zeros(10, np.uint8)), "sensor_msgs/msg/Image")
+
+
+def test_bag_frames_undistorted_with_the_intrinsics_given(tmp_path, recording):
+    """--intrinsics with OpenCV distortion in place of the bag's CameraInfo: the bag's raw frames are undistorted onto
+    the pinhole camera, one at a time; without distortion they are the decoded frames as they are."""
+    from verf.datasets.transforms_json import undistort
+    from verf.monitoring.recorded import bag_run
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    bag = tmp_path / "run_ros2"
+    write_ros2(bag, _messages(ts, recording, "Image", "PoseStamped"), "sqlite3")
+    K = recording["scene"].intrinsics
+    dist = np.array([-0.2, 0.05, 0.0, 0.001, 0.0])
+    raw = recording["images"][2].astype(np.float32) / 255.0
+    run = bag_run(bag, K, EPS, "builtin:tiny", 0.02, distortion=dist)
+    got = run.images.load(2)
+    np.testing.assert_array_equal(got, undistort(raw, K, dist))
+    assert np.abs(got - raw).max() > 0.1  # the undistortion moved the picture
+    np.testing.assert_array_equal(bag_run(bag, K, EPS, "builtin:tiny", 0.02).images.load(2), raw)

@@ -125,3 +125,33 @@ def test_image_folder_names(tmp_path):
 def test_cli_errors(tmp_path, capsys, argv, match):
     assert main(["monitor", str(tmp_path / "out"), *argv]) == 1
     assert match in capsys.readouterr().err
+
+
+def test_image_folder_with_a_distorted_camera(tmp_path, tiny_scene):
+    """--intrinsics with OpenCV distortion: each frame is undistorted before its check, so photos taken through the
+    lens get the decisions the pinhole photos get (true pose accepted, 4 epsilon off rejected)."""
+    import cv2
+
+    scene = tiny_scene
+    K = scene.intrinsics
+    dist = np.array([-0.25, 0.08, 0.001, -0.001, 0.0])
+    u, v = np.meshgrid(np.arange(K.width, dtype=np.float32), np.arange(K.height, dtype=np.float32))
+    at = cv2.undistortPoints(np.stack([u.ravel(), v.ravel()], 1).reshape(-1, 1, 2), K.K, dist, P=K.K)
+    at = at.reshape(K.height, K.width, 2)
+    rng = np.random.default_rng(2)
+    folder = tmp_path / "images"
+    folder.mkdir()
+    times = 100.0 + np.arange(3)
+    for i in range(3):
+        pinhole = scene.sensor_image(scene.views[i], rng)
+        write_image(folder / f"{times[i]:.6f}.png",
+                    cv2.remap(pinhole, at[..., 0], at[..., 1], cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE))
+    est = scene.views[:3].copy()
+    est[1, 0, 3] += 4 * scene.epsilon
+    write_tum(tmp_path / "est.txt", times, est)
+    (tmp_path / "K.json").write_text(json.dumps({**K.to_dict(), **dict(zip(("k1", "k2", "p1", "p2", "k3"), dist))}))
+    rc = main(["monitor", str(tmp_path / "out"), "--images", str(folder), "--trajectory", str(tmp_path / "est.txt"),
+               "--intrinsics", str(tmp_path / "K.json"), "--map", "builtin:tiny", "--epsilon", str(scene.epsilon),
+               "--workers", "1", "--k", "1", "--n", "1"])
+    frames = [json.loads(x) for x in (tmp_path / "out" / "frames.jsonl").read_text().splitlines()]
+    assert [f["decision"] for f in frames] == ["accept", "reject", "accept"] and rc == 2

@@ -91,7 +91,7 @@ def monitor(
         image_topic: With --bag: the sensor_msgs/Image or CompressedImage topic (found by type when there is one).
         pose_topic: With --bag: the estimate's topic (found by type when there is one).
         camera_info_topic: With --bag: the sensor_msgs/CameraInfo topic (found by type when there is one).
-        intrinsics: A JSON file {fx, fy, cx, cy, width, height} or 'fx,fy,cx,cy,width,height'; required with --images, overrides the bag's CameraInfo; not taken with --dataset (its own camera is used).
+        intrinsics: A JSON file {fx, fy, cx, cy, width, height}, optionally with OpenCV distortion k1 k2 p1 p2 k3 (each frame is then undistorted onto the pinhole camera with the same K), or 'fx,fy,cx,cy,width,height'; required with --images, overrides the bag's CameraInfo; not taken with --dataset (its own camera is used).
         map: The scene map: a .npz mesh map (from `verf scene-export`), a .pt learned map (from `verf map-fit`), a 3D Gaussian Splatting .ply (INRIA format, from `verf map-fit` or your own training) or .splat, or builtin:NAME. Required with --images, --dataset and --bag.
         epsilon: Position tolerance in the map's units. Required with --images, --dataset and --bag.
         ground_truth: Optional TUM file of the true poses (same frame as the estimate), for scoring; with --dataset it replaces the dataset's poses as the truth.
@@ -152,14 +152,14 @@ def monitor(
         print(f"building the built-in run {scene} ...", file=sys.stderr)
         run = make_drift_run(scene, seed=seed, n_frames=frames)
     else:
-        from verf.io import read_intrinsics
+        from verf.cli import read_camera
         from verf.monitors.base import check_epsilon
 
         if map is None or epsilon is None:
             raise InvalidInputError("--images, --dataset and --bag need --map and --epsilon")
         _check_map_spec(map)  # before the run is read, which can take minutes; the workers load the map
         eps = check_epsilon(epsilon)
-        intr = read_intrinsics(intrinsics) if intrinsics else None
+        intr, distortion = read_camera(intrinsics) if intrinsics else (None, None)
         if dataset is not None:
             from verf.monitoring.recorded import dataset_run
 
@@ -174,11 +174,12 @@ def monitor(
 
             if trajectory is None or intr is None:
                 raise InvalidInputError("--images needs --trajectory (a TUM file) and --intrinsics")
-            run = folder_run(images, trajectory, intr, eps, map, tolerance, ground_truth, body)
+            run = folder_run(images, trajectory, intr, eps, map, tolerance, ground_truth, body, distortion)
         else:
             from verf.monitoring.recorded import bag_run
 
-            run = bag_run(bag, intr, eps, map, tolerance, ground_truth, body, image_topic, pose_topic, camera_info_topic)
+            run = bag_run(bag, intr, eps, map, tolerance, ground_truth, body, image_topic, pose_topic, camera_info_topic,
+                          distortion)
     summary = monitor_to_folder(run, config, out, workers=workers, command=_command_line(), overwrite=overwrite,
                                 realtime_budget_s=budget_ms / 1000.0 if realtime else None, max_queue=max_queue,
                                 speed=speed, rerun=rerun)

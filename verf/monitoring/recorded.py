@@ -54,6 +54,26 @@ class ArrayImages:
         return im.astype(np.float32) / 255.0
 
 
+class UndistortedImages:
+    """Another source's frames resampled onto the pinhole camera with the same K (OpenCV distortion k1 k2 p1 p2 k3,
+    as ``verf.datasets.transforms_json.undistort`` does for the dataset readers), one frame at a time."""
+
+    def __init__(self, images, intrinsics: Intrinsics, distortion: np.ndarray):
+        self.images, self.intrinsics, self.distortion = images, intrinsics, np.asarray(distortion, np.float64)
+
+    def __len__(self) -> int:
+        return len(self.images)
+
+    def load(self, i: int) -> np.ndarray:
+        from verf.datasets.transforms_json import undistort
+
+        return undistort(self.images.load(i), self.intrinsics, self.distortion)
+
+
+def _undistorted(images, intrinsics: Intrinsics, distortion: np.ndarray | None):
+    return UndistortedImages(images, intrinsics, distortion) if distortion is not None and np.any(distortion) else images
+
+
 @dataclass
 class RecordedRun:
     """Everything `verf monitor` needs, in verf's conventions (world_from_cam, OpenCV camera frame)."""
@@ -166,17 +186,22 @@ def image_folder_times(folder: Path) -> tuple[np.ndarray, list[Path]]:
 
 
 def folder_run(images: Path, trajectory: Path, intrinsics: Intrinsics, epsilon: float, map_spec: str,
-               tolerance: float, ground_truth: Path | None = None, cam_from_body: np.ndarray | None = None) -> RecordedRun:
-    """An image folder + a TUM trajectory (+ optional TUM ground truth)."""
+               tolerance: float, ground_truth: Path | None = None, cam_from_body: np.ndarray | None = None,
+               distortion: np.ndarray | None = None) -> RecordedRun:
+    """An image folder + a TUM trajectory (+ optional TUM ground truth); ``distortion`` (OpenCV k1 k2 p1 p2 k3 of
+    ``intrinsics``): each frame is undistorted onto the pinhole camera with the same K."""
     times, paths = image_folder_times(Path(images))
-    return _assemble(f"{Path(images).name}", times, PathImages(paths), read_tum(trajectory), intrinsics, epsilon, map_spec,
+    frames = _undistorted(PathImages(paths), intrinsics, distortion)
+    return _assemble(f"{Path(images).name}", times, frames, read_tum(trajectory), intrinsics, epsilon, map_spec,
                      tolerance, ground_truth, cam_from_body, f"images {images}, trajectory {trajectory}")
 
 
 def bag_run(bag: Path, intrinsics: Intrinsics | None, epsilon: float, map_spec: str, tolerance: float,
             ground_truth: Path | None = None, cam_from_body: np.ndarray | None = None, image_topic: str | None = None,
-            pose_topic: str | None = None, camera_info_topic: str | None = None) -> RecordedRun:
-    """A ROS 1 / ROS 2 bag or an MCAP file (+ optional TUM ground truth)."""
+            pose_topic: str | None = None, camera_info_topic: str | None = None,
+            distortion: np.ndarray | None = None) -> RecordedRun:
+    """A ROS 1 / ROS 2 bag or an MCAP file (+ optional TUM ground truth); ``distortion`` (OpenCV k1 k2 p1 p2 k3 of
+    ``intrinsics``, given in place of the bag's CameraInfo): each frame is undistorted onto its pinhole camera."""
     from verf.monitoring.rosbag import read_bag
 
     b = read_bag(bag, image_topic, pose_topic, camera_info_topic)
@@ -186,7 +211,8 @@ def bag_run(bag: Path, intrinsics: Intrinsics | None, epsilon: float, map_spec: 
     h, w = b.images[0].shape[:2]
     if (h, w) != intr.shape:
         raise InvalidInputError(f"the bag's images are {w}x{h} but the intrinsics are for {intr.width}x{intr.height}")
-    run = _assemble(Path(bag).name, b.image_times, ArrayImages(b.images), Trajectory(b.pose_times, b.world_from_cam),
+    frames = _undistorted(ArrayImages(b.images), intr, distortion if intrinsics is not None else None)
+    run = _assemble(Path(bag).name, b.image_times, frames, Trajectory(b.pose_times, b.world_from_cam),
                     intr, epsilon, map_spec, tolerance, ground_truth, cam_from_body,
                     f"bag {bag} (image {b.topics['image']}, pose {b.topics['pose']}, camera info {b.topics['camera_info']})")
     run.notes.extend(b.notes)
