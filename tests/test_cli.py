@@ -211,3 +211,9 @@ def test_check_undistorts_the_photo_with_the_intrinsics_files_distortion(exporte
     assert main(["check", str(tmp_path / "distorted.png"), str(d / "pose_near_0.json"), str(tmp_path / "bad.json"),
                  "0.05", str(d / "map.npz")]) == 1
     assert "bad.json: distortion k1 must be a finite number" in capsys.readouterr().err
+
+
+def test_map_check_with_its_two_arguments_swapped_says_so(exported, capsys):
+    d = exported
+    assert main(["map-check", str(d), str(d / "map.npz")]) == 1
+    assert f"the map comes first, `verf map-check {d / 'map.npz'} {d}`" in capsys.readouterr().err

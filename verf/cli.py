@@ -294,12 +294,15 @@ def _map_fit_command():
         t_start = time.perf_counter()
         _check_fit_budget(fit.minutes, fit.steps)
         check_output_file(out)  # before the fit: a fit that cannot be written is minutes lost
+        if representation != "auto":
+            _check_map_suffix(out, representation)  # before the dataset is read, which can take minutes
         ds = read_dataset(dataset, data)
         train = ds.train_indices() if held_out else list(range(len(ds.world_from_cam)))
         if representation == "auto":
             representation, why = ("rgbd-fusion", "the dataset has depth images") if ds.depths is not None \
                 else choose_representation(ds, train)
             print(f"representation: {representation} ({why})", file=sys.stderr)
+            _check_map_suffix(out, representation, why)
         if representation == "rgbd-fusion":
             from verf.maps.rgbd_fusion import fuse_rgbd
 
@@ -308,8 +311,6 @@ def _map_fit_command():
             total = min(rgbd.map_fit_minutes, fit.minutes or math.inf) - (time.perf_counter() - t_start) / 60.0
             fuse_rgbd(ds, rgbd, out, train_indices=train, total_minutes=total)
         elif representation == "gaussians":
-            if out.suffix.lower() != ".ply":
-                print(f"verf: note: {out} gets an INRIA 3DGS .ply (verf reads it by its content)", file=sys.stderr)
             fit_gaussians(ds, dataclasses.replace(gaussians, minutes=fit.minutes, steps=fit.steps), out,
                           train_indices=train, progress=True, resume=resume)
         else:
@@ -331,7 +332,7 @@ _MAP_FIT_DOC = """Fit a learned map (a multiplane image, or 3D Gaussians) to pos
 
     Args:
         dataset: An LLFF scene folder, a NeX scene folder, a COLMAP model, a TUM RGB-D folder, or a transforms.json (or its folder).
-        out: The map file to write (.pt for an MPI, .ply for Gaussians); written atomically, so an interrupt leaves the last checkpoint.
+        out: The map file to write: .pt for an MPI, .ply for Gaussians (another ending is refused before the fit); written atomically, so an interrupt leaves the last checkpoint.
         fit: How the MPI is built and fitted; --minutes and --steps are the budget of any representation (rgbd-fusion: --minutes and --rgbd.map-fit-minutes, default 10, the smaller, bound the whole run, loading, fusion, refinement and the closing map-check, and --steps the refinement's steps).
         representation: mpi (forward-facing captures), gaussians (an INRIA 3DGS .ply, fitted on the CPU), rgbd-fusion (an INRIA 3DGS .ply fused from an RGB-D run's depth and poses, colours fitted to the photos, then refined against them; minutes on the CPU), or auto: rgbd-fusion when the dataset has depth images, else chosen from the capture's geometry (MPI when the cameras' optical axes lie within 30 deg of their mean and the dataset has near/far bounds), saying which and why.
         gaussians: How the 3D Gaussians are initialised and fitted (with --representation gaussians).
@@ -373,7 +374,12 @@ def map_check(
         data: How the dataset is read (as `verf map-fit --data.*` read it).
     """
     from verf.evaluation.map_check import check_map
+    from verf.maps import MAP_FORMATS
 
+    map_suffixes = {sfx for f in MAP_FORMATS for sfx in f.suffixes}
+    if Path(map).is_dir() and Path(dataset).suffix.lower() in map_suffixes and Path(dataset).is_file():
+        raise InvalidInputError(f"{map} is a folder and {dataset} a map file: the map comes first, "
+                                f"`verf map-check {dataset} {map}`")
     result = check_map(map, dataset, out, epsilon, max_side=max_side, max_views=max_views, options=data)
     for q in result["per_view"]:
         print(f"view {q['view']}: PSNR {q['psnr']:.2f} dB, SSIM {q['ssim']:.3f}")
@@ -420,6 +426,24 @@ def read_camera(spec: str):
         intr, distortion, _depth_scale = read_camera_file(Path(spec))
         return intr, distortion
     return read_intrinsics(spec), np.zeros(5)
+
+
+MAP_SUFFIXES = {"mpi": (".pt", ".pth"), "gaussians": (".ply",), "rgbd-fusion": (".ply",)}
+"""The file name endings of what each representation writes: an MPI is a torch file, Gaussians an INRIA 3DGS .ply
+(which splat viewers and GPU tools open by its name)."""
+
+
+def _check_map_suffix(out: Path, representation: str, why: str | None = None) -> None:
+    """Refuse a map path whose ending says another format: an MPI written as map.ply is not a PLY to any other tool."""
+    suffixes = MAP_SUFFIXES[representation]
+    if out.suffix.lower() in suffixes:
+        return
+    chosen = f"auto chose {representation} ({why})" if why else f"--representation {representation}"
+    other = ("; for Gaussians in a .ply, give --representation gaussians" if representation == "mpi"
+             else "; for an MPI, give --representation mpi and a .pt path" if out.suffix.lower() in MAP_SUFFIXES["mpi"]
+             else "")
+    raise InvalidInputError(f"{out}: {chosen} writes a {' or '.join(suffixes)} file; name OUT "
+                            f"{out.with_suffix(suffixes[0]).name}{other}")
 
 
 def _check_fit_budget(minutes: float | None, steps: int | None) -> None:

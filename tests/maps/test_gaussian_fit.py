@@ -155,6 +155,15 @@ def test_map_fit_command_fits_gaussians_when_auto_sees_a_capture_that_is_not_for
     err = capsys.readouterr().err
     assert rc == 0 and "representation: gaussians" in err
     assert load_fit_info(out)["steps"] == 12 and len(load_map(str(out))) == 300
+    # a path whose ending names another format is refused before the fit: auto's choice, then an explicit one
+    # (before the dataset is read), and nothing is written
+    for argv, said in ((["map-fit", str(tmp_path), str(tmp_path / "m.pt"), "--steps", "1"],
+                        "m.pt: auto chose gaussians (" ),
+                       (["map-fit", str(tmp_path / "no-such"), str(tmp_path / "m.ply"), "--representation", "mpi"],
+                        "m.ply: --representation mpi writes a .pt or .pth file; name OUT m.pt; for Gaussians")):
+        assert main(argv) == 1
+        assert said in capsys.readouterr().err
+    assert not (tmp_path / "m.pt").exists() and not (tmp_path / "m.ply").exists()
 
 
 def _cuda() -> bool:
