@@ -669,6 +669,33 @@ README_START = "<!-- RESULTS TABLE: written by benchmarks/summarise.py from benc
 README_END = "<!-- END RESULTS TABLE -->"
 
 
+def _eps(x) -> str:
+    return "-" if x is None else f"{x:.2f}"
+
+
+def pnp_refine_section() -> list[str]:
+    """benchmarks/pnp_refine.py: VERF-PnP's offset measured again from its corrected pose near epsilon (a probe)."""
+    r = load("pnp_refine.json")
+    if r is None:
+        return []
+    out = ["## Probe: VERF-PnP measured a second time, from its corrected pose", "", f"Command: `{r['command']}`  ",
+           f"Machine: {machine_line(r['machine'])}; wall time {r['wall_s'] / 60:.0f} min  ", f"What: {r['what']}.", ""]
+    rows = []
+    for src, e in r["sources"].items():
+        for var, v in e["variants"].items():
+            near = v["offset_over_truth_median_0.8_1.2_eps"]
+            ratio = "-" if near["pass 1"] is None else f"{near['pass 1']:.3f} -> {near['pass 2']:.3f}"
+            for rule, cell in ((k, v[k]) for k in v if isinstance(v.get(k), dict) and "mcnemar" in v[k]):
+                a, b = cell["pass 1"], cell["pass 2"]
+                rows.append([src, var, rule, f"{pct(a['accuracy'])} -> {pct(b['accuracy'])}",
+                             f"{a['false_accepts']} -> {b['false_accepts']} of {a['over_epsilon']}",
+                             f"{_eps(a['worst_accepted'])} -> {_eps(b['worst_accepted'])}",
+                             f"{cell['mcnemar']['p_value']:.3f}", f"{v['pass_2_ran']} of {v['tests']}", ratio])
+    out += table(["source", "variant", "rule", "accuracy, pass 1 -> 2", "false accepts", "worst accepted (epsilon)",
+                  "McNemar p", "pass 2 ran", "offset / truth near epsilon"], rows) + [""]
+    return out
+
+
 def speed_sections() -> list[str]:
     """The time of a whole check against one DIS flow (check_time.json), and the A/B of each speed lever."""
     out = []
@@ -802,6 +829,7 @@ def main() -> None:
            "that produced its file and the machine it ran on.", ""]
     out += provenance_section()
     out += map_reliability_sections()
+    out += pnp_refine_section()
     out += speed_sections()
     out += map_fit_sections()
     for scene in ("room", "room-far", "terrain"):
