@@ -96,3 +96,47 @@ def test_an_output_file_under_a_file_is_refused(tmp_path):
     with pytest.raises(InvalidInputError, match="lies under .*afile, which is a file"):
         check_output_file(tmp_path / "afile" / "map.ply")
     assert check_output_file(tmp_path / "new" / "map.ply") == tmp_path / "new" / "map.ply"
+
+
+def test_an_earlier_run_with_the_users_own_files_in_it_is_not_replaced(tmp_path):
+    """--overwrite deletes only what runs write: a note of the user's, or a run's own input, in the folder stops it."""
+    run = _run_folder(tmp_path / "run", "summary.json")
+    for name in ("frames.jsonl", "frames.csv", "timeline.png", "results_translation.csv", "run.rrd"):
+        (run / name).write_text("verf wrote this")
+    (run / "figures").mkdir()
+    check_run_folder(run, replace=True)  # only what runs write: replaced
+    (run / "notes.txt").write_text("mine")
+    with pytest.raises(InvalidInputError, match=r"also holds notes.txt, which no run writes"):
+        check_run_folder(run, replace=True)
+    (run / "notes.txt").unlink()
+    (run / "imgs").mkdir()
+    with pytest.raises(InvalidInputError, match=r"imgs is an input of this run and lies in its run folder"):
+        check_run_folder(run, replace=True, inputs=(run / "imgs", None))
+    with pytest.raises(InvalidInputError, match="is an input of this run"):  # named like a run's file, still an input
+        check_run_folder(run, replace=True, inputs=(run / "frames.csv",))
+
+
+def test_monitor_refuses_before_any_work(tmp_path, capsys):
+    """--overwrite of a folder holding the run's own inputs, a --rerun path that is not a recording, options a
+    built-in --scene does not take, a real-time budget that is not positive: each one line, nothing written."""
+    run = _run_folder(tmp_path / "m1", "summary.json")
+    (run / "est.txt").write_text("0 0 0 0 0 0 0 1\n")
+    (tmp_path / "gt.txt").write_text("0 0 0 0 0 0 0 1\n")
+    base = ["--images", str(tmp_path), "--intrinsics", "400,400,250,190,504,378", "--map", "builtin:tiny",
+            "--epsilon", "0.05"]
+    cases = [
+        (["monitor", str(run), *base, "--trajectory", str(run / "est.txt"), "--overwrite"], "is an input of this run"),
+        (["monitor", str(tmp_path / "r"), *base, "--trajectory", str(tmp_path / "gt.txt"), "--rerun",
+          str(tmp_path / "gt.txt")], "a Rerun recording ends in .rrd"),
+        (["monitor", str(tmp_path / "r"), "--scene", "room-drift", "--epsilon", "9", "--map", "x.pt"],
+         "drop --map, --epsilon"),
+        (["monitor", str(tmp_path / "r"), *base, "--trajectory", str(tmp_path / "gt.txt"), "--realtime",
+          "--budget-ms", "-5"], "--budget-ms must be a positive number of milliseconds, got -5"),
+    ]
+    for argv, said in cases:
+        assert main(argv) == 1
+        assert said in capsys.readouterr().err
+    assert (run / "est.txt").is_file() and (tmp_path / "gt.txt").read_text().startswith("0 0")
+    assert not (tmp_path / "r").exists()
+    assert main(["check", "a.png", "p.json", "1,1,1,1,8,8", "0.05", "builtin:tiny", "--rerun", str(tmp_path)]) == 1
+    assert "is a folder: give the recording's file" in capsys.readouterr().err

@@ -49,7 +49,7 @@ def check(
         intrinsics: A JSON file {fx, fy, cx, cy, width, height}, optionally with OpenCV distortion k1 k2 p1 p2 k3 (the photo is then undistorted onto the pinhole camera with the same K before the check), or "fx,fy,cx,cy,width,height" (pixels, OpenCV centres; no distortion).
         epsilon: Position tolerance, in the map's units.
         map: The scene map: a .npz mesh map (from `verf scene-export`), a .pt learned map (from `verf map-fit`), a 3D Gaussian Splatting .ply (INRIA format) or .splat, or builtin:NAME.
-        method: Which monitor(s) decide: verf-fused-safe (the default) runs verf-light and verf-pnp and accepts only when both verified and are confident the error is below epsilon (a call too close to make is a reject, and says so); verf-fused combines the two at the paper's 0.5 cut-off; all is verf-light, verf-pnp and disparity, each deciding.
+        method: Which monitor(s) decide: verf-fused-safe (the default) runs verf-light and verf-pnp and accepts only when verf-pnp verified and is confident the error is below epsilon, verf-light (if it could verify) agrees, and the fused probability clears its threshold (a call too close to make is a reject, and says so); verf-fused combines the two at the paper's 0.5 cut-off; all is verf-light, verf-pnp and disparity, each deciding.
         light: VERF-Light.
         pnp: VERF-PnP.
         disparity: Disparity Check.
@@ -63,8 +63,10 @@ def check(
     methods = {"all": METHODS, "verf-fused": ("verf-light", "verf-pnp", "verf-fused"),
                "verf-fused-safe": ("verf-light", "verf-pnp", "verf-fused-safe")}.get(method, (method,))
     if rerun is not None:
+        from verf.folders import check_recording_path
         from verf.monitoring.rerun_log import require_rerun
 
+        check_recording_path(rerun)
         require_rerun()  # before the work: rerun-sdk is an optional import
     monitors = MonitorSet(light=light, pnp=pnp, disparity=disparity, methods=methods).build()
     intr, distortion = read_camera(intrinsics)

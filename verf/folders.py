@@ -15,6 +15,15 @@ from verf.errors import InvalidInputError
 
 RUN_RESULTS = ("results.json", "summary.json")
 """Beside report.md, one of these marks a folder verf wrote."""
+RUN_FILES = ("report.md", "results.json", "summary.json", "results.csv", "results_*.csv", "figures", "altitude.png",
+             "frames.jsonl", "frames.csv", "timeline.png", "*.rrd")
+"""Everything a verf run writes at its folder's top (``verf evaluate``, ``demo``, ``altitude``, ``monitor``, and a
+Rerun recording kept with the run): replacing a run deletes only these, so a folder holding anything else is refused."""
+
+
+def _foreign(folder: Path) -> list[str]:
+    """The names at ``folder``'s top that no verf run writes."""
+    return sorted(p.name for p in folder.iterdir() if not any(p.match(pattern) for pattern in RUN_FILES))
 
 
 def is_verf_run(folder: Path) -> bool:
@@ -39,10 +48,30 @@ def check_output_file(out: str | os.PathLike) -> Path:
     return out
 
 
-def check_run_folder(out: str | os.PathLike, replace: bool) -> Path:
+def check_recording_path(path: str | os.PathLike) -> Path:
+    """``--rerun PATH``: a Rerun recording to write, which must end in .rrd (so no input of the command, and no file of
+    another kind, is overwritten), and be a file path, not a folder."""
+    path = Path(path)
+    if path.is_dir():
+        raise InvalidInputError(f"--rerun {path} is a folder: give the recording's file, e.g. {path / 'run.rrd'}")
+    if path.suffix.lower() != ".rrd":
+        raise InvalidInputError(f"--rerun {path}: a Rerun recording ends in .rrd (an existing .rrd is replaced; "
+                                f"nothing else is), e.g. {path.with_suffix('.rrd').name}")
+    above = _file_above(path)
+    if above is not None:
+        raise InvalidInputError(f"--rerun {path} lies under {above}, which is a file: give a path in a folder")
+    return path
+
+
+def check_run_folder(out: str | os.PathLike, replace: bool, inputs: tuple = ()) -> Path:
     """``out`` as a run folder to create (``replace``: or to replace); InvalidInputError that says what to do when it
-    is a file, lies under a file, or is a folder whose replacement would lose something other than an earlier run."""
+    is a file, lies under a file, or is a folder whose replacement would lose something other than an earlier run:
+    files that no run writes, or one of the command's ``inputs`` (paths; None entries are skipped)."""
     out = Path(out)
+    for path in (Path(p) for p in inputs if p is not None):
+        if out.resolve() == path.resolve() or out.resolve() in path.resolve().parents:
+            raise InvalidInputError(f"{path} is an input of this run and lies in its run folder {out}, which the run "
+                                    "writes as a whole: move the input out, or give another run folder")
     if out.exists() and not out.is_dir():
         raise InvalidInputError(f"run folder {out} is a file: give a folder path, e.g. runs/NAME")
     above = _file_above(out)
@@ -60,7 +89,12 @@ def check_run_folder(out: str | os.PathLike, replace: bool) -> Path:
         raise InvalidInputError(f"run folder {out} holds files that are not a verf run (no report.md with "
                                 f"{' or '.join(RUN_RESULTS)}), and replacing it would delete them: give a new folder, "
                                 "or empty this one yourself")
+    foreign = _foreign(out)
+    if foreign:
+        shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
+        raise InvalidInputError(f"run folder {out} is an earlier verf run but also holds {shown}, which no run "
+                                "writes; replacing it would delete them: move them out, or give a new folder")
     return out
 
 
-__all__ = ["check_output_file", "check_run_folder", "is_verf_run", "RUN_RESULTS"]
+__all__ = ["check_output_file", "check_recording_path", "check_run_folder", "is_verf_run", "RUN_FILES", "RUN_RESULTS"]

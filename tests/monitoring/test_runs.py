@@ -155,3 +155,31 @@ def test_image_folder_with_a_distorted_camera(tmp_path, tiny_scene):
                "--workers", "1", "--k", "1", "--n", "1"])
     frames = [json.loads(x) for x in (tmp_path / "out" / "frames.jsonl").read_text().splitlines()]
     assert [f["decision"] for f in frames] == ["accept", "reject", "accept"] and rc == 2
+
+
+def test_a_corrupt_or_odd_sized_frame_is_cannot_verify_and_the_run_goes_on(tmp_path, tiny_scene):
+    """A faulty camera's file (truncated, or another size) fails its own frame, named, not the whole run, in the
+    pool and in the real-time replay."""
+    scene = tiny_scene
+    rng = np.random.default_rng(4)
+    folder = tmp_path / "images"
+    folder.mkdir()
+    times = 50.0 + np.arange(4)
+    for i in (0, 3):
+        write_image(folder / f"{times[i]:.6f}.png", scene.sensor_image(scene.views[i], rng))
+    (folder / f"{times[1]:.6f}.png").write_bytes(b"\x89PNG\r\n\x1a\n truncated")
+    write_image(folder / f"{times[2]:.6f}.png", np.zeros((40, 30, 3), np.float32))
+    write_tum(tmp_path / "est.txt", times, scene.views[:4])
+    (tmp_path / "K.json").write_text(json.dumps(scene.intrinsics.to_dict()))
+    args = ["--images", str(folder), "--trajectory", str(tmp_path / "est.txt"), "--intrinsics", str(tmp_path / "K.json"),
+            "--map", "builtin:tiny", "--epsilon", str(scene.epsilon), "--workers", "1"]
+    rc = main(["monitor", str(tmp_path / "out"), *args])
+    frames = [json.loads(x) for x in (tmp_path / "out" / "frames.jsonl").read_text().splitlines()]
+    assert [f["decision"] for f in frames] == ["accept", "cannot-verify", "cannot-verify", "accept"]
+    assert f"{times[1]:.6f}.png: cannot decode image" in frames[1]["reason"]
+    assert f"{times[2]:.6f}.png" in frames[2]["reason"] and "30x40" in frames[2]["reason"]
+    assert rc == 3  # two frames in a row that cannot be checked: blind
+    rc = main(["monitor", str(tmp_path / "rt"), *args, "--realtime", "--budget-ms", "60000", "--speed", "20"])
+    frames = [json.loads(x) for x in (tmp_path / "rt" / "frames.jsonl").read_text().splitlines()]
+    assert [f["status"] for f in frames] == ["checked", "skipped", "skipped", "checked"]
+    assert "the frame cannot be used" in frames[1]["reason"] and "30x40" in frames[2]["reason"]

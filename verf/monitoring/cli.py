@@ -13,7 +13,7 @@ import tyro
 
 from verf.datasets.options import DatasetOptions
 from verf.errors import InvalidInputError
-from verf.folders import check_run_folder
+from verf.folders import check_recording_path, check_run_folder
 
 
 def _read_matrix(spec: str):
@@ -24,6 +24,14 @@ def _read_matrix(spec: str):
     from verf.poses import check_pose
 
     if Path(spec).is_file():
+        import json
+
+        try:
+            obj = json.loads(Path(spec).read_text())
+        except (OSError, UnicodeDecodeError, ValueError):
+            obj = None
+        if isinstance(obj, dict) and "cam_from_body" in obj:
+            return check_pose(obj["cam_from_body"], f"cam_from_body in {spec}")
         return read_pose(spec)
     try:
         vals = [float(x) for x in spec.replace(",", " ").split()]
@@ -95,10 +103,10 @@ def monitor(
         map: The scene map: a .npz mesh map (from `verf scene-export`), a .pt learned map (from `verf map-fit`), a 3D Gaussian Splatting .ply (INRIA format, from `verf map-fit` or your own training) or .splat, or builtin:NAME. Required with --images, --dataset and --bag.
         epsilon: Position tolerance in the map's units. Required with --images, --dataset and --bag.
         ground_truth: Optional TUM file of the true poses (same frame as the estimate), for scoring; with --dataset it replaces the dataset's poses as the truth.
-        cam_from_body: Optional 4x4 (a file, or 16 numbers row-major) when the estimate and truth are body poses: world_from_cam = world_from_body @ inv(cam_from_body) (with --dataset: applied to the estimate and --ground-truth, not to the dataset's own camera poses).
+        cam_from_body: Optional 4x4 (a file: JSON {"cam_from_body": [[...]]} or 16 numbers; or 16 numbers row-major) when the estimate and truth are body poses: world_from_cam = world_from_body @ inv(cam_from_body) (with --dataset: applied to the estimate and --ground-truth, not to the dataset's own camera poses).
         tolerance: Most seconds between an image and the pose paired with it; an image without one is reported as 'no-estimate'.
         methods: Monitors run on every frame.
-        decide_by: Frame decision: safe (default: verf-fused's safe operating point, which accepts only when VERF-Light and VERF-PnP both verified and are confident the error is under epsilon; a call too close to make is a reject), any (reject if any verified monitor rejects), all (reject if all do), or one monitor. Cannot-verify when none verified.
+        decide_by: Frame decision: safe (default: verf-fused's safe operating point, which accepts only when VERF-PnP verified and is confident the error is under epsilon, VERF-Light (if it could verify) agrees, and the fused probability clears its threshold; a call too close to make is a reject), any (reject if any verified monitor rejects), all (reject if all do), or one monitor. Cannot-verify when none verified.
         k: Raise the alert when k of the last n verified frames are rejected.
         n: The alert window, in verified frames.
         m: Clear the alert after m consecutive accepted frames.
@@ -130,7 +138,20 @@ def monitor(
                                     "COLMAP cameras) and undistorts the images onto it: drop --intrinsics")
     if dataset is None and data != DatasetOptions():
         raise InvalidInputError("--data.* options say how --dataset is read; give --dataset, or drop them")
-    check_run_folder(out, replace=overwrite)
+    if scene is not None:
+        given = [f"--{o.replace('_', '-')}" for o, v in (
+            ("map", map), ("epsilon", epsilon), ("trajectory", trajectory), ("intrinsics", intrinsics),
+            ("ground_truth", ground_truth), ("cam_from_body", cam_from_body)) if v is not None]
+        if given:
+            raise InvalidInputError(f"--scene is a built-in run with its own map, epsilon, estimate and truth: drop "
+                                    f"{', '.join(given)} (or give --images, --dataset or --bag instead of --scene)")
+    files = (images, dataset, trajectory, bag, ground_truth, *(p for p in (intrinsics, map, cam_from_body)
+                                                               if p is not None and Path(p).exists()))
+    check_run_folder(out, replace=overwrite, inputs=files)
+    if rerun is not None:
+        check_recording_path(rerun)
+    if realtime and not (math.isfinite(budget_ms) and budget_ms > 0):
+        raise InvalidInputError(f"--budget-ms must be a positive number of milliseconds, got {budget_ms}")
     if not (math.isfinite(speed) and speed > 0):
         raise InvalidInputError(f"--speed must be a positive replay speed (1: as recorded), got {speed}")
     if workers < 0:

@@ -14,7 +14,7 @@ import numpy as np
 
 from verf.camera import Intrinsics
 from verf.datasets.options import DatasetOptions
-from verf.errors import DatasetError, InvalidInputError
+from verf.errors import DatasetError, InvalidImageError, InvalidInputError
 from verf.monitoring.association import associate
 from verf.monitoring.tum import Trajectory, read_tum
 from verf.poses import camera_centre, check_pose, invert, rotation_angle_deg
@@ -35,6 +35,9 @@ class PathImages:
         from verf.io import read_image
 
         return read_image(self.paths[i])
+
+    def name(self, i: int) -> str:
+        return self.paths[i]
 
 
 class ArrayImages:
@@ -67,7 +70,15 @@ class UndistortedImages:
     def load(self, i: int) -> np.ndarray:
         from verf.datasets.transforms_json import undistort
 
-        return undistort(self.images.load(i), self.intrinsics, self.distortion)
+        image = self.images.load(i)
+        if image.shape[:2] != self.intrinsics.shape:  # remap would silently crop or pad it to the camera's size
+            raise InvalidImageError(f"it is {image.shape[1]}x{image.shape[0]}, the camera "
+                                    f"{self.intrinsics.width}x{self.intrinsics.height}")
+        return undistort(image, self.intrinsics, self.distortion)
+
+    def name(self, i: int) -> str:
+        inner = getattr(self.images, "name", None)
+        return inner(i) if callable(inner) else f"frame {i}"
 
 
 def _undistorted(images, intrinsics: Intrinsics, distortion: np.ndarray | None):
@@ -192,8 +203,17 @@ def folder_run(images: Path, trajectory: Path, intrinsics: Intrinsics, epsilon: 
     ``intrinsics``): each frame is undistorted onto the pinhole camera with the same K."""
     times, paths = image_folder_times(Path(images))
     frames = _undistorted(PathImages(paths), intrinsics, distortion)
-    return _assemble(f"{Path(images).name}", times, frames, read_tum(trajectory), intrinsics, epsilon, map_spec,
-                     tolerance, ground_truth, cam_from_body, f"images {images}, trajectory {trajectory}")
+    run = _assemble(f"{Path(images).name}", times, frames, read_tum(trajectory), intrinsics, epsilon, map_spec,
+                    tolerance, ground_truth, cam_from_body, f"images {images}, trajectory {trajectory}")
+    run.notes.extend(_distortion_note(frames))
+    return run
+
+
+def _distortion_note(frames) -> list[str]:
+    if not isinstance(frames, UndistortedImages):
+        return []
+    k = ", ".join(f"{n} {v:.6g}" for n, v in zip(("k1", "k2", "p1", "p2", "k3"), frames.distortion))
+    return [f"each frame was undistorted onto the pinhole camera (OpenCV distortion {k})"]
 
 
 def bag_run(bag: Path, intrinsics: Intrinsics | None, epsilon: float, map_spec: str, tolerance: float,
@@ -215,7 +235,7 @@ def bag_run(bag: Path, intrinsics: Intrinsics | None, epsilon: float, map_spec: 
     run = _assemble(Path(bag).name, b.image_times, frames, Trajectory(b.pose_times, b.world_from_cam),
                     intr, epsilon, map_spec, tolerance, ground_truth, cam_from_body,
                     f"bag {bag} (image {b.topics['image']}, pose {b.topics['pose']}, camera info {b.topics['camera_info']})")
-    run.notes.extend(b.notes)
+    run.notes.extend(b.notes + _distortion_note(frames))
     return run
 
 

@@ -20,7 +20,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
 
-from verf.errors import VerfError
+from verf.errors import InvalidImageError, VerfError
 from verf.monitoring.frames import FrameChecker, FrameResult, MonitoringConfig
 from verf.monitoring.recorded import RecordedRun
 from verf.monitoring.stream import RealtimeMonitor, RunRecorder, TrajectoryMonitor
@@ -61,13 +61,32 @@ def _check(task):
         raise _W["setup_error"]
     i, T = task
     t0 = time.perf_counter()
-    image = _W["images"].load(i)
     view = None
-    if _W["capture"] is not None:  # the same check, and the render, consistent matches and corrected pose
-        (verdicts, fused, gate), view = _W["capture"].check(image, T)
-    else:
-        verdicts, fused, gate = _W["checker"].check(image, T)
+    try:
+        image = _W["images"].load(i)
+        if _W["capture"] is not None:  # the same check, and the render, consistent matches and corrected pose
+            (verdicts, fused, gate), view = _W["capture"].check(image, T)
+        else:
+            verdicts, fused, gate = _W["checker"].check(image, T)
+    except InvalidImageError as e:  # a corrupt file, or a frame of another size: this frame, not the run, fails
+        verdicts, fused, gate = _unusable(_W["checker"], f"{frame_name(_W['images'], i)}: {e}")
     return i, verdicts, fused, gate, time.perf_counter() - t0, view
+
+
+def frame_name(images, i: int) -> str:
+    """The frame's file where the images come from files, else its index."""
+    name = getattr(images, "name", None)
+    return name(i) if callable(name) else f"frame {i}"
+
+
+def _unusable(checker: FrameChecker, why: str) -> tuple[dict, dict | None, str]:
+    """Every monitor's record for a frame that cannot be checked (as a dead camera's frame is): cannot verify, with
+    the reason, so that the run goes on and the blind state counts it."""
+    reason = f"cannot verify: the frame cannot be used ({why})"
+    record = {"confidence": 0.0, "accepted": False, "verified": False, "reason": reason, "n_final": 0,
+              "offset_norm": None, "rotation_error_deg": None, "time_s": None}
+    fused = dict(record) if checker.config.fuse is not None or checker.config.decide_by == "safe" else None
+    return {m: dict(record) for m in checker.monitors}, fused, reason
 
 
 def _ordered(run: RecordedRun, config: MonitoringConfig, workers: int, capture: bool = False):
@@ -158,7 +177,16 @@ def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float,
             missing[i] = FrameResult(index=i, timestamp=float(run.timestamps[i]), status="no-estimate",
                                      reason=run.missing_reason[i] if run.missing_reason else "no estimate")
             continue
-        rt.submit(float(run.timestamps[i]), run.images.load(i), T)
+        try:
+            image = run.images.load(i)
+            if image.shape[:2] != run.intrinsics.shape:
+                raise InvalidImageError(f"it is {image.shape[1]}x{image.shape[0]}, the camera "
+                                        f"{run.intrinsics.width}x{run.intrinsics.height}")
+        except InvalidImageError as e:  # this frame, not the replay, fails
+            missing[i] = FrameResult(index=i, timestamp=float(run.timestamps[i]), status="skipped",
+                                     reason=f"the frame cannot be used ({frame_name(run.images, i)}: {e})")
+            continue
+        rt.submit(float(run.timestamps[i]), image, T)
         seq_to_frame.append(i)
         got = rt.results()
         out.extend(got)
