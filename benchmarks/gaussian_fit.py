@@ -61,13 +61,13 @@ def fit_spec(name: str) -> tuple[list[str], Path]:
     out = RUNS / name / "map.ply"
     if name == "fox":
         data = DATA / "instant_ngp" / "fox"
-        return ["verf", "map-fit", str(data), str(out), "--minutes", "27"], data
+        return ["verf", "map-fit", str(data), str(out), "--minutes", "27", "--overwrite"], data
     if name in LLFF:
         data = DATA / "llff" / name
-        return ["verf", "map-fit", str(data), str(out), "--representation", "gaussians", "--minutes", "10"], data
+        return ["verf", "map-fit", str(data), str(out), "--representation", "gaussians", "--minutes", "10", "--overwrite"], data
     if name == "room":
         data = RUNS / "room" / "colmap"
-        return ["verf", "map-fit", str(data), str(out), "--representation", "gaussians", "--minutes", "6"], data
+        return ["verf", "map-fit", str(data), str(out), "--representation", "gaussians", "--minutes", "6", "--overwrite"], data
     raise SystemExit(f"unknown fit {name!r}: fox, {', '.join(LLFF)} or room")
 
 

@@ -217,3 +217,23 @@ def test_map_check_with_its_two_arguments_swapped_says_so(exported, capsys):
     d = exported
     assert main(["map-check", str(d), str(d / "map.npz")]) == 1
     assert f"the map comes first, `verf map-check {d / 'map.npz'} {d}`" in capsys.readouterr().err
+
+
+def test_check_refuses_a_map_folder_and_camera_models_it_does_not_read(exported, tmp_path, capsys):
+    from verf.io import read_intrinsics
+
+    d = exported
+    K = read_intrinsics(str(d / "intrinsics.json")).to_dict()
+    args = [str(d / "sensor_0.png"), str(d / "pose_near_0.json")]
+    assert main(["check", *args, str(d / "intrinsics.json"), "0.05", str(d)]) == 1
+    assert "is a folder: give the map file" in capsys.readouterr().err
+    for extra in ({"k4": 0.01}, {"D": [0.1, 0.0, 0.0, 0.0, 0.0]}, {"distortion": [0.1]}):
+        (tmp_path / "K.json").write_text(json.dumps({**K, **extra}))
+        assert main(["check", *args, str(tmp_path / "K.json"), "0.05", str(d / "map.npz")]) == 1
+        assert f"{next(iter(extra))} not read; verf takes a pinhole" in capsys.readouterr().err
+
+
+def test_map_check_report_folder_that_is_a_file_is_refused_before_the_work(exported, tmp_path, capsys):
+    (tmp_path / "r").write_text("mine")
+    assert main(["map-check", str(exported / "map.npz"), str(exported), "--out", str(tmp_path / "r")]) == 1
+    assert "map-check's report folder) is a file" in capsys.readouterr().err

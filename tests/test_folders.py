@@ -140,3 +140,43 @@ def test_monitor_refuses_before_any_work(tmp_path, capsys):
     assert not (tmp_path / "r").exists()
     assert main(["check", "a.png", "p.json", "1,1,1,1,8,8", "0.05", "builtin:tiny", "--rerun", str(tmp_path)]) == 1
     assert "is a folder: give the recording's file" in capsys.readouterr().err
+
+
+def test_map_fit_never_replaces_a_map_without_being_told(tmp_path, capsys):
+    """An existing OUT needs --resume or --overwrite; the closing map-check's folder (OUT without its ending) must not
+    be a file; --device must be one this torch has; each refused before the dataset is read."""
+    (tmp_path / "m.pt").write_bytes(b"a finished fit")
+    (tmp_path / "clash").write_text("mine")
+    cases = [
+        (["m.pt"], "m.pt exists: pass --resume to continue its fit, or --overwrite"),
+        (["m.pt", "--resume", "--overwrite"], "give one"),
+        (["clash.pt"], "clash (the closing map-check's folder) is a file"),
+        (["n.pt", "--device", "banana"], "is not a torch device"),
+        (["n.pt", "--device", "cuda:0"] if not __import__("torch").cuda.is_available() else ["n.pt", "--device", "xla"],
+         "--device"),
+    ]
+    for (name, *extra), said in cases:
+        assert main(["map-fit", str(tmp_path / "no-such-dataset"), str(tmp_path / name), *extra]) == 1
+        assert said in capsys.readouterr().err
+    assert (tmp_path / "m.pt").read_bytes() == b"a finished fit" and (tmp_path / "clash").read_text() == "mine"
+
+
+def test_scene_export_writes_only_into_a_new_empty_or_earlier_export_folder(tmp_path, capsys):
+    out = tmp_path / "ex"
+    assert main(["scene-export", "tiny", str(out), "--n-images", "2"]) == 0
+    assert main(["scene-export", "tiny", str(out), "--format", "colmap", "--frames", "3"]) == 1
+    assert "holds an earlier export: pass --overwrite" in capsys.readouterr().err
+    assert main(["scene-export", "tiny", str(out), "--format", "colmap", "--frames", "3", "--overwrite"]) == 0
+    assert (out / "sparse").is_dir() and not list(out.glob("sensor_*.png"))  # replaced, not mixed
+    (out / "notes.txt").write_text("mine")
+    for argv, said in ((["--overwrite"], "not empty and not an earlier export (notes.txt)"),
+                       (["--n-images", "0"], "--n-images must be at least 1"),
+                       (["--n-images", "-2"], "--n-images must be at least 1"),
+                       (["--frames", "3"], "--frames is for --format tum-rgbd or colmap")):
+        assert main(["scene-export", "tiny", str(out), *argv]) == 1
+        assert said in capsys.readouterr().err
+    assert (out / "notes.txt").read_text() == "mine"
+    assert main(["scene-export", "tiny", str(out / "notes.txt" / "x")]) == 1
+    assert "which is a file" in capsys.readouterr().err
+    assert main(["scene-export", "tiny", str(out / "notes.txt")]) == 1
+    assert "is a file: give the folder" in capsys.readouterr().err

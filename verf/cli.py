@@ -69,6 +69,8 @@ def check(
         check_recording_path(rerun)
         require_rerun()  # before the work: rerun-sdk is an optional import
     monitors = MonitorSet(light=light, pnp=pnp, disparity=disparity, methods=methods).build()
+    if Path(map).is_dir():
+        raise InvalidInputError(f"map {map} is a folder: give the map file (.npz, .pt, .ply or .splat) or builtin:NAME")
     intr, distortion = read_camera(intrinsics)
     img = undistort(read_image(image), intr, distortion)
     T = read_pose(str(pose))
@@ -217,7 +219,8 @@ def altitude(out: Path = Path("runs/altitude"), error_m: float = 15.0, seed: int
 
 
 def scene_export(name: Annotated[str, tyro.conf.arg(metavar="NAME")], out: Annotated[Path, tyro.conf.arg(metavar="OUT")], /, n_images: int = 3, seed: int = 0,
-                 format: Literal["check", "tum-rgbd", "colmap"] = "check", frames: int | None = None) -> int:
+                 format: Literal["check", "tum-rgbd", "colmap"] = "check", frames: int | None = None,
+                 overwrite: bool = False) -> int:
     """Export a built-in scene: for `verf check` (its map (.npz), a few sensor images with their true poses, intrinsics, and a wrong pose), as a TUM RGB-D folder, or as a COLMAP model.
 
     Args:
@@ -227,17 +230,26 @@ def scene_export(name: Annotated[str, tyro.conf.arg(metavar="NAME")], out: Annot
         seed: Seed of the sensor noise and of the wrong pose.
         format: check (files for `verf check`); tum-rgbd (rgb/, depth/ with a Kinect-like depth model, rgb.txt, depth.txt, groundtruth.txt, intrinsics.json, map.npz); colmap (sparse/0 with a PINHOLE camera, exact poses and 3D points, images/, map.npz). Both are read back by `--dataset OUT`.
         frames: tum-rgbd and colmap: how many of the scene's views, in order (default: all).
+        overwrite: Replace OUT when it holds an earlier export (only then); without it, OUT must be new or empty.
     """
+    import shutil
+
     from verf.io import write_image
     from verf.maps.mesh import save_mesh
     from verf.scenes import build_scene
 
+    if format == "check" and frames is not None:
+        raise InvalidInputError("--frames is for --format tum-rgbd or colmap; the check format takes --n-images")
+    if format == "check" and n_images < 1:
+        raise InvalidInputError(f"--n-images must be at least 1, got {n_images}")
+    if frames is not None and frames < 1:
+        raise InvalidInputError(f"--frames must be at least 1, got {frames}")
+    if _check_export_folder(out, overwrite):
+        shutil.rmtree(out)
     scene = build_scene(name)
     if format != "check":
         from verf.scenes.export import export_colmap, export_tum_rgbd
 
-        if frames is not None and frames < 1:
-            raise VerfError(f"--frames must be at least 1, got {frames}")
         if format == "tum-rgbd":
             export_tum_rgbd(scene, out, n_frames=frames, seed=seed)
             what = "rgb/, depth/, rgb.txt, depth.txt, groundtruth.txt, intrinsics.json"
@@ -282,6 +294,7 @@ def _map_fit_command():
         rgbd: RGBDFusionConfig = RGBDFusionConfig(),
         held_out: bool = True,
         resume: bool = False,
+        overwrite: bool = False,
         data: DatasetOptions = DatasetOptions(),
     ) -> int:
         import dataclasses
@@ -295,11 +308,21 @@ def _map_fit_command():
 
         t_start = time.perf_counter()
         _check_fit_budget(fit.minutes, fit.steps)
+        _check_device(fit.device)
         check_output_file(out)  # before the fit: a fit that cannot be written is minutes lost
+        if out.exists() and not (resume or overwrite):
+            raise InvalidInputError(f"{out} exists: pass --resume to continue its fit, or --overwrite to replace it "
+                                    "with a new one (or give another path)")
+        if resume and overwrite:
+            raise InvalidInputError("--resume continues the map at OUT and --overwrite replaces it: give one")
+        if held_out:  # the closing map-check writes its report into a folder beside the map, named after it
+            _check_report_folder(out.with_suffix(""), "the closing map-check's folder")
         if representation != "auto":
             _check_map_suffix(out, representation)  # before the dataset is read, which can take minutes
         ds = read_dataset(dataset, data)
         train = ds.train_indices() if held_out else list(range(len(ds.world_from_cam)))
+        if resume and out.exists():
+            _check_resumed_views(out, [ds.image_names[int(i)] for i in train])
         if representation == "auto":
             representation, why = ("rgbd-fusion", "the dataset has depth images") if ds.depths is not None \
                 else choose_representation(ds, train)
@@ -340,7 +363,8 @@ _MAP_FIT_DOC = """Fit a learned map (a multiplane image, or 3D Gaussians) to pos
         gaussians: How the 3D Gaussians are initialised and fitted (with --representation gaussians).
         rgbd: How depth is fused into Gaussians (with --representation rgbd-fusion), then refined against the training photos for --rgbd.refine-minutes (default 3, less where --rgbd.map-fit-minutes or --minutes leave less; 0: the fused map as it is).
         held_out: Keep every 8th view out of training (the protocol's held-out sensor views).
-        resume: Continue from an existing file at OUT.
+        resume: Continue from an existing file at OUT (fitted on the same views; refused otherwise).
+        overwrite: Replace an existing file at OUT with a new fit (without it, or --resume, an existing OUT is refused).
         data: How the dataset is read: a frame stride (a long RGB-D run need not be loaded whole), TUM RGB-D pairing, another trajectory or intrinsics file, COLMAP's images folder. The map records the names of the frames it was fitted on, so `verf evaluate` refuses held-out views it saw whatever options it reads them with.
     """
 
@@ -377,6 +401,8 @@ def map_check(
     """
     from verf.evaluation.map_check import check_map
     from verf.maps import MAP_FORMATS
+
+    _check_report_folder(Path(out) if out is not None else Path(map).with_suffix(""), "map-check's report folder")
 
     map_suffixes = {sfx for f in MAP_FORMATS for sfx in f.suffixes}
     if Path(map).is_dir() and Path(dataset).suffix.lower() in map_suffixes and Path(dataset).is_file():
@@ -415,6 +441,32 @@ def _format_warning(message, category, filename, lineno, line=None) -> str:
     return _PYTHON_FORMAT(message, category, filename, lineno, line)
 
 
+EXPORT_FILES = ("map.npz", "intrinsics.json", "export.json", "sensor_*.png", "pose_*.json", "rgb", "depth", "rgb.txt",
+                "depth.txt", "groundtruth.txt", "sparse", "images")
+"""Everything `verf scene-export` writes at its folder's top, in any format."""
+
+
+def _check_export_folder(out: Path, overwrite: bool) -> bool:
+    """Whether OUT holds an earlier export that --overwrite replaces; InvalidInputError when OUT is a file, lies under
+    one, or holds anything else (an export into it would mix or replace files)."""
+    from verf.folders import _file_above
+
+    if out.exists() and not out.is_dir():
+        raise InvalidInputError(f"{out} is a file: give the folder to write the export into")
+    above = _file_above(out)
+    if above is not None:
+        raise InvalidInputError(f"{out} lies under {above}, which is a file: give a folder path")
+    if not out.is_dir() or not any(out.iterdir()):
+        return False
+    foreign = sorted(p.name for p in out.iterdir() if not any(p.match(pat) for pat in EXPORT_FILES))
+    if foreign or not (out / "map.npz").is_file():
+        raise InvalidInputError(f"{out} is not empty and not an earlier export ({', '.join(foreign[:5]) or 'no map.npz'})"
+                                ": give a new or empty folder")
+    if not overwrite:
+        raise InvalidInputError(f"{out} holds an earlier export: pass --overwrite to replace it, or give a new folder")
+    return True
+
+
 def read_camera(spec: str):
     """(pinhole Intrinsics, OpenCV distortion (5,): k1 k2 p1 p2 k3) of a command's INTRINSICS: a JSON file, whose
     distortion keys (as in a TUM RGB-D folder's intrinsics.json) are read, not ignored, or the six numbers
@@ -426,8 +478,24 @@ def read_camera(spec: str):
 
     if Path(spec).is_file():
         intr, distortion, _depth_scale = read_camera_file(Path(spec))
+        _refuse_other_distortion(Path(spec))
         return intr, distortion
     return read_intrinsics(spec), np.zeros(5)
+
+
+OTHER_DISTORTION_KEYS = ("k4", "k5", "k6", "s1", "s2", "s3", "s4", "tauX", "tauY", "d", "D", "dist", "distortion",
+                         "distortion_coefficients", "dist_coeffs")
+"""Keys of other camera files (OpenCV's 8- and 12-coefficient and fisheye models, ROS CameraInfo's D) that verf does
+not read: a file with any of them is refused rather than read as an undistorted pinhole."""
+
+
+def _refuse_other_distortion(path: Path) -> None:
+    data = json.loads(path.read_text())
+    other = [k for k in OTHER_DISTORTION_KEYS if isinstance(data, dict) and k in data]
+    if other:
+        raise InvalidInputError(f"{path}: {', '.join(other)} not read; verf takes a pinhole (fx fy cx cy width height) "
+                                "with OpenCV's k1 k2 p1 p2 k3 (0 where absent): undistort the images with the other "
+                                "model first, or give its first five coefficients as k1 k2 p1 p2 k3")
 
 
 MAP_SUFFIXES = {"mpi": (".pt", ".pth"), "gaussians": (".ply",), "rgbd-fusion": (".ply",)}
@@ -446,6 +514,49 @@ def _check_map_suffix(out: Path, representation: str, why: str | None = None) ->
              else "")
     raise InvalidInputError(f"{out}: {chosen} writes a {' or '.join(suffixes)} file; name OUT "
                             f"{out.with_suffix(suffixes[0]).name}{other}")
+
+
+def _check_report_folder(folder: Path, what: str) -> None:
+    """A folder a command will write its report into: InvalidInputError when it is a file or lies under one."""
+    from verf.folders import _file_above
+
+    if folder.exists() and not folder.is_dir():
+        raise InvalidInputError(f"{folder} ({what}) is a file: move it, or give another path")
+    above = _file_above(folder)
+    if above is not None:
+        raise InvalidInputError(f"{folder} ({what}) lies under {above}, which is a file: give another path")
+
+
+def _check_device(device: str | None) -> None:
+    """--device: a torch device this machine has (None: CUDA when there is one, else the CPU)."""
+    if device is None:
+        return
+    import torch
+
+    try:
+        dev = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise InvalidInputError(f"--device {device!r} is not a torch device: give cpu, cuda or cuda:N") from None
+    if dev.type == "cuda" and not torch.cuda.is_available():
+        raise InvalidInputError(f"--device {device}: this torch has no CUDA device (a CPU build, or no GPU); give "
+                                "--device cpu, or leave it out")
+    if dev.type not in ("cpu", "cuda"):
+        raise InvalidInputError(f"--device {device}: verf fits on cpu or cuda")
+
+
+def _check_resumed_views(out: Path, names: list[str]) -> None:
+    """--resume: the map at OUT must have been fitted on the training views of this dataset (by name, where it records
+    them), or the held-out record and the fit's own data no longer match."""
+    from verf.datasets.evaluation import fitted_views
+    from verf.io import load_map
+
+    _, fitted = fitted_views(load_map(str(out)), out)
+    if fitted is not None and set(fitted) != set(names):
+        missing = sorted(set(names) - set(fitted))
+        raise InvalidInputError(f"--resume: {out} was fitted on other views than this dataset's training views "
+                                f"({len(set(fitted) & set(names))} of {len(names)} shared"
+                                + (f"; e.g. {missing[0]} is new" if missing else "") +
+                                "): resume it on the dataset it was fitted on, or --overwrite it")
 
 
 def _check_fit_budget(minutes: float | None, steps: int | None) -> None:

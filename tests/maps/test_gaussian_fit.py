@@ -164,6 +164,20 @@ def test_map_fit_command_fits_gaussians_when_auto_sees_a_capture_that_is_not_for
         assert main(argv) == 1
         assert said in capsys.readouterr().err
     assert not (tmp_path / "m.pt").exists() and not (tmp_path / "m.ply").exists()
+    # --resume on another capture's views is refused (the fit records its frames by name), before any step
+    other = tmp_path / "other"
+    (other / "shots").mkdir(parents=True)
+    for i, img in enumerate(tiny.images):
+        write_image(other / "shots" / f"shot{i:04d}.png", img)
+    meta = json.loads((tmp_path / "transforms.json").read_text())
+    for f in meta["frames"]:
+        f["file_path"] = f["file_path"].replace("images/", "shots/shot")
+    (other / "transforms.json").write_text(json.dumps(meta))
+    before = out.read_bytes()
+    assert main(["map-fit", str(other), str(out), "--resume", "--steps", "1", "--no-held-out",
+                 "--representation", "gaussians"]) == 1
+    assert "was fitted on other views than this dataset's training views (0 of" in capsys.readouterr().err
+    assert out.read_bytes() == before
 
 
 def _cuda() -> bool:
