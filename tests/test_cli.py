@@ -237,3 +237,22 @@ def test_map_check_report_folder_that_is_a_file_is_refused_before_the_work(expor
     (tmp_path / "r").write_text("mine")
     assert main(["map-check", str(exported / "map.npz"), str(exported), "--out", str(tmp_path / "r")]) == 1
     assert "map-check's report folder) is a file" in capsys.readouterr().err
+
+
+def test_check_exit_code_tells_a_reject_from_cannot_verify(exported, tmp_path, capsys):
+    """0 accepted, 2 rejected (3 epsilon off), 3 cannot verify (a blank photo: the sensor gate refuses it)."""
+    import numpy as np
+
+    from verf.io import write_image
+
+    d = exported
+    rest = [str(d / "intrinsics.json"), "0.05", str(d / "map.npz"), "--json"]
+    assert main(["check", str(d / "sensor_0.png"), str(d / "pose_near_0.json"), *rest]) == 0
+    assert main(["check", str(d / "sensor_0.png"), str(d / "pose_far_0.json"), *rest]) == 2
+    capsys.readouterr()
+    from verf.io import read_image
+
+    write_image(tmp_path / "blank.png", np.full_like(read_image(d / "sensor_0.png"), 0.5))
+    assert main(["check", str(tmp_path / "blank.png"), str(d / "pose_near_0.json"), *rest]) == 3
+    verdicts = json.loads(capsys.readouterr().out)
+    assert not any(v["verified"] for v in verdicts)

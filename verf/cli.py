@@ -40,8 +40,10 @@ def check(
 ) -> int:
     """Check one pose estimate: is the camera that took IMAGE within EPSILON of POSE?
 
-    Every monitor parameter can be set (e.g. --light.sigma-px, --pnp.validate-correction); a monitor's flow
-    backend is a subcommand, e.g. `light.flow.backend:raft --light.flow.backend.weights-path FILE`.
+    Exit code: 0 accepted, 2 rejected, 3 cannot verify (no verdict could be reached: a faulty photo, a map that
+    cannot support one), 1 bad input. Every monitor parameter can be set (e.g. --light.sigma-px,
+    --pnp.validate-correction); a monitor's flow backend is a subcommand, e.g.
+    `light.flow.backend:raft --light.flow.backend.weights-path FILE`.
 
     Args:
         image: The sensor image (PNG/JPEG), taken at the unknown true pose.
@@ -89,7 +91,15 @@ def check(
         observer = next((m for m in monitors.frame.values() if callable(getattr(m, "observe", None))), None)
         log_check(rerun, img, T, intr, epsilon, scene_map, by_method, observer, deciding)
         print(f"rerun recording: {rerun} (open it with `rerun {rerun}`)", file=sys.stderr)
-    return 0 if all(v.accepted for v in deciding) else 2
+    return check_exit_code(deciding)
+
+
+def check_exit_code(deciding) -> int:
+    """`verf check`'s exit code from the deciding verdicts: 0 every one accepts, 2 one that could verify rejects,
+    3 none rejects but one could not verify (a script can tell a wrong pose from a frame verf cannot judge)."""
+    if all(v.accepted for v in deciding):
+        return 0
+    return 2 if any(v.verified and not v.accepted for v in deciding) else 3
 
 
 def evaluate(

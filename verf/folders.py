@@ -41,7 +41,8 @@ def check_output_file(out: str | os.PathLike) -> Path:
     """``out`` as a file to write (a map): InvalidInputError when it is a folder or lies under a file."""
     out = Path(out)
     if out.is_dir():
-        raise InvalidInputError(f"{out} is a folder: give the file to write, e.g. {out / 'map.ply'}")
+        raise InvalidInputError(f"{out} is a folder: give the file to write, e.g. {out / 'map.pt'} (an MPI) or "
+                                f"{out / 'map.ply'} (Gaussians)")
     above = _file_above(out)
     if above is not None:
         raise InvalidInputError(f"{out} lies under {above}, which is a file: give a path in a folder")

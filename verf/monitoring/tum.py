@@ -102,7 +102,7 @@ def read_tum(path: str | os.PathLike, quat_tolerance: float = QUAT_TOLERANCE) ->
     ts = np.asarray(stamps)[order]
     dup = np.nonzero(np.diff(ts) == 0)[0]
     if len(dup):
-        raise DatasetError(f"trajectory file {p}: two poses share the time stamp {ts[dup[0]]!r}")
+        raise DatasetError(f"trajectory file {p}: two poses share the time stamp {float(ts[dup[0]])!r}")
     return Trajectory(ts, np.stack(poses)[order])
 
 
