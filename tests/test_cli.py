@@ -256,3 +256,14 @@ def test_check_exit_code_tells_a_reject_from_cannot_verify(exported, tmp_path, c
     assert main(["check", str(tmp_path / "blank.png"), str(d / "pose_near_0.json"), *rest]) == 3
     verdicts = json.loads(capsys.readouterr().out)
     assert not any(v["verified"] for v in verdicts)
+
+
+def test_a_dataset_path_that_is_another_file_is_named_as_such(exported, tmp_path, capsys):
+    d = exported
+    (tmp_path / "notes.txt").write_text("not a dataset")
+    for argv in (["map-fit", str(d / "sensor_0.png"), str(tmp_path / "m.pt")],
+                 ["map-check", str(d / "map.npz"), str(tmp_path / "notes.txt")],
+                 ["evaluate", str(tmp_path / "run"), "--dataset", str(d / "sensor_0.png"), "--map", str(d / "map.npz")]):
+        assert main(argv) == 1
+        assert "is a file: give the dataset's folder" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()

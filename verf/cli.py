@@ -146,6 +146,7 @@ def evaluate(
 
         if map is None:
             raise VerfError("--dataset needs --map (a learned map made with `verf map-fit`)")
+        check_dataset_path(dataset)
         source, view_indices = photo_source(dataset, map, sensor_views, epsilon, max_side, options=data)
     else:
         from verf.scenes import build_scene
@@ -329,6 +330,7 @@ def _map_fit_command():
             _check_report_folder(out.with_suffix(""), "the closing map-check's folder")
         if representation != "auto":
             _check_map_suffix(out, representation)  # before the dataset is read, which can take minutes
+        check_dataset_path(dataset)
         ds = read_dataset(dataset, data)
         train = ds.train_indices() if held_out else list(range(len(ds.world_from_cam)))
         if resume and out.exists():
@@ -413,6 +415,7 @@ def map_check(
     from verf.maps import MAP_FORMATS
 
     _check_report_folder(Path(out) if out is not None else Path(map).with_suffix(""), "map-check's report folder")
+    check_dataset_path(dataset)
 
     map_suffixes = {sfx for f in MAP_FORMATS for sfx in f.suffixes}
     if Path(map).is_dir() and Path(dataset).suffix.lower() in map_suffixes and Path(dataset).is_file():
@@ -524,6 +527,15 @@ def _check_map_suffix(out: Path, representation: str, why: str | None = None) ->
              else "")
     raise InvalidInputError(f"{out}: {chosen} writes a {' or '.join(suffixes)} file; name OUT "
                             f"{out.with_suffix(suffixes[0]).name}{other}")
+
+
+def check_dataset_path(path: Path) -> None:
+    """A dataset is a folder (LLFF, NeX, COLMAP model, TUM RGB-D) or a transforms.json: any other file is refused by
+    name here, where the readers would say only that no dataset exists at the path."""
+    path = Path(path)
+    if path.is_file() and path.suffix.lower() != ".json":
+        raise InvalidInputError(f"dataset {path} is a file: give the dataset's folder (an LLFF or NeX scene, a COLMAP "
+                                "model, a TUM RGB-D folder) or its transforms.json")
 
 
 def _check_report_folder(folder: Path, what: str) -> None:

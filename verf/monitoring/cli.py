@@ -188,6 +188,9 @@ def monitor(
                 raise InvalidInputError("--dataset needs --trajectory: the estimate, a TUM file ('timestamp tx ty tz "
                                         "qx qy qz qw'; the timestamp is the frame index for a dataset without time "
                                         "stamps)")
+            from verf.cli import check_dataset_path
+
+            check_dataset_path(dataset)
             print(f"reading the dataset {dataset} ...", file=sys.stderr)
             run = dataset_run(dataset, trajectory, eps, map, tolerance, ground_truth, body, frames, data)
         elif images is not None:
