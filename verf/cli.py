@@ -414,13 +414,12 @@ def map_check(
     from verf.evaluation.map_check import check_map
     from verf.maps import MAP_FORMATS
 
-    _check_report_folder(Path(out) if out is not None else Path(map).with_suffix(""), "map-check's report folder")
-    check_dataset_path(dataset)
-
     map_suffixes = {sfx for f in MAP_FORMATS for sfx in f.suffixes}
     if Path(map).is_dir() and Path(dataset).suffix.lower() in map_suffixes and Path(dataset).is_file():
         raise InvalidInputError(f"{map} is a folder and {dataset} a map file: the map comes first, "
                                 f"`verf map-check {dataset} {map}`")
+    _check_report_folder(Path(out) if out is not None else Path(map).with_suffix(""), "map-check's report folder")
+    check_dataset_path(dataset)
     result = check_map(map, dataset, out, epsilon, max_side=max_side, max_views=max_views, options=data)
     for q in result["per_view"]:
         print(f"view {q['view']}: PSNR {q['psnr']:.2f} dB, SSIM {q['ssim']:.3f}")
@@ -489,11 +488,12 @@ def read_camera(spec: str):
     from verf.datasets.tum_rgbd import read_intrinsics as read_camera_file
     from verf.io import read_intrinsics
 
-    if Path(spec).is_file():
-        intr, distortion, _depth_scale = read_camera_file(Path(spec))
-        _refuse_other_distortion(Path(spec))
-        return intr, distortion
-    return read_intrinsics(spec), np.zeros(5)
+    intr = read_intrinsics(spec)  # the pinhole, and a file that is not a JSON object of it, refused as before
+    if not Path(spec).is_file():
+        return intr, np.zeros(5)
+    _refuse_other_distortion(Path(spec))
+    _, distortion, _depth_scale = read_camera_file(Path(spec))
+    return intr, distortion
 
 
 OTHER_DISTORTION_KEYS = ("k4", "k5", "k6", "s1", "s2", "s3", "s4", "tauX", "tauY", "d", "D", "dist", "distortion",
@@ -503,7 +503,9 @@ not read: a file with any of them is refused rather than read as an undistorted 
 
 
 def _refuse_other_distortion(path: Path) -> None:
-    data = json.loads(path.read_text())
+    from verf.io import parse_json, read_text
+
+    data = parse_json(read_text(path, "intrinsics"), f"intrinsics file {path}")
     other = [k for k in OTHER_DISTORTION_KEYS if isinstance(data, dict) and k in data]
     if other:
         raise InvalidInputError(f"{path}: {', '.join(other)} not read; verf takes a pinhole (fx fy cx cy width height) "
