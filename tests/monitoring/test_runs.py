@@ -120,7 +120,9 @@ def test_image_folder_names(tmp_path):
     (["--images", "imgs", "--map", "builtin:tiny", "--epsilon", "0.05"], "--trajectory"),
     (["--bag", "missing.mcap", "--map", "builtin:tiny", "--epsilon", "0.05"], "bag not found"),
     (["--scene", "room-drift", "--k", "4", "--n", "3"], "cannot exceed"),
-    (["--scene", "room-drift", "--cam-from-body", "1 2 3"], "16 numbers"),
+    (["--images", "imgs", "--trajectory", "t.txt", "--intrinsics", "1,1,1,1,8,8", "--map", "builtin:tiny",
+      "--epsilon", "0.05", "--cam-from-body", "1 2 3"], "16 numbers"),
+    (["--scene", "room-drift", "--cam-from-body", "1 2 3"], "drop --cam-from-body"),
 ])
 def test_cli_errors(tmp_path, capsys, argv, match):
     assert main(["monitor", str(tmp_path / "out"), *argv]) == 1
