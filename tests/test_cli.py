@@ -227,10 +227,16 @@ def test_check_refuses_a_map_folder_and_camera_models_it_does_not_read(exported,
     args = [str(d / "sensor_0.png"), str(d / "pose_near_0.json")]
     assert main(["check", *args, str(d / "intrinsics.json"), "0.05", str(d)]) == 1
     assert "is a folder: give the map file" in capsys.readouterr().err
-    for extra in ({"k4": 0.01}, {"D": [0.1, 0.0, 0.0, 0.0, 0.0]}, {"distortion": [0.1]}):
+    for extra in ({"k4": 0.01}, {"D": [0.1, 0.0, 0.0, 0.0, 0.0]}, {"distortion": [0.1]}, {"distortion_coeffs": [0.1]},
+                  {"K1": 0.1}, {"camera_model": "OPENCV_FISHEYE", "k1": 0.1}, {"distortion_model": "equidistant"}):
         (tmp_path / "K.json").write_text(json.dumps({**K, **extra}))
         assert main(["check", *args, str(tmp_path / "K.json"), "0.05", str(d / "map.npz")]) == 1
-        assert f"{next(iter(extra))} not read; verf takes a pinhole" in capsys.readouterr().err
+        key = next(k for k in extra if k != "k1")
+        assert f"{key}" in (err := capsys.readouterr().err) and "not read; verf takes a pinhole" in err
+    (tmp_path / "K.json").write_text(json.dumps({**K, "distortion_model": "plumb_bob", "k1": 0.0}))
+    assert main(["check", *args, str(tmp_path / "K.json"), "0.05", str(d / "map.npz")]) == 0  # OpenCV's own model
+    assert main(["check", str(d), args[1], str(d / "intrinsics.json"), "0.05", str(d / "map.npz")]) == 1
+    assert "IMAGE" in capsys.readouterr().err
 
 
 def test_map_check_report_folder_that_is_a_file_is_refused_before_the_work(exported, tmp_path, capsys):

@@ -34,7 +34,8 @@ def test_a_folder_of_other_files_is_never_replaced(tmp_path):
     (own / "report.md").write_text("a report of mine, without verf's results beside it")
     with pytest.raises(InvalidInputError, match="not a verf run"):
         check_run_folder(own, replace=True)
-    check_run_folder(own, replace=False)  # not replacing: the run itself refuses a non-empty folder
+    with pytest.raises(InvalidInputError, match="exists and is not empty: give another folder, or pass --overwrite"):
+        check_run_folder(own, replace=False)
 
 
 def test_the_working_folder_and_its_parents_are_never_replaced(tmp_path, monkeypatch):
@@ -101,7 +102,7 @@ def test_an_output_file_under_a_file_is_refused(tmp_path):
 def test_an_earlier_run_with_the_users_own_files_in_it_is_not_replaced(tmp_path):
     """--overwrite deletes only what runs write: a note of the user's, or a run's own input, in the folder stops it."""
     run = _run_folder(tmp_path / "run", "summary.json")
-    for name in ("frames.jsonl", "frames.csv", "timeline.png", "results_translation.csv", "run.rrd"):
+    for name in ("frames.jsonl", "frames.csv", "timeline.png", "results_translation.csv"):
         (run / name).write_text("verf wrote this")
     (run / "figures").mkdir()
     check_run_folder(run, replace=True)  # only what runs write: replaced
@@ -127,7 +128,11 @@ def test_monitor_refuses_before_any_work(tmp_path, capsys):
     cases = [
         (["monitor", str(run), *base, "--trajectory", str(run / "est.txt"), "--overwrite"], "is an input of this run"),
         (["monitor", str(tmp_path / "r"), *base, "--trajectory", str(tmp_path / "gt.txt"), "--rerun",
-          str(tmp_path / "gt.txt")], "a Rerun recording ends in .rrd"),
+          str(tmp_path / "gt.txt")], "is an input of this command"),
+        (["monitor", str(tmp_path / "r"), *base, "--trajectory", str(tmp_path / "gt.txt"), "--rerun",
+          str(tmp_path / "r.txt")], "a Rerun recording ends in .rrd"),
+        (["monitor", str(tmp_path / "r"), *base, "--trajectory", str(tmp_path / "gt.txt"), "--seed", "3"],
+         "--seed is only read with --scene"),
         (["monitor", str(tmp_path / "r"), "--scene", "room-drift", "--epsilon", "9", "--map", "x.pt"],
          "drop --map, --epsilon"),
         (["monitor", str(tmp_path / "r"), *base, "--trajectory", str(tmp_path / "gt.txt"), "--realtime",
@@ -150,6 +155,7 @@ def test_map_fit_never_replaces_a_map_without_being_told(tmp_path, capsys):
     cases = [
         (["m.pt"], "m.pt exists: pass --resume to continue its fit, or --overwrite"),
         (["m.pt", "--resume", "--overwrite"], "give one"),
+        (["n.pt", "--resume"], "there is no map at"),
         (["clash.pt"], "clash (the closing map-check's folder) is a file"),
         (["n.pt", "--device", "banana"], "is not a torch device"),
         (["n.pt", "--device", "cuda:0"] if not __import__("torch").cuda.is_available() else ["n.pt", "--device", "xla"],
@@ -170,8 +176,10 @@ def test_scene_export_writes_only_into_a_new_empty_or_earlier_export_folder(tmp_
     assert (out / "sparse").is_dir() and not list(out.glob("sensor_*.png"))  # replaced, not mixed
     (out / "notes.txt").write_text("mine")
     for argv, said in ((["--overwrite"], "not empty and not an earlier export (notes.txt)"),
-                       (["--n-images", "0"], "--n-images must be at least 1"),
-                       (["--n-images", "-2"], "--n-images must be at least 1"),
+                       (["--n-images", "0"], "--n-images must be 1 to 100, got 0"),
+                       (["--n-images", "-2"], "--n-images must be 1 to 100, got -2"),
+                       (["--n-images", "100000"], "--n-images must be 1 to 100"),
+                       (["--format", "colmap", "--frames", "100000"], "the tiny scene has"),
                        (["--frames", "3"], "--frames is for --format tum-rgbd or colmap")):
         assert main(["scene-export", "tiny", str(out), *argv]) == 1
         assert said in capsys.readouterr().err
@@ -180,3 +188,46 @@ def test_scene_export_writes_only_into_a_new_empty_or_earlier_export_folder(tmp_
     assert "which is a file" in capsys.readouterr().err
     assert main(["scene-export", "tiny", str(out / "notes.txt")]) == 1
     assert "is a file: give the folder" in capsys.readouterr().err
+
+
+def test_recordings_and_report_folders_never_take_the_users_files(tmp_path, capsys):
+    """--rerun replaces only a Rerun recording (not a link, not an input, not another file named .rrd); --overwrite
+    keeps the user's files in figures/ and recordings it did not make; map-check's report folder must hold only its
+    own two files; scene-export replaces only a folder its export.json marks."""
+    from verf.folders import check_recording_path
+
+    (tmp_path / "map.npz").write_bytes(b"PK a map")
+    (tmp_path / "link.rrd").symlink_to(tmp_path / "map.npz")
+    (tmp_path / "x.rrd").write_bytes(b"not a recording")
+    (tmp_path / "old.rrd").write_bytes(b"RRF2 a recording")
+    for path, inputs, said in ((tmp_path / "link.rrd", (), "is a link"),
+                               (tmp_path / "x.rrd", (), "is not a Rerun recording"),
+                               (tmp_path / "old.rrd", (tmp_path / "old.rrd",), "is an input of this command")):
+        with pytest.raises(InvalidInputError, match=said):
+            check_recording_path(path, inputs=inputs)
+    assert check_recording_path(tmp_path / "old.rrd") == tmp_path / "old.rrd"
+    run = _run_folder(tmp_path / "run", "summary.json")
+    (run / "figures").mkdir()
+    (run / "figures" / "confidence_translation.png").write_bytes(b"png")
+    check_run_folder(run, replace=True)
+    (run / "figures" / "paper_fig.png").write_bytes(b"mine")
+    with pytest.raises(InvalidInputError, match="figures/paper_fig.png"):
+        check_run_folder(run, replace=True)
+    (run / "figures" / "paper_fig.png").unlink()
+    (run / "flight.rrd").write_bytes(b"RRF2")
+    with pytest.raises(InvalidInputError, match="flight.rrd"):
+        check_run_folder(run, replace=True)
+    check_run_folder(run, replace=True, own=(run / "flight.rrd",))  # the recording this command writes there
+    report = tmp_path / "fern"
+    report.mkdir()
+    (report / "poses_bounds.npy").write_bytes(b"a dataset")
+    (tmp_path / "fern.pt").write_bytes(b"a map")
+    assert main(["map-check", str(tmp_path / "fern.pt"), str(tmp_path / "fern")]) == 1
+    assert "holds poses_bounds.npy, which map-check did not write" in capsys.readouterr().err
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "map.npz").write_bytes(b"my map")
+    (mine / "intrinsics.json").write_text("{}")
+    assert main(["scene-export", "tiny", str(mine), "--overwrite"]) == 1
+    assert "no export.json of verf scene-export" in capsys.readouterr().err
+    assert (mine / "map.npz").read_bytes() == b"my map"

@@ -5,6 +5,7 @@ Each command's options are the fields of the config dataclasses it runs (``Evalu
 """
 
 import json
+import os
 import shlex
 import sys
 import warnings
@@ -73,6 +74,9 @@ def check(
     monitors = MonitorSet(light=light, pnp=pnp, disparity=disparity, methods=methods).build()
     if Path(map).is_dir():
         raise InvalidInputError(f"map {map} is a folder: give the map file (.npz, .pt, .ply or .splat) or builtin:NAME")
+    for what, p in (("IMAGE", image), ("POSE", pose)):
+        if Path(p).is_dir():
+            raise InvalidInputError(f"{what} {p} is a folder: give the file")
     intr, distortion = read_camera(intrinsics)
     img = undistort(read_image(image), intr, distortion)
     T = read_pose(str(pose))
@@ -241,7 +245,7 @@ def scene_export(name: Annotated[str, tyro.conf.arg(metavar="NAME")], out: Annot
         seed: Seed of the sensor noise and of the wrong pose.
         format: check (files for `verf check`); tum-rgbd (rgb/, depth/ with a Kinect-like depth model, rgb.txt, depth.txt, groundtruth.txt, intrinsics.json, map.npz); colmap (sparse/0 with a PINHOLE camera, exact poses and 3D points, images/, map.npz). Both are read back by `--dataset OUT`.
         frames: tum-rgbd and colmap: how many of the scene's views, in order (default: all).
-        overwrite: Replace OUT when it holds an earlier export (only then); without it, OUT must be new or empty.
+        overwrite: Replace OUT when it holds an earlier export (its export.json, and nothing but the files an export writes); without it, OUT must be new or empty.
     """
     import shutil
 
@@ -251,13 +255,16 @@ def scene_export(name: Annotated[str, tyro.conf.arg(metavar="NAME")], out: Annot
 
     if format == "check" and frames is not None:
         raise InvalidInputError("--frames is for --format tum-rgbd or colmap; the check format takes --n-images")
-    if format == "check" and n_images < 1:
-        raise InvalidInputError(f"--n-images must be at least 1, got {n_images}")
+    if format == "check" and not 1 <= n_images <= MAX_CHECK_IMAGES:
+        raise InvalidInputError(f"--n-images must be 1 to {MAX_CHECK_IMAGES}, got {n_images} (a whole run of frames is "
+                                "--format tum-rgbd or colmap)")
     if frames is not None and frames < 1:
         raise InvalidInputError(f"--frames must be at least 1, got {frames}")
+    scene = build_scene(name)
+    if frames is not None and frames > len(scene.views):
+        raise InvalidInputError(f"--frames {frames}: the {name} scene has {len(scene.views)} views")
     if _check_export_folder(out, overwrite):
         shutil.rmtree(out)
-    scene = build_scene(name)
     if format != "check":
         from verf.scenes.export import export_colmap, export_tum_rgbd
 
@@ -284,6 +291,8 @@ def scene_export(name: Annotated[str, tyro.conf.arg(metavar="NAME")], out: Annot
             Te = T.copy()
             Te[:3, 3] += scale * scene.epsilon * d / np.linalg.norm(d)
             (out / f"pose_{label}_{k}.json").write_text(json.dumps({"world_from_cam": Te.tolist()}, indent=2))
+    (out / "export.json").write_text(json.dumps({"scene": scene.name, "format": "check", "images": int(n_images),
+                                                 "seed": seed, "epsilon": scene.epsilon, "units": scene.units}))
     print(f"wrote {out}: map.npz, intrinsics.json, sensor_K.png, pose_true/near/far_K.json (epsilon {scene.epsilon} {scene.units})")
     print(f"try: verf check {out}/sensor_0.png {out}/pose_near_0.json {out}/intrinsics.json {scene.epsilon} {out}/map.npz")
     return 0
@@ -326,6 +335,8 @@ def _map_fit_command():
                                     "with a new one (or give another path)")
         if resume and overwrite:
             raise InvalidInputError("--resume continues the map at OUT and --overwrite replaces it: give one")
+        if resume and not out.exists():
+            raise InvalidInputError(f"--resume: there is no map at {out} to continue; drop --resume for a new fit")
         if held_out:  # the closing map-check writes its report into a folder beside the map, named after it
             _check_report_folder(out.with_suffix(""), "the closing map-check's folder")
         if representation != "auto":
@@ -333,8 +344,8 @@ def _map_fit_command():
         check_dataset_path(dataset)
         ds = read_dataset(dataset, data)
         train = ds.train_indices() if held_out else list(range(len(ds.world_from_cam)))
-        if resume and out.exists():
-            _check_resumed_views(out, [ds.image_names[int(i)] for i in train])
+        if resume:
+            _check_resumed_views(out, [ds.image_names[int(i)] for i in train], fit)
         if representation == "auto":
             representation, why = ("rgbd-fusion", "the dataset has depth images") if ds.depths is not None \
                 else choose_representation(ds, train)
@@ -458,6 +469,20 @@ EXPORT_FILES = ("map.npz", "intrinsics.json", "export.json", "sensor_*.png", "po
 """Everything `verf scene-export` writes at its folder's top, in any format."""
 
 
+MAX_CHECK_IMAGES = 100
+"""The most sensor images `verf scene-export` writes in its check format (each with three poses)."""
+
+
+def _is_export(folder: Path) -> bool:
+    """Whether ``folder`` is one that `verf scene-export` wrote: its export.json, which every format writes, names
+    the scene and the format."""
+    try:
+        meta = json.loads((folder / "export.json").read_text())
+    except (OSError, ValueError, RecursionError):
+        return False
+    return isinstance(meta, dict) and {"scene", "format"} <= meta.keys() and (folder / "map.npz").is_file()
+
+
 def _check_export_folder(out: Path, overwrite: bool) -> bool:
     """Whether OUT holds an earlier export that --overwrite replaces; InvalidInputError when OUT is a file, lies under
     one, or holds anything else (an export into it would mix or replace files)."""
@@ -471,9 +496,10 @@ def _check_export_folder(out: Path, overwrite: bool) -> bool:
     if not out.is_dir() or not any(out.iterdir()):
         return False
     foreign = sorted(p.name for p in out.iterdir() if not any(p.match(pat) for pat in EXPORT_FILES))
-    if foreign or not (out / "map.npz").is_file():
-        raise InvalidInputError(f"{out} is not empty and not an earlier export ({', '.join(foreign[:5]) or 'no map.npz'})"
-                                ": give a new or empty folder")
+    if foreign or not _is_export(out):
+        raise InvalidInputError(f"{out} is not empty and not an earlier export "
+                                f"({', '.join(foreign[:5]) or 'no export.json of verf scene-export'}): give a new or "
+                                "empty folder")
     if not overwrite:
         raise InvalidInputError(f"{out} holds an earlier export: pass --overwrite to replace it, or give a new folder")
     return True
@@ -497,7 +523,10 @@ def read_camera(spec: str):
 
 
 OTHER_DISTORTION_KEYS = ("k4", "k5", "k6", "s1", "s2", "s3", "s4", "tauX", "tauY", "d", "D", "dist", "distortion",
-                         "distortion_coefficients", "dist_coeffs")
+                         "distortion_coefficients", "dist_coeffs", "distortion_coeffs", "K1", "K2", "K3", "P1", "P2")
+PINHOLE_MODELS = ("pinhole", "opencv", "plumb_bob", "radtan", "radial-tangential", "brown")
+"""Camera or distortion model names that mean verf's pinhole with OpenCV k1 k2 p1 p2 k3; a file naming another model
+(fisheye, equidistant, ...) is refused."""
 """Keys of other camera files (OpenCV's 8- and 12-coefficient and fisheye models, ROS CameraInfo's D) that verf does
 not read: a file with any of them is refused rather than read as an undistorted pinhole."""
 
@@ -507,6 +536,9 @@ def _refuse_other_distortion(path: Path) -> None:
 
     data = parse_json(read_text(path, "intrinsics"), f"intrinsics file {path}")
     other = [k for k in OTHER_DISTORTION_KEYS if isinstance(data, dict) and k in data]
+    if isinstance(data, dict):
+        other += [f"{k}: {data[k]!r}" for k in ("camera_model", "distortion_model", "model")
+                  if k in data and str(data[k]).lower() not in PINHOLE_MODELS]
     if other:
         raise InvalidInputError(f"{path}: {', '.join(other)} not read; verf takes a pinhole (fx fy cx cy width height) "
                                 "with OpenCV's k1 k2 p1 p2 k3 (0 where absent): undistort the images with the other "
@@ -540,6 +572,10 @@ def check_dataset_path(path: Path) -> None:
                                 "model, a TUM RGB-D folder) or its transforms.json")
 
 
+MAP_CHECK_FILES = ("map_check.json", "map_check.png")
+"""What `verf map-check` writes into its report folder, which it may rewrite."""
+
+
 def _check_report_folder(folder: Path, what: str) -> None:
     """A folder a command will write its report into: InvalidInputError when it is a file or lies under one."""
     from verf.folders import _file_above
@@ -549,6 +585,10 @@ def _check_report_folder(folder: Path, what: str) -> None:
     above = _file_above(folder)
     if above is not None:
         raise InvalidInputError(f"{folder} ({what}) lies under {above}, which is a file: give another path")
+    other = sorted(p.name for p in folder.iterdir() if p.name not in MAP_CHECK_FILES) if folder.is_dir() else []
+    if other:
+        raise InvalidInputError(f"{folder} ({what}) holds {', '.join(other[:3])}{' ...' if len(other) > 3 else ''}, "
+                                "which map-check did not write: give map-check another --out (map-fit: another OUT)")
 
 
 def _check_device(device: str | None) -> None:
@@ -568,13 +608,21 @@ def _check_device(device: str | None) -> None:
         raise InvalidInputError(f"--device {device}: verf fits on cpu or cuda")
 
 
-def _check_resumed_views(out: Path, names: list[str]) -> None:
+def _check_resumed_views(out: Path, names: list[str], fit) -> None:
     """--resume: the map at OUT must have been fitted on the training views of this dataset (by name, where it records
-    them), or the held-out record and the fit's own data no longer match."""
+    them), or the held-out record and the fit's own data no longer match; an MPI keeps its planes and colour groups,
+    so options that ask for others are refused."""
     from verf.datasets.evaluation import fitted_views
     from verf.io import load_map
 
-    _, fitted = fitted_views(load_map(str(out)), out)
+    scene_map = load_map(str(out))
+    for option, have in (("planes", getattr(scene_map, "planes", None)),
+                         ("color_groups", getattr(scene_map, "color_groups", None))):
+        want = getattr(fit, option, None)
+        if have is not None and want is not None and int(have) != int(want) and type(scene_map).__name__ == "MPIMap":
+            raise InvalidInputError(f"--resume: {out} has {have} {option.replace('_', ' ')} and --{option.replace('_', '-')} "
+                                    f"asks for {want}; a resumed fit keeps its own (drop the option, or --overwrite)")
+    _, fitted = fitted_views(scene_map, out)
     if fitted is not None and set(fitted) != set(names):
         missing = sorted(set(names) - set(fitted))
         raise InvalidInputError(f"--resume: {out} was fitted on other views than this dataset's training views "
@@ -620,6 +668,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("verf: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader of stdout went away (`verf check ... --json | head`): no traceback
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
     return int(rc or 0)
 
 

@@ -15,15 +15,29 @@ from verf.errors import InvalidInputError
 
 RUN_RESULTS = ("results.json", "summary.json")
 """Beside report.md, one of these marks a folder verf wrote."""
-RUN_FILES = ("report.md", "results.json", "summary.json", "results.csv", "results_*.csv", "figures", "altitude.png",
-             "frames.jsonl", "frames.csv", "timeline.png", "*.rrd")
-"""Everything a verf run writes at its folder's top (``verf evaluate``, ``demo``, ``altitude``, ``monitor``, and a
-Rerun recording kept with the run): replacing a run deletes only these, so a folder holding anything else is refused."""
+RUN_FILES = ("report.md", "results.json", "summary.json", "results.csv", "results_translation.csv",
+             "results_rotation.csv", "altitude.png", "frames.jsonl", "frames.csv", "timeline.png")
+"""Every file a verf run writes at its folder's top (``verf evaluate``, ``demo``, ``altitude``, ``monitor``)."""
+RUN_FIGURES = ("confidence_*.png", "precision_coverage_*.png", "pnp_correction_*.png")
+"""What ``verf evaluate`` writes into the run's figures/ folder. Replacing a run deletes only these, the files above
+and the recording the command itself writes there, so a folder holding anything else is refused."""
+RECORDING_MAGIC = b"RRF"
+"""The first bytes of a Rerun recording (.rrd)."""
 
 
-def _foreign(folder: Path) -> list[str]:
-    """The names at ``folder``'s top that no verf run writes."""
-    return sorted(p.name for p in folder.iterdir() if not any(p.match(pattern) for pattern in RUN_FILES))
+def _foreign(folder: Path, own: tuple = ()) -> list[str]:
+    """The paths (relative to ``folder``) that no verf run writes, nor the command itself (``own``)."""
+    own_paths = {Path(p).resolve() for p in own if p is not None}
+    out = []
+    for p in folder.iterdir():
+        if p.resolve() in own_paths or (p.is_file() and p.name in RUN_FILES):
+            continue
+        if p.name == "figures" and p.is_dir():
+            out += [f"figures/{q.name}" for q in p.iterdir()
+                    if not (q.is_file() and any(q.match(pattern) for pattern in RUN_FIGURES))]
+            continue
+        out.append(p.name)
+    return sorted(out)
 
 
 def is_verf_run(folder: Path) -> bool:
@@ -49,10 +63,21 @@ def check_output_file(out: str | os.PathLike) -> Path:
     return out
 
 
-def check_recording_path(path: str | os.PathLike) -> Path:
-    """``--rerun PATH``: a Rerun recording to write, which must end in .rrd (so no input of the command, and no file of
-    another kind, is overwritten), and be a file path, not a folder."""
+def check_recording_path(path: str | os.PathLike, inputs: tuple = ()) -> Path:
+    """``--rerun PATH``: a Rerun recording to write. It must end in .rrd and be a file path; an existing file there is
+    replaced only when it is a Rerun recording itself, never through a link, and never when it is one of the
+    command's ``inputs``."""
     path = Path(path)
+    if path.is_symlink():
+        raise InvalidInputError(f"--rerun {path} is a link: give the recording's own path")
+    for p in (Path(x) for x in inputs if x is not None):
+        if p.exists() and path.exists() and p.resolve() == path.resolve():
+            raise InvalidInputError(f"--rerun {path} is an input of this command: give another path")
+    if path.is_file():
+        with open(path, "rb") as f:
+            if f.read(len(RECORDING_MAGIC)) != RECORDING_MAGIC:
+                raise InvalidInputError(f"--rerun {path} exists and is not a Rerun recording: move it, or give "
+                                        "another path")
     if path.is_dir():
         raise InvalidInputError(f"--rerun {path} is a folder: give the recording's file, e.g. {path / 'run.rrd'}")
     if path.suffix.lower() != ".rrd":
@@ -64,10 +89,11 @@ def check_recording_path(path: str | os.PathLike) -> Path:
     return path
 
 
-def check_run_folder(out: str | os.PathLike, replace: bool, inputs: tuple = ()) -> Path:
+def check_run_folder(out: str | os.PathLike, replace: bool, inputs: tuple = (), own: tuple = ()) -> Path:
     """``out`` as a run folder to create (``replace``: or to replace); InvalidInputError that says what to do when it
     is a file, lies under a file, or is a folder whose replacement would lose something other than an earlier run:
-    files that no run writes, or one of the command's ``inputs`` (paths; None entries are skipped)."""
+    files that no run writes (``own``: paths this command writes there itself, e.g. its recording), or one of the
+    command's ``inputs`` (paths; None entries are skipped)."""
     out = Path(out)
     for path in (Path(p) for p in inputs if p is not None):
         if out.resolve() == path.resolve() or out.resolve() in path.resolve().parents:
@@ -84,13 +110,16 @@ def check_run_folder(out: str | os.PathLike, replace: bool, inputs: tuple = ()) 
         raise InvalidInputError(f"run folder {out} is the working folder or one of its parents; a run replaces its "
                                 "folder as a whole, which would delete everything in it: give a new folder, e.g. "
                                 "runs/NAME")
-    if not replace or not out.is_dir() or not any(out.iterdir()):
+    if not out.is_dir() or not any(out.iterdir()):
         return out
+    if not replace:
+        raise InvalidInputError(f"run folder {out} exists and is not empty: give another folder, or pass --overwrite "
+                                "(which replaces only an earlier verf run)")
     if not is_verf_run(out):
         raise InvalidInputError(f"run folder {out} holds files that are not a verf run (no report.md with "
                                 f"{' or '.join(RUN_RESULTS)}), and replacing it would delete them: give a new folder, "
                                 "or empty this one yourself")
-    foreign = _foreign(out)
+    foreign = _foreign(out, own)
     if foreign:
         shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")
         raise InvalidInputError(f"run folder {out} is an earlier verf run but also holds {shown}, which no run "

@@ -181,7 +181,9 @@ def test_a_corrupt_or_odd_sized_frame_is_cannot_verify_and_the_run_goes_on(tmp_p
     assert f"{times[1]:.6f}.png: cannot decode image" in frames[1]["reason"]
     assert f"{times[2]:.6f}.png" in frames[2]["reason"] and "30x40" in frames[2]["reason"]
     assert rc == 3  # two frames in a row that cannot be checked: blind
-    rc = main(["monitor", str(tmp_path / "rt"), *args, "--realtime", "--budget-ms", "60000", "--speed", "20"])
+    rc = main(["monitor", str(tmp_path / "rt"), *args, "--realtime", "--budget-ms", "60000", "--max-queue", "8",
+               "--speed", "20"])
     frames = [json.loads(x) for x in (tmp_path / "rt" / "frames.jsonl").read_text().splitlines()]
-    assert [f["status"] for f in frames] == ["checked", "skipped", "skipped", "checked"]
-    assert "the frame cannot be used" in frames[1]["reason"] and "30x40" in frames[2]["reason"]
+    assert [f["decision"] for f in frames] == ["accept", "cannot-verify", "cannot-verify", "accept"]
+    assert f"{times[1]:.6f}.png: cannot decode image" in frames[1]["reason"] and "30x40" in frames[2]["reason"]
+    assert frames[2]["blind"] and rc == 3

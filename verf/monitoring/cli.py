@@ -42,6 +42,20 @@ def _read_matrix(spec: str):
     return check_pose(np.asarray(vals).reshape(4, 4), "cam_from_body")
 
 
+def _refuse_unused(scene, images, dataset, bag, realtime: bool, **given) -> None:
+    """Options the chosen source or mode does not read, given a value other than their default: refused, not
+    silently ignored."""
+    defaults = {"frames": None, "seed": 0, "tolerance": 0.02, "budget_ms": 200.0, "max_queue": 1, "speed": 1.0}
+    takes = {"frames": scene is not None or dataset is not None, "seed": scene is not None,
+             "tolerance": scene is None, "budget_ms": realtime, "max_queue": realtime, "speed": realtime}
+    why = {"frames": "--scene or --dataset", "seed": "--scene", "tolerance": "--images, --dataset or --bag (a built-in "
+           "run pairs its own frames)", "budget_ms": "--realtime", "max_queue": "--realtime", "speed": "--realtime"}
+    unused = [k for k, v in given.items() if v != defaults[k] and not takes[k]]
+    if unused:
+        raise InvalidInputError("; ".join(f"--{k.replace('_', '-')} is only read with {why[k]}" for k in unused)
+                                + ": drop it")
+
+
 def monitor(
     out: Annotated[Path, tyro.conf.arg(metavar="OUT")],
     /,
@@ -81,8 +95,9 @@ def monitor(
     """Monitor a whole run: a verdict per frame, alerts when the estimate has left epsilon, a timeline plot.
 
     Give one source: --scene (a built-in drift run with known truth), --images with --trajectory, --dataset
-    with --trajectory (a TUM RGB-D folder or a COLMAP model: images undistorted, camera and truth from the
-    dataset), or --bag.
+    with --trajectory (a TUM RGB-D folder, a COLMAP model, a transforms.json or an LLFF scene: images undistorted,
+    camera and truth from the dataset), or --bag. A frame that cannot be read, or is not the camera's size, is
+    "cannot verify" (skipped with --realtime), with its file named; the run goes on.
     Poses are world_from_cam in the OpenCV camera frame (x right, y down, z forward), which is the ROS
     optical frame. Writes OUT/frames.jsonl, frames.csv, summary.json, timeline.png and report.md.
     Exit code 0 when no alert was raised and every frame with an estimate was verified or refused, 2 when an alert
@@ -145,11 +160,16 @@ def monitor(
         if given:
             raise InvalidInputError(f"--scene is a built-in run with its own map, epsilon, estimate and truth: drop "
                                     f"{', '.join(given)} (or give --images, --dataset or --bag instead of --scene)")
+    _refuse_unused(scene, images, dataset, bag, realtime, frames=frames, seed=seed, tolerance=tolerance,
+                   budget_ms=budget_ms, max_queue=max_queue, speed=speed)
     files = (images, dataset, trajectory, bag, ground_truth, *(p for p in (intrinsics, map, cam_from_body)
                                                                if p is not None and Path(p).exists()))
-    check_run_folder(out, replace=overwrite, inputs=files)
+    for what, p in (("--trajectory", trajectory), ("--ground-truth", ground_truth), ("--map", map)):
+        if p is not None and Path(p).is_dir():
+            raise InvalidInputError(f"{what} {p} is a folder: give the file")
+    check_run_folder(out, replace=overwrite, inputs=files, own=(rerun,))
     if rerun is not None:
-        check_recording_path(rerun)
+        check_recording_path(rerun, inputs=files)
     if realtime and not (math.isfinite(budget_ms) and budget_ms > 0):
         raise InvalidInputError(f"--budget-ms must be a positive number of milliseconds, got {budget_ms}")
     if not (math.isfinite(speed) and speed > 0):

@@ -163,6 +163,7 @@ def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float,
     rt = RealtimeMonitor(mon, budget_s, max_queue)
     out: list[FrameResult] = []
     missing: dict[int, FrameResult] = {}
+    unusable: dict[int, str] = {}
     bar = progress_bar(total=len(run), desc=f"real-time {run.name}", unit="frame", disable=not progress, dynamic_ncols=True)
     t_start = time.perf_counter()
     t0 = float(run.timestamps[0])
@@ -182,10 +183,10 @@ def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float,
             if image.shape[:2] != run.intrinsics.shape:
                 raise InvalidImageError(f"it is {image.shape[1]}x{image.shape[0]}, the camera "
                                         f"{run.intrinsics.width}x{run.intrinsics.height}")
-        except InvalidImageError as e:  # this frame, not the replay, fails
-            missing[i] = FrameResult(index=i, timestamp=float(run.timestamps[i]), status="skipped",
-                                     reason=f"the frame cannot be used ({frame_name(run.images, i)}: {e})")
-            continue
+        except InvalidImageError as e:  # this frame, not the replay, fails: checked as a dead camera's blank frame,
+            # which the sensor gate refuses (cannot verify, counted by the blind state), and said so below
+            unusable[i] = f"cannot verify: the frame cannot be used ({frame_name(run.images, i)}: {e})"
+            image = np.zeros((*run.intrinsics.shape, 3), np.float32)
         rt.submit(float(run.timestamps[i]), image, T)
         seq_to_frame.append(i)
         got = rt.results()
@@ -196,6 +197,10 @@ def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float,
     bar.close()
     for r in out:  # the realtime monitor numbered its own submissions: map back to frame indices
         r.index = seq_to_frame[r.index]
+        if r.index in unusable and r.status == "checked":  # the blank stand-in's reason replaced by the real one
+            r.reason = unusable[r.index]
+            for record in (*r.verdicts.values(), *([r.fused] if r.fused else [])):
+                record["reason"] = unusable[r.index]
     for i, r in missing.items():  # no estimate: the state is that of the frame before
         prev = [x for x in out if x.index < i]
         if prev:
