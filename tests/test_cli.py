@@ -273,3 +273,19 @@ def test_a_dataset_path_that_is_another_file_is_named_as_such(exported, tmp_path
         assert main(argv) == 1
         assert "is a file: give the dataset's folder" in capsys.readouterr().err
     assert not (tmp_path / "run").exists()
+
+
+def test_a_reader_that_stops_early_gets_no_traceback(exported):
+    """`verf check ... --json | head`: the reader closes the pipe; verf ends with 1, without a BrokenPipeError."""
+    import subprocess
+    import sys
+
+    d = exported
+    cmd = [sys.executable, "-c", "import sys; from verf.cli import main; sys.exit(main(sys.argv[1:]))", "check",
+           str(d / "sensor_0.png"), str(d / "pose_near_0.json"), str(d / "intrinsics.json"), "0.05", str(d / "map.npz"),
+           "--method", "verf-pnp"]  # a short text verdict: it stays in the buffer until the flush
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p.stdout.close()  # the reader goes away before verf has printed its verdicts
+    err = p.stderr.read().decode()
+    assert p.wait(timeout=120) == 1
+    assert "Traceback" not in err and "BrokenPipeError" not in err and "Exception ignored" not in err

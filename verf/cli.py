@@ -658,6 +658,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rc = tyro.extras.subcommand_cli_from_dict(commands, args=args, prog="verf",
                                                   description="verf: run-time verification of camera pose estimates.")
+        sys.stdout.flush()  # here, not at exit, so that a reader that went away is caught below
     except VerfError as e:
         print(f"verf: error: {e}", file=sys.stderr)
         return 1
