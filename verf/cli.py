@@ -486,13 +486,9 @@ def _is_export(folder: Path) -> bool:
 def _check_export_folder(out: Path, overwrite: bool) -> bool:
     """Whether OUT holds an earlier export that --overwrite replaces; InvalidInputError when OUT is a file, lies under
     one, or holds anything else (an export into it would mix or replace files)."""
-    from verf.folders import _file_above
+    from verf.folders import check_folder_path
 
-    if out.exists() and not out.is_dir():
-        raise InvalidInputError(f"{out} is a file: give the folder to write the export into")
-    above = _file_above(out)
-    if above is not None:
-        raise InvalidInputError(f"{out} lies under {above}, which is a file: give a folder path")
+    check_folder_path(out, str(out), "give the folder to write the export into")
     if not out.is_dir() or not any(out.iterdir()):
         return False
     foreign = sorted(p.name for p in out.iterdir() if not any(p.match(pat) for pat in EXPORT_FILES))
@@ -545,19 +541,24 @@ def _refuse_other_distortion(path: Path) -> None:
                                 "model first, or give its first five coefficients as k1 k2 p1 p2 k3")
 
 
-MAP_SUFFIXES = {"mpi": (".pt", ".pth"), "gaussians": (".ply",), "rgbd-fusion": (".ply",)}
-"""The file name endings of what each representation writes: an MPI is a torch file, Gaussians an INRIA 3DGS .ply
-(which splat viewers and GPU tools open by its name)."""
+def _map_suffixes() -> dict[str, tuple[str, ...]]:
+    """The file name endings of what each representation writes, as verf.maps.MAP_FORMATS reads them: an MPI is a
+    torch file, Gaussians an INRIA 3DGS .ply (which splat viewers and GPU tools open by its name)."""
+    from verf.maps import MAP_FORMATS
+
+    by_name = {f.name: f.suffixes for f in MAP_FORMATS}
+    return {"mpi": by_name["mpi"], "gaussians": by_name["gaussians-ply"], "rgbd-fusion": by_name["gaussians-ply"]}
 
 
 def _check_map_suffix(out: Path, representation: str, why: str | None = None) -> None:
     """Refuse a map path whose ending says another format: an MPI written as map.ply is not a PLY to any other tool."""
-    suffixes = MAP_SUFFIXES[representation]
+    map_suffixes = _map_suffixes()
+    suffixes = map_suffixes[representation]
     if out.suffix.lower() in suffixes:
         return
     chosen = f"auto chose {representation} ({why})" if why else f"--representation {representation}"
     other = ("; for Gaussians in a .ply, give --representation gaussians" if representation == "mpi"
-             else "; for an MPI, give --representation mpi and a .pt path" if out.suffix.lower() in MAP_SUFFIXES["mpi"]
+             else "; for an MPI, give --representation mpi and a .pt path" if out.suffix.lower() in map_suffixes["mpi"]
              else "")
     raise InvalidInputError(f"{out}: {chosen} writes a {' or '.join(suffixes)} file; name OUT "
                             f"{out.with_suffix(suffixes[0]).name}{other}")
@@ -578,13 +579,9 @@ MAP_CHECK_FILES = ("map_check.json", "map_check.png")
 
 def _check_report_folder(folder: Path, what: str) -> None:
     """A folder a command will write its report into: InvalidInputError when it is a file or lies under one."""
-    from verf.folders import _file_above
+    from verf.folders import check_folder_path
 
-    if folder.exists() and not folder.is_dir():
-        raise InvalidInputError(f"{folder} ({what}) is a file: move it, or give another path")
-    above = _file_above(folder)
-    if above is not None:
-        raise InvalidInputError(f"{folder} ({what}) lies under {above}, which is a file: give another path")
+    check_folder_path(folder, f"{folder} ({what})", "move it, or give another path")
     other = sorted(p.name for p in folder.iterdir() if p.name not in MAP_CHECK_FILES) if folder.is_dir() else []
     if other:
         raise InvalidInputError(f"{folder} ({what}) holds {', '.join(other[:3])}{' ...' if len(other) > 3 else ''}, "

@@ -51,15 +51,30 @@ def _file_above(path: Path) -> Path | None:
     return existing if existing is not None and not existing.is_dir() else None
 
 
+def check_not_under_a_file(path: Path, what: str) -> None:
+    """InvalidInputError when ``path`` lies under a file, so that nothing can be made there (``what`` names it)."""
+    above = _file_above(Path(path))
+    if above is not None:
+        raise InvalidInputError(f"{what} lies under {above}, which is a file: give a path in a folder")
+
+
+def check_folder_path(folder: str | os.PathLike, what: str, hint: str) -> Path:
+    """``folder`` as a folder to write into: InvalidInputError (``what`` names it, ``hint`` says what to do) when it
+    is a file or lies under one."""
+    folder = Path(folder)
+    if folder.exists() and not folder.is_dir():
+        raise InvalidInputError(f"{what} is a file: {hint}")
+    check_not_under_a_file(folder, what)
+    return folder
+
+
 def check_output_file(out: str | os.PathLike) -> Path:
     """``out`` as a file to write (a map): InvalidInputError when it is a folder or lies under a file."""
     out = Path(out)
     if out.is_dir():
         raise InvalidInputError(f"{out} is a folder: give the file to write, e.g. {out / 'map.pt'} (an MPI) or "
                                 f"{out / 'map.ply'} (Gaussians)")
-    above = _file_above(out)
-    if above is not None:
-        raise InvalidInputError(f"{out} lies under {above}, which is a file: give a path in a folder")
+    check_not_under_a_file(out, str(out))
     return out
 
 
@@ -83,9 +98,7 @@ def check_recording_path(path: str | os.PathLike, inputs: tuple = ()) -> Path:
     if path.suffix.lower() != ".rrd":
         raise InvalidInputError(f"--rerun {path}: a Rerun recording ends in .rrd (an existing .rrd is replaced; "
                                 f"nothing else is), e.g. {path.with_suffix('.rrd').name}")
-    above = _file_above(path)
-    if above is not None:
-        raise InvalidInputError(f"--rerun {path} lies under {above}, which is a file: give a path in a folder")
+    check_not_under_a_file(path, f"--rerun {path}")
     return path
 
 
@@ -99,12 +112,7 @@ def check_run_folder(out: str | os.PathLike, replace: bool, inputs: tuple = (), 
         if out.resolve() == path.resolve() or out.resolve() in path.resolve().parents:
             raise InvalidInputError(f"{path} is an input of this run and lies in its run folder {out}, which the run "
                                     "writes as a whole: move the input out, or give another run folder")
-    if out.exists() and not out.is_dir():
-        raise InvalidInputError(f"run folder {out} is a file: give a folder path, e.g. runs/NAME")
-    above = _file_above(out)
-    if above is not None:
-        raise InvalidInputError(f"run folder {out} lies under {above}, which is a file: give a folder path, e.g. "
-                                "runs/NAME")
+    check_folder_path(out, f"run folder {out}", "give a folder path, e.g. runs/NAME")
     here = Path.cwd().resolve()
     if out.is_dir() and (out.resolve() == here or out.resolve() in here.parents):
         raise InvalidInputError(f"run folder {out} is the working folder or one of its parents; a run replaces its "
@@ -127,4 +135,4 @@ def check_run_folder(out: str | os.PathLike, replace: bool, inputs: tuple = (), 
     return out
 
 
-__all__ = ["check_output_file", "check_recording_path", "check_run_folder", "is_verf_run", "RUN_FILES", "RUN_RESULTS"]
+__all__ = ["check_folder_path", "check_not_under_a_file", "check_output_file", "check_recording_path", "check_run_folder", "is_verf_run", "RUN_FILES", "RUN_RESULTS"]

@@ -82,11 +82,15 @@ def frame_name(images, i: int) -> str:
 def _unusable(checker: FrameChecker, why: str) -> tuple[dict, dict | None, str]:
     """Every monitor's record for a frame that cannot be checked (as a dead camera's frame is): cannot verify, with
     the reason, so that the run goes on and the blind state counts it."""
+    from verf.monitoring.frames import verdict_record
+    from verf.monitors.base import unverified
+
     reason = f"cannot verify: the frame cannot be used ({why})"
-    record = {"confidence": 0.0, "accepted": False, "verified": False, "reason": reason, "n_final": 0,
-              "offset_norm": None, "rotation_error_deg": None, "time_s": None}
-    fused = dict(record) if checker.config.fuse is not None or checker.config.decide_by == "safe" else None
-    return {m: dict(record) for m in checker.monitors}, fused, reason
+    verdicts = {m: verdict_record(unverified(m, checker.epsilon, reason, mon.config.cutoff))
+                for m, mon in checker.monitors.items()}
+    safe = checker.config.fuse is not None or checker.config.decide_by == "safe"
+    fused = verdict_record(unverified("verf-fused-safe", checker.epsilon, reason, 0.5)) if safe else None
+    return verdicts, fused, reason
 
 
 def _ordered(run: RecordedRun, config: MonitoringConfig, workers: int, capture: bool = False):
