@@ -187,3 +187,15 @@ def test_a_corrupt_or_odd_sized_frame_is_cannot_verify_and_the_run_goes_on(tmp_p
     assert [f["decision"] for f in frames] == ["accept", "cannot-verify", "cannot-verify", "accept"]
     assert f"{times[1]:.6f}.png: cannot decode image" in frames[1]["reason"] and "30x40" in frames[2]["reason"]
     assert frames[2]["blind"] and rc == 3
+
+
+def test_cam_from_body_file_deeply_nested_or_named_is_one_line(tmp_path, capsys):
+    base = ["--images", "imgs", "--trajectory", "t.txt", "--intrinsics", "1,1,1,1,8,8", "--map", "builtin:tiny",
+            "--epsilon", "0.05"]
+    (tmp_path / "deep.json").write_text("[" * 100000 + "]" * 100000)
+    assert main(["monitor", str(tmp_path / "out"), *base, "--cam-from-body", str(tmp_path / "deep.json")]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith("verf: error:") and "Traceback" not in err and "RecursionError" not in err
+    (tmp_path / "named.json").write_text(json.dumps({"cam_from_body": [[1, 0, 0, 0]] * 3}))
+    assert main(["monitor", str(tmp_path / "out"), *base, "--cam-from-body", str(tmp_path / "named.json")]) == 1
+    assert "cam_from_body in" in capsys.readouterr().err

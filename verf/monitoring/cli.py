@@ -24,12 +24,13 @@ def _read_matrix(spec: str):
     from verf.poses import check_pose
 
     if Path(spec).is_file():
-        import json
+        from verf.errors import VerfError
+        from verf.io import parse_json, read_text
 
         try:
-            obj = json.loads(Path(spec).read_text())
-        except (OSError, UnicodeDecodeError, ValueError):
-            obj = None
+            obj = parse_json(read_text(Path(spec), "--cam-from-body"), f"--cam-from-body {spec}")
+        except VerfError:
+            obj = None  # not JSON: read_pose reads it as 16 numbers, or says what is wrong
         if isinstance(obj, dict) and "cam_from_body" in obj:
             return check_pose(obj["cam_from_body"], f"cam_from_body in {spec}")
         return read_pose(spec)
@@ -42,7 +43,7 @@ def _read_matrix(spec: str):
     return check_pose(np.asarray(vals).reshape(4, 4), "cam_from_body")
 
 
-def _refuse_unused(scene, images, dataset, bag, realtime: bool, **given) -> None:
+def _refuse_unused(scene, dataset, realtime: bool, **given) -> None:
     """Options the chosen source or mode does not read, given a value other than their default: refused, not
     silently ignored."""
     defaults = {"frames": None, "seed": 0, "tolerance": 0.02, "budget_ms": 200.0, "max_queue": 1, "speed": 1.0}
@@ -97,7 +98,7 @@ def monitor(
     Give one source: --scene (a built-in drift run with known truth), --images with --trajectory, --dataset
     with --trajectory (a TUM RGB-D folder, a COLMAP model, a transforms.json or an LLFF scene: images undistorted,
     camera and truth from the dataset), or --bag. A frame that cannot be read, or is not the camera's size, is
-    "cannot verify" (skipped with --realtime), with its file named; the run goes on.
+    "cannot verify", with its file named; the run goes on (in --realtime too).
     Poses are world_from_cam in the OpenCV camera frame (x right, y down, z forward), which is the ROS
     optical frame. Writes OUT/frames.jsonl, frames.csv, summary.json, timeline.png and report.md.
     Exit code 0 when no alert was raised and every frame with an estimate was verified or refused, 2 when an alert
@@ -160,7 +161,7 @@ def monitor(
         if given:
             raise InvalidInputError(f"--scene is a built-in run with its own map, epsilon, estimate and truth: drop "
                                     f"{', '.join(given)} (or give --images, --dataset or --bag instead of --scene)")
-    _refuse_unused(scene, images, dataset, bag, realtime, frames=frames, seed=seed, tolerance=tolerance,
+    _refuse_unused(scene, dataset, realtime, frames=frames, seed=seed, tolerance=tolerance,
                    budget_ms=budget_ms, max_queue=max_queue, speed=speed)
     files = (images, dataset, trajectory, bag, ground_truth, *(p for p in (intrinsics, map, cam_from_body)
                                                                if p is not None and Path(p).exists()))
