@@ -289,3 +289,18 @@ def test_a_reader_that_stops_early_gets_no_traceback(exported):
     err = p.stderr.read().decode()
     assert p.wait(timeout=120) == 1
     assert "Traceback" not in err and "BrokenPipeError" not in err and "Exception ignored" not in err
+
+
+def test_map_check_exit_code_says_whether_the_map_supports_verification(tmp_path, capsys):
+    """0 where the map's checks pass its reliability gate at the views, 3 (cannot verify) where none do: a script
+    can stop after `verf map-fit` or `verf map-check` instead of monitoring against a map that cannot judge."""
+    run = tmp_path / "tiny-tum"
+    assert main(["scene-export", "tiny", str(run), "--format", "tum-rgbd"]) == 0
+    assert main(["map-check", str(run / "map.npz"), str(run), "--out", str(tmp_path / "own")]) == 0
+    own = json.loads((tmp_path / "own" / "map_check.json").read_text())
+    assert own["supports_verification"] and own["reach_epsilon"] == 2.0
+    capsys.readouterr()
+    assert main(["map-check", "builtin:terrain", str(run), "--out", str(tmp_path / "other")]) == 3  # another scene
+    other = json.loads((tmp_path / "other" / "map_check.json").read_text())
+    assert not other["supports_verification"] and other["reach_epsilon"] is None
+    assert "does not support verification" in capsys.readouterr().out

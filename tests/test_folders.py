@@ -118,8 +118,8 @@ def test_an_earlier_run_with_the_users_own_files_in_it_is_not_replaced(tmp_path)
 
 
 def test_monitor_refuses_before_any_work(tmp_path, capsys):
-    """--overwrite of a folder holding the run's own inputs, a --rerun path that is not a recording, options a
-    built-in --scene does not take, a real-time budget that is not positive: each one line, nothing written."""
+    """--overwrite of a folder holding the run's own inputs, a --rerun path that is not a recording, options the
+    chosen source or mode does not read, a real-time budget that is not positive: each one line, nothing written."""
     run = _run_folder(tmp_path / "m1", "summary.json")
     (run / "est.txt").write_text("0 0 0 0 0 0 0 1\n")
     (tmp_path / "gt.txt").write_text("0 0 0 0 0 0 0 1\n")
@@ -137,6 +137,18 @@ def test_monitor_refuses_before_any_work(tmp_path, capsys):
          "drop --map, --epsilon"),
         (["monitor", str(tmp_path / "r"), *base, "--trajectory", str(tmp_path / "gt.txt"), "--realtime",
           "--budget-ms", "-5"], "--budget-ms must be a positive number of milliseconds, got -5"),
+        (["monitor", str(tmp_path / "r"), *base, "--trajectory", str(tmp_path / "gt.txt"), "--realtime",
+          "--workers", "2"], "--workers is only read with a replay that is not --realtime"),
+        (["monitor", str(tmp_path / "r"), *base, "--trajectory", str(tmp_path / "gt.txt"), "--pose-topic", "/p"],
+         "--pose-topic is only read with --bag"),
+        (["monitor", str(tmp_path / "r"), "--bag", str(tmp_path / "run.mcap"), "--map", "builtin:tiny", "--epsilon",
+          "0.05", "--trajectory", str(tmp_path / "gt.txt")], "--trajectory is only read with --images or --dataset"),
+        (["monitor", str(tmp_path / "r"), "--scene", "room-drift", "--images", str(tmp_path)],
+         "give exactly one of --scene"),
+        (["evaluate", str(tmp_path / "r"), "--scene", "tiny", "--epsilon", "0.1"],
+         "--epsilon is only read with --dataset"),
+        (["evaluate", str(tmp_path / "r"), "--dataset", str(tmp_path), "--map", "m.pt", "--scene", "terrain"],
+         "--scene terrain is not read: --dataset is evaluated in place of a built-in scene"),
     ]
     for argv, said in cases:
         assert main(argv) == 1

@@ -128,11 +128,11 @@ def evaluate(
 
     Args:
         out: Run folder to create (refused if it exists and is not empty, unless --overwrite).
-        scene: A built-in scene: room, room-far, terrain or tiny. Ignored when --dataset is given.
+        scene: A built-in scene: room, room-far, terrain or tiny (not with --dataset, which replaces it).
         dataset: A photo dataset to evaluate instead of a built-in scene: an LLFF or NeX scene folder, a transforms.json, a COLMAP model (sparse/0 with images/), a TUM RGB-D folder or an INRIA cameras.json (the same readers as `verf map-fit`; lens distortion is removed).
         map: The learned map of the dataset (from `verf map-fit`); required with --dataset. With a built-in scene: a map file to check against instead of the scene's mesh map, `gaussians` for the scene's mesh converted to a Gaussian-splat map, or a bad map to test the map-reliability check on: `mesh-degraded` (vertices jittered by epsilon, texture blurred), `mesh-jitter` (by 0.3 epsilon), `mpi` (an MPI fitted to renders at every view), `mpi-arc` (an MPI fitted to one 45-degree arc, checked on it), `gaussians-jitter` (the Gaussian-splat conversion, every mean jittered by 0.3 epsilon), `gaussians-holes` (the conversion with 30 % of its 8-epsilon cells emptied: holes the background shows through).
         sensor_views: With --dataset: draw sensor images from the views the map was trained on (train) or from the held-out views (every 8th).
-        epsilon: With --dataset: position tolerance in the dataset's units (0.05 is the paper's 5 cm in LLFF's NeRF units). Built-in scenes use their own.
+        epsilon: With --dataset: position tolerance in the dataset's units (0.05 is the paper's 5 cm in LLFF's NeRF units). Built-in scenes have their own (refused with them).
         max_side: With --dataset: shrink the photos (and their intrinsics) so that their long side is at most this many pixels before the tests run (e.g. 480 for a 1920x1080 capture: flow and renders cost about the pixel count). None: as loaded.
         data: With --dataset: how it is read (a frame stride, TUM RGB-D pairing, another trajectory or intrinsics file, COLMAP's images folder); give the same options `verf map-fit` had, so that the held-out views are the same frames.
         config: The tests, how they run, and the monitors.
@@ -145,6 +145,15 @@ def evaluate(
     view_indices = None
     if dataset is None and data != DatasetOptions():
         raise VerfError("--data.* options say how --dataset is read; give --dataset, or drop them")
+    unused = ([f"--scene {scene}"] if dataset is not None and scene != "room" else []) + ([
+        f"--{o.replace('_', '-')}" for o, v, default in (("sensor_views", sensor_views, "held-out"),
+                                                         ("epsilon", epsilon, 0.05), ("max_side", max_side, None))
+        if v != default] if dataset is None else [])
+    if unused:  # options this source does not read: refused, not silently ignored
+        one = len(unused) == 1
+        raise InvalidInputError(f"{', '.join(unused)} {'is' if one else 'are'} " + (
+            "not read: --dataset is evaluated in place of a built-in scene" if dataset is not None else
+            "only read with --dataset (a built-in scene has its own views and epsilon)") + f": drop {'it' if one else 'them'}")
     if dataset is not None:
         from verf.datasets.evaluation import photo_source
 
@@ -369,7 +378,7 @@ def _map_fit_command():
         if held_out:
             print(f"checking the map on the held-out views (verf map-check --max-side {FIT_CHECK_MAX_SIDE} "
                   f"--max-views {FIT_CHECK_MAX_VIEWS}) ...", file=sys.stderr)
-            map_check(str(out), dataset, max_side=FIT_CHECK_MAX_SIDE, max_views=FIT_CHECK_MAX_VIEWS, data=data)
+            return map_check(str(out), dataset, max_side=FIT_CHECK_MAX_SIDE, max_views=FIT_CHECK_MAX_VIEWS, data=data)
         return 0
 
     map_fit.__doc__ = _MAP_FIT_DOC
@@ -377,6 +386,9 @@ def _map_fit_command():
 
 
 _MAP_FIT_DOC = """Fit a learned map (a multiplane image, or 3D Gaussians) to posed photos and save it as one file.
+
+    It closes with `verf map-check` on the held-out views, and exits as that does: 0 the map supports verification
+    there, 3 the map was written but does not (the check's sentence says why); 1 bad input, nothing written.
 
     Args:
         dataset: An LLFF scene folder, a NeX scene folder, a COLMAP model, a TUM RGB-D folder, or a transforms.json (or its folder).
@@ -413,6 +425,9 @@ def map_check(
     """Can MAP support verification on DATASET's views, and how far from them? Held-out PSNR and SSIM per view, the
     map-reliability signals at the views and 1 and 2 epsilon away, the capture's geometry, and one sentence.
 
+    Exit code: 0 the map supports verification at these views, 3 it does not (its sentence says why: too few checks
+    pass the map-reliability gate there, or an MPI of a capture that is not forward-facing), 1 bad input.
+
     Args:
         map: The map to check (.pt from `verf map-fit`, a 3DGS .ply or .splat, a .npz mesh map).
         dataset: The posed photos it was made from (the same folder or file `verf map-fit` took).
@@ -437,7 +452,7 @@ def map_check(
     for d, f in result["reliability_pass_fraction"].items():
         print(f"{d} epsilon from the views: {100 * f:.0f} % of checks pass the map-reliability gate")
     print(result["sentence"])
-    return 0
+    return 0 if result["supports_verification"] else 3  # as `verf check`: 3 is "cannot verify"
 
 
 def _map_fit_listing(dataset: Annotated[Path, tyro.conf.arg(metavar="DATASET")],

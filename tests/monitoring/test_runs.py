@@ -90,8 +90,8 @@ def test_image_folder_with_tum_files(tmp_path, tiny_scene):
     score = json.loads((tmp_path / "out" / "summary.json").read_text())["score"]
     assert score["detection_delay_frames"] == [1] and score["missed_spans"] == 0 and score["false_alarms"] == 0
     # the same run replayed in real time, with a generous budget: nothing skipped
-    rc = main(["monitor", str(tmp_path / "rt"), *args, "--realtime", "--budget-ms", "60000", "--max-queue", "8",
-               "--speed", "20"])
+    rc = main(["monitor", str(tmp_path / "rt"), *args[:-2], "--realtime", "--budget-ms", "60000", "--max-queue", "8",
+               "--speed", "20"])  # without --workers, which a real-time replay does not read
     s = json.loads((tmp_path / "rt" / "summary.json").read_text())
     assert rc == 2 and s["frames_checked"] == n and s["frames_skipped"] == 0 and s["realtime"]["max_queue_seen"] <= 8
     # too tight a tolerance: no frame pairs with an estimate, and a run in which nothing is checked is refused
@@ -181,8 +181,8 @@ def test_a_corrupt_or_odd_sized_frame_is_cannot_verify_and_the_run_goes_on(tmp_p
     assert f"{times[1]:.6f}.png: cannot decode image" in frames[1]["reason"]
     assert f"{times[2]:.6f}.png" in frames[2]["reason"] and "30x40" in frames[2]["reason"]
     assert rc == 3  # two frames in a row that cannot be checked: blind
-    rc = main(["monitor", str(tmp_path / "rt"), *args, "--realtime", "--budget-ms", "60000", "--max-queue", "8",
-               "--speed", "20"])
+    rc = main(["monitor", str(tmp_path / "rt"), *args[:-2], "--realtime", "--budget-ms", "60000", "--max-queue", "8",
+               "--speed", "20"])  # without --workers, which a real-time replay does not read
     frames = [json.loads(x) for x in (tmp_path / "rt" / "frames.jsonl").read_text().splitlines()]
     assert [f["decision"] for f in frames] == ["accept", "cannot-verify", "cannot-verify", "accept"]
     assert f"{times[1]:.6f}.png: cannot decode image" in frames[1]["reason"] and "30x40" in frames[2]["reason"]

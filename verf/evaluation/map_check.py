@@ -111,8 +111,8 @@ def check_map(map_path: str | Path, dataset_path: str | Path, out: str | Path | 
     ds = shrink(read_dataset(dataset_path, options), max_side)
     scene_map = load_map(str(map_path))
     held = [int(i) for i in ds.held_out_indices()]
-    if seen_in_fitting(ds, held, scene_map, map_path):  # fitted on them (--no-held-out): check the views it was not
-        fitted = set(seen_in_fitting(ds, range(len(ds)), scene_map, map_path))
+    fitted = set(seen_in_fitting(ds, range(len(ds)), scene_map, map_path) or ())
+    if fitted & set(held):  # fitted on them (--no-held-out): check the views it was not
         held = [i for i in range(len(ds)) if i not in fitted] or held
     views = held or list(range(len(ds.images)))
     geometry = capture_geometry(ds.world_from_cam)
@@ -130,7 +130,8 @@ def check_map(map_path: str | Path, dataset_path: str | Path, out: str | Path | 
             break
         reach = float(d)
     psnr = float(np.mean([q["psnr"] for q in quality]))
-    if geometry.sentence() and type(scene_map).__name__ == "MPIMap":
+    wrong_representation = bool(geometry.sentence()) and type(scene_map).__name__ == "MPIMap"
+    if wrong_representation:
         sentence = geometry.sentence()
     elif reach is None:
         sentence = (f"this map does not support verification at these views: only {100 * by_distance.get('0', 0):.0f} "
@@ -143,7 +144,9 @@ def check_map(map_path: str | Path, dataset_path: str | Path, out: str | Path | 
               "heldout_psnr": psnr, "heldout_ssim": float(np.mean([q["ssim"] for q in quality])),
               "per_view": quality, "reliability_pass_fraction": by_distance,
               "capture": {"max_view_angle_deg": geometry.max_view_angle_deg,
-                          "forward_facing": geometry.forward_facing}, "checks": rel, "sentence": sentence}
+                          "forward_facing": geometry.forward_facing}, "checks": rel,
+              "supports_verification": reach is not None and not wrong_representation, "reach_epsilon": reach,
+              "sentence": sentence}
     out = Path(out) if out is not None else Path(map_path).with_suffix("")
     out.mkdir(parents=True, exist_ok=True)
     from verf.monitors.base import strict_jsonable

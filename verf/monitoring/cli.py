@@ -43,17 +43,27 @@ def _read_matrix(spec: str):
     return check_pose(np.asarray(vals).reshape(4, 4), "cam_from_body")
 
 
-def _refuse_unused(scene, dataset, realtime: bool, **given) -> None:
-    """Options the chosen source or mode does not read, given a value other than their default: refused, not
-    silently ignored."""
-    defaults = {"frames": None, "seed": 0, "tolerance": 0.02, "budget_ms": 200.0, "max_queue": 1, "speed": 1.0}
-    takes = {"frames": scene is not None or dataset is not None, "seed": scene is not None,
-             "tolerance": scene is None, "budget_ms": realtime, "max_queue": realtime, "speed": realtime}
-    why = {"frames": "--scene or --dataset", "seed": "--scene", "tolerance": "--images, --dataset or --bag (a built-in "
-           "run pairs its own frames)", "budget_ms": "--realtime", "max_queue": "--realtime", "speed": "--realtime"}
-    unused = [k for k, v in given.items() if v != defaults[k] and not takes[k]]
+def _refuse_unused(source: str | None, realtime: bool, **given) -> None:
+    """Options the chosen source (scene, images, dataset or bag) or mode does not read, given a value other than
+    their default: refused, not silently ignored."""
+    reads = {  # option: (its default, whether this source and mode read it, which ones do)
+        "frames": (None, source in ("scene", "dataset"), "--scene or --dataset"),
+        "seed": (0, source == "scene", "--scene"),
+        "tolerance": (0.02, source != "scene", "--images, --dataset or --bag (a built-in run pairs its own frames)"),
+        "trajectory": (None, source in ("images", "dataset"), "--images or --dataset (a bag holds its own poses: "
+                                                              "--pose-topic)"),
+        "image_topic": (None, source == "bag", "--bag"),
+        "pose_topic": (None, source == "bag", "--bag"),
+        "camera_info_topic": (None, source == "bag", "--bag"),
+        "budget_ms": (200.0, realtime, "--realtime"),
+        "max_queue": (1, realtime, "--realtime"),
+        "speed": (1.0, realtime, "--realtime"),
+        "workers": (0, not realtime, "a replay that is not --realtime (the real-time monitor checks one frame at a "
+                                     "time, as it comes)"),
+    }
+    unused = [k for k, v in given.items() if v != reads[k][0] and not reads[k][1]]
     if unused:
-        raise InvalidInputError("; ".join(f"--{k.replace('_', '-')} is only read with {why[k]}" for k in unused)
+        raise InvalidInputError("; ".join(f"--{k.replace('_', '-')} is only read with {reads[k][2]}" for k in unused)
                                 + ": drop it")
 
 
@@ -128,7 +138,7 @@ def monitor(
         m: Clear the alert after m consecutive accepted frames.
         blind_after: Raise the blind state after this many consecutive cannot-verify frames.
         flow: Dense optical flow backend of every monitor.
-        workers: Parallel processes for the frames (0: every core). Ignored with --realtime.
+        workers: Parallel processes for the frames (0: every core); not with --realtime, which checks one frame at a time.
         realtime: Replay the run at its recorded rate through the real-time monitor: frames the checks cannot keep up with are skipped and reported.
         budget_ms: With --realtime: per-frame budget; a frame that waited longer than this for its check is skipped.
         max_queue: With --realtime: most frames waiting for a check (the oldest is dropped for a new one).
@@ -152,6 +162,10 @@ def monitor(
         if intrinsics is not None:
             raise InvalidInputError("--dataset takes its camera from the dataset (intrinsics.json of a TUM folder, the "
                                     "COLMAP cameras) and undistorts the images onto it: drop --intrinsics")
+    sources = [x for x in (scene, images, dataset, bag) if x is not None]
+    if len(sources) != 1:
+        raise InvalidInputError("give exactly one of --scene, --images (with --trajectory), --dataset (with "
+                                "--trajectory) or --bag")
     if dataset is None and data != DatasetOptions():
         raise InvalidInputError("--data.* options say how --dataset is read; give --dataset, or drop them")
     if scene is not None:
@@ -161,8 +175,11 @@ def monitor(
         if given:
             raise InvalidInputError(f"--scene is a built-in run with its own map, epsilon, estimate and truth: drop "
                                     f"{', '.join(given)} (or give --images, --dataset or --bag instead of --scene)")
-    _refuse_unused(scene, dataset, realtime, frames=frames, seed=seed, tolerance=tolerance,
-                   budget_ms=budget_ms, max_queue=max_queue, speed=speed)
+    source = next((name for name, v in (("scene", scene), ("images", images), ("dataset", dataset), ("bag", bag))
+                   if v is not None), None)
+    _refuse_unused(source, realtime, frames=frames, seed=seed, tolerance=tolerance, trajectory=trajectory,
+                   image_topic=image_topic, pose_topic=pose_topic, camera_info_topic=camera_info_topic,
+                   budget_ms=budget_ms, max_queue=max_queue, speed=speed, workers=workers)
     files = (images, dataset, trajectory, bag, ground_truth, *(p for p in (intrinsics, map, cam_from_body)
                                                                if p is not None and Path(p).exists()))
     for what, p in (("--trajectory", trajectory), ("--ground-truth", ground_truth), ("--map", map)):
@@ -177,10 +194,6 @@ def monitor(
         raise InvalidInputError(f"--speed must be a positive replay speed (1: as recorded), got {speed}")
     if workers < 0:
         raise InvalidInputError(f"--workers must be 0 (every core) or a number of processes, got {workers}")
-    sources = [x for x in (scene, images, dataset, bag) if x is not None]
-    if len(sources) != 1:
-        raise InvalidInputError("give exactly one of --scene, --images (with --trajectory), --dataset (with "
-                                "--trajectory) or --bag")
     if rerun is not None:
         from verf.monitoring.rerun_log import require_rerun
 
