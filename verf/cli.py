@@ -159,7 +159,7 @@ def evaluate(
 
         if map is None:
             raise VerfError("--dataset needs --map (a learned map made with `verf map-fit`)")
-        check_dataset_path(dataset)
+        check_dataset_path(dataset, data)
         source, view_indices = photo_source(dataset, map, sensor_views, epsilon, max_side, options=data)
     else:
         from verf.scenes import build_scene
@@ -350,7 +350,7 @@ def _map_fit_command():
             _check_report_folder(out.with_suffix(""), "the closing map-check's folder")
         if representation != "auto":
             _check_map_suffix(out, representation)  # before the dataset is read, which can take minutes
-        check_dataset_path(dataset)
+        check_dataset_path(dataset, data)
         ds = read_dataset(dataset, data)
         train = ds.train_indices() if held_out else list(range(len(ds.world_from_cam)))
         if resume:
@@ -445,7 +445,7 @@ def map_check(
         raise InvalidInputError(f"{map} is a folder and {dataset} a map file: the map comes first, "
                                 f"`verf map-check {dataset} {map}`")
     _check_report_folder(Path(out) if out is not None else Path(map).with_suffix(""), "map-check's report folder")
-    check_dataset_path(dataset)
+    check_dataset_path(dataset, data)
     result = check_map(map, dataset, out, epsilon, max_side=max_side, max_views=max_views, options=data)
     for q in result["per_view"]:
         print(f"view {q['view']}: PSNR {q['psnr']:.2f} dB, SSIM {q['ssim']:.3f}")
@@ -579,13 +579,27 @@ def _check_map_suffix(out: Path, representation: str, why: str | None = None) ->
                             f"{out.with_suffix(suffixes[0]).name}{other}")
 
 
-def check_dataset_path(path: Path) -> None:
+def check_dataset_path(path: Path, options: DatasetOptions | None = None) -> None:
     """A dataset is a folder (LLFF, NeX, COLMAP model, TUM RGB-D) or a transforms.json: any other file is refused by
-    name here, where the readers would say only that no dataset exists at the path."""
+    name here, where the readers would say only that no dataset exists at the path. A TUM RGB-D folder without its
+    camera (a sequence as the benchmark publishes it) is refused with the file to write, before the frames load."""
     path = Path(path)
     if path.is_file() and path.suffix.lower() != ".json":
         raise InvalidInputError(f"dataset {path} is a file: give the dataset's folder (an LLFF or NeX scene, a COLMAP "
                                 "model, a TUM RGB-D folder) or its transforms.json")
+    from verf.datasets.tum_rgbd import is_tum_rgbd_dir
+
+    if is_tum_rgbd_dir(path) and (options is None or options.intrinsics is None) and \
+            not (path / "intrinsics.json").exists():
+        from verf.datasets.tum_calibration import benchmark_setup, published_intrinsics
+
+        published = published_intrinsics(path)
+        hint = (f"; the TUM RGB-D benchmark publishes {benchmark_setup(path)}'s colour camera as {json.dumps(published)}"
+                f", which is that file's text" if published else
+                "; a benchmark sequence's camera is on the benchmark's page, per Kinect setup (Freiburg 1, 2, 3)")
+        raise InvalidInputError(f"{path} is a TUM RGB-D folder without its camera: write {path / 'intrinsics.json'} "
+                                "(fx fy cx cy width height, and OpenCV's k1 k2 p1 p2 k3 for a lens with distortion) "
+                                f"or give --data.intrinsics FILE{hint}")
 
 
 MAP_CHECK_FILES = ("map_check.json", "map_check.png")

@@ -224,7 +224,7 @@ def monitor(
                                         "stamps)")
             from verf.cli import check_dataset_path
 
-            check_dataset_path(dataset)
+            check_dataset_path(dataset, data)
             print(f"reading the dataset {dataset} ...", file=sys.stderr)
             run = dataset_run(dataset, trajectory, eps, map, tolerance, ground_truth, body, frames, data)
         elif images is not None:

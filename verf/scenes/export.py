@@ -36,11 +36,13 @@ import cv2
 import numpy as np
 
 from verf.camera import Intrinsics, pixel_grid
+from verf.datasets.tum_calibration import TUM_RGBD_INTRINSICS
+from verf.datasets.tum_rgbd import DIST_KEYS
 from verf.scenes.base import Scene
 
 TUM_DEPTH_SCALE = 5000.0
 """TUM RGB-D depth PNGs: 5000 per metre."""
-TUM_FR1_DISTORTION = (0.2624, -0.9531, -0.0054, 0.0026, 1.1633)
+TUM_FR1_DISTORTION = tuple(TUM_RGBD_INTRINSICS["freiburg1"][k] for k in DIST_KEYS)
 """OpenCV k1, k2, p1, p2, k3 of the TUM RGB-D 'freiburg1' Kinect (the benchmark's published calibration)."""
 
 

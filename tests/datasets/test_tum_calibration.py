@@ -1,0 +1,53 @@
+"""A TUM RGB-D benchmark sequence as downloaded has no intrinsics.json: verf refuses it before loading, naming the
+file to write and, for a sequence named after its Kinect setup, the calibration the benchmark publishes."""
+
+import json
+
+import numpy as np
+import pytest
+
+from verf.cli import main
+from verf.datasets.tum_calibration import TUM_RGBD_INTRINSICS, benchmark_setup, published_intrinsics
+from verf.datasets.tum_rgbd import read_intrinsics
+
+
+@pytest.mark.parametrize("name, setup", [
+    ("rgbd_dataset_freiburg1_desk", "freiburg1"), ("rgbd_dataset_freiburg2_pioneer_slam", "freiburg2"),
+    ("rgbd_dataset_freiburg3_long_office_household", "freiburg3"), ("fr3_office", "freiburg3"),
+    ("my_run", None), ("freiburg12_other", None), ("fr4_office", None)])
+def test_the_setup_is_read_from_the_sequence_name(tmp_path, name, setup):
+    assert benchmark_setup(tmp_path / name) == setup
+    assert (published_intrinsics(tmp_path / name) is None) == (setup is None)
+
+
+def test_each_published_calibration_is_a_file_the_tum_reader_takes(tmp_path):
+    for setup, cam in TUM_RGBD_INTRINSICS.items():
+        (tmp_path / f"{setup}.json").write_text(json.dumps(cam))
+        K, dist, scale = read_intrinsics(tmp_path / f"{setup}.json")
+        assert (K.width, K.height) == (640, 480) and 510 < K.fx < 540 and scale is None
+        np.testing.assert_array_equal(dist, [cam[k] for k in ("k1", "k2", "p1", "p2", "k3")])
+    assert not TUM_RGBD_INTRINSICS["freiburg3"]["k1"]  # published undistorted
+    assert TUM_RGBD_INTRINSICS["freiburg1"]["k3"] == pytest.approx(1.163314)
+
+
+def test_a_sequence_without_its_camera_is_refused_with_the_file_to_write(tmp_path, capsys):
+    exported = tmp_path / "export"
+    assert main(["scene-export", "tiny", str(exported), "--format", "tum-rgbd", "--frames", "3"]) == 0
+    capsys.readouterr()
+    for name in ("rgbd_dataset_freiburg2_desk", "my_run"):
+        run = tmp_path / name
+        exported.rename(run)
+        (run / "intrinsics.json").rename(tmp_path / "K.json")
+        assert main(["map-check", str(run / "map.npz"), str(run)]) == 1
+        err = capsys.readouterr().err
+        assert f"write {run / 'intrinsics.json'}" in err and "--data.intrinsics FILE" in err
+        assert ('"fx": 520.90862' in err) == (name != "my_run")
+        assert not (run / "map").exists()  # refused before any work
+        assert main(["map-check", str(run / "map.npz"), str(run), "--data.intrinsics", str(tmp_path / "K.json"),
+                     "--out", str(tmp_path / f"{name}-check")]) == 0
+        capsys.readouterr()
+        (tmp_path / "K.json").rename(run / "intrinsics.json")
+        exported = run
+    assert main(["monitor", str(tmp_path / "m"), "--dataset", str(exported), "--trajectory", str(tmp_path / "x.txt"),
+                 "--map", str(exported / "map.npz"), "--epsilon", "0.05"]) == 1  # has its camera again: on to the
+    assert "x.txt" in capsys.readouterr().err                                  # next problem, the trajectory
