@@ -304,3 +304,19 @@ def test_map_check_exit_code_says_whether_the_map_supports_verification(tmp_path
     other = json.loads((tmp_path / "other" / "map_check.json").read_text())
     assert not other["supports_verification"] and other["reach_epsilon"] is None
     assert "does not support verification" in capsys.readouterr().out
+
+
+def test_check_names_a_photo_that_is_not_the_cameras_size_in_the_commands_terms(exported, tmp_path, capsys):
+    import cv2
+
+    d = exported
+    photo = cv2.imread(str(d / "sensor_0.png"))
+    h, w = photo.shape[:2]
+    for size, said in (((w // 2, h // 2), "fx and fy times 0.5, cx and cy to (c + 0.5) x 0.5 - 0.5"),
+                       ((w // 2, h), "at the photo's size\n")):  # another aspect ratio: no scale to suggest
+        assert cv2.imwrite(str(tmp_path / "small.png"), cv2.resize(photo, size))
+        assert main(["check", str(tmp_path / "small.png"), str(d / "pose_true_0.json"), str(d / "intrinsics.json"),
+                     "0.05", str(d / "map.npz")]) == 1
+        err = capsys.readouterr().err
+        assert f"is {size[0]}x{size[1]} but INTRINSICS" in err and f"are for {w}x{h}" in err and said in err
+        assert "Intrinsics.scaled" not in err  # the library's advice, not the command's

@@ -78,7 +78,15 @@ def check(
         if Path(p).is_dir():
             raise InvalidInputError(f"{what} {p} is a folder: give the file")
     intr, distortion = read_camera(intrinsics)
-    img = undistort(read_image(image), intr, distortion)
+    photo = read_image(image)
+    if photo.shape[:2] != (intr.height, intr.width):  # said here in the command's terms, before undistortion
+        h, w = photo.shape[:2]
+        scale = f" (for a resized photo: fx and fy times {w / intr.width:.4g}, cx and cy to (c + 0.5) x " \
+                f"{w / intr.width:.4g} - 0.5)" \
+            if abs(w / intr.width * intr.height - h) <= 1 else ""  # one aspect ratio, to a pixel's rounding
+        raise InvalidInputError(f"IMAGE {image} is {w}x{h} but INTRINSICS {intrinsics} are for {intr.width}x"
+                                f"{intr.height}: give the camera's intrinsics at the photo's size{scale}")
+    img = undistort(photo, intr, distortion)
     T = read_pose(str(pose))
     scene_map = load_map(map)
     by_method = monitors.verdicts(img, T, intr, epsilon, scene_map)
