@@ -608,6 +608,57 @@ def check_dataset_path(path: Path, options: DatasetOptions | None = None) -> Non
         raise InvalidInputError(f"{path} is a TUM RGB-D folder without its camera: write {path / 'intrinsics.json'} "
                                 "(fx fy cx cy width height, and OpenCV's k1 k2 p1 p2 k3 for a lens with distortion) "
                                 f"or give --data.intrinsics FILE{hint}")
+    if is_tum_rgbd_dir(path):
+        _check_tum_memory(path, options or DatasetOptions())
+
+
+DATASET_MEMORY_SHARE = 0.8
+"""A TUM RGB-D run whose frames, as verf holds them (float32 colour and depth), would fill more than this share of
+the memory free now is refused before it loads, with the --data.stride that fits: otherwise the system kills the
+command for memory part way through, with no message (a 3,000-frame Kinect run is about 15 GB)."""
+SUGGESTED_MEMORY_SHARE = 0.4
+"""The share of free memory the suggested --data.stride leaves the frames: the fit or the checks need the rest."""
+
+
+def _free_memory_bytes() -> int | None:
+    """Memory the system can give this process now (Linux: MemAvailable; elsewhere the free pages; None: unknown)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _check_tum_memory(path: Path, options: DatasetOptions) -> None:
+    """Refuse a TUM RGB-D run too long to hold in this machine's memory, naming the --data.stride that fits."""
+    from verf.datasets.tum_rgbd import read_intrinsics, read_list
+
+    free = _free_memory_bytes()
+    if free is None:
+        return
+    camera, _, _ = read_intrinsics(Path(options.intrinsics) if options.intrinsics else path / "intrinsics.json")
+    total = len(read_list(path / "rgb.txt", "colour images")[0])
+    per_frame = int(camera.width) * int(camera.height) * 16  # float32 RGB and float32 depth
+    frames = -(-total // options.stride)
+    if frames * per_frame <= DATASET_MEMORY_SHARE * free:
+        return
+    stride = options.stride
+    while -(-total // stride) * per_frame > SUGGESTED_MEMORY_SHARE * free and stride < total:
+        stride += 1
+    used = "" if options.stride == 1 else f" ({frames} read with --data.stride {options.stride})"
+    def size(n_bytes: float) -> str:
+        return f"{n_bytes / 1e9:.1f} GB" if n_bytes >= 1e8 else f"{n_bytes / 1e6:.0f} MB"
+
+    raise InvalidInputError(
+        f"{path} holds {total} frames{used}, about {size(frames * per_frame)} as verf holds them (float32 colour and "
+        f"depth), and this machine has {size(free)} free: give --data.stride {stride} ({-(-total // stride)} frames, "
+        f"{size(-(-total // stride) * per_frame)}), the same to every command that reads this folder (its held-out "
+        "frames are then the same)")
 
 
 MAP_CHECK_FILES = ("map_check.json", "map_check.png")

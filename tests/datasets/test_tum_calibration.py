@@ -51,3 +51,21 @@ def test_a_sequence_without_its_camera_is_refused_with_the_file_to_write(tmp_pat
     assert main(["monitor", str(tmp_path / "m"), "--dataset", str(exported), "--trajectory", str(tmp_path / "x.txt"),
                  "--map", str(exported / "map.npz"), "--epsilon", "0.05"]) == 1  # has its camera again: on to the
     assert "x.txt" in capsys.readouterr().err                                  # next problem, the trajectory
+
+
+def test_a_run_too_long_for_the_free_memory_is_refused_with_the_stride_that_fits(tmp_path, capsys, monkeypatch):
+    """The frames of the exported tiny run (12 at 252x189, 0.76 MB each as float32 colour and depth) against a
+    machine with 5 MB free: refused before loading, with the stride that leaves them 40 % of it; that stride runs."""
+    import verf.cli as cli
+
+    run = tmp_path / "run"
+    assert main(["scene-export", "tiny", str(run), "--format", "tum-rgbd"]) == 0
+    capsys.readouterr()
+    monkeypatch.setattr(cli, "_free_memory_bytes", lambda: 5_000_000)
+    assert main(["map-check", str(run / "map.npz"), str(run), "--max-views", "1"]) == 1
+    err = capsys.readouterr().err
+    assert "holds 12 frames, about 9 MB" in err and "has 5 MB free: give --data.stride 6 (2 frames, 2 MB)" in err
+    assert not (run / "map").exists()
+    assert main(["map-check", str(run / "map.npz"), str(run), "--max-views", "1", "--data.stride", "6"]) == 0
+    monkeypatch.setattr(cli, "_free_memory_bytes", lambda: None)  # unknown: not refused
+    assert main(["map-check", str(run / "map.npz"), str(run), "--max-views", "1", "--out", str(tmp_path / "c")]) == 0
