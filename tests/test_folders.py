@@ -2,6 +2,7 @@
 earlier verf run, never the working folder or the user's own files."""
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -13,7 +14,7 @@ from verf.folders import check_run_folder, is_verf_run
 def _run_folder(path, results="results.json"):
     path.mkdir(parents=True)
     (path / "report.md").write_text("# a run\n")
-    (path / results).write_text(json.dumps({}))
+    (path / results).write_text(json.dumps({"command": "verf demo", "provenance": {"commit": "0" * 40}}))
     return path
 
 
@@ -36,6 +37,13 @@ def test_a_folder_of_other_files_is_never_replaced(tmp_path):
         check_run_folder(own, replace=True)
     with pytest.raises(InvalidInputError, match="exists and is not empty: give another folder, or pass --overwrite"):
         check_run_folder(own, replace=False)
+    for lookalike in ("{}", '{"command": "mine"}', "[1, 2]", "not json", "[" * 100_000):  # only the names of a run
+        (own / "precious.txt").unlink(missing_ok=True)
+        (own / "results.json").write_text(lookalike)
+        assert not is_verf_run(own)
+        with pytest.raises(InvalidInputError, match="not a verf run"):
+            check_run_folder(own, replace=True)
+    assert (own / "report.md").read_text().startswith("a report of mine")
 
 
 def test_the_working_folder_and_its_parents_are_never_replaced(tmp_path, monkeypatch):
@@ -243,3 +251,38 @@ def test_recordings_and_report_folders_never_take_the_users_files(tmp_path, caps
     assert main(["scene-export", "tiny", str(mine), "--overwrite"]) == 1
     assert "no export.json of verf scene-export" in capsys.readouterr().err
     assert (mine / "map.npz").read_bytes() == b"my map"
+
+
+@pytest.mark.skipif(not Path("/proc/self").is_dir(), reason="needs Linux's /proc, a folder that refuses new files")
+def test_a_place_that_refuses_new_files_is_refused_before_any_work(tmp_path, capsys):
+    """A run folder, a report folder, a map or a recording in /proc (read-only to everyone): one line each, before
+    the work, and no probe left behind where the command may write."""
+    for argv, what in ((["demo", "--out", "/proc/verf-run"], "run folder /proc/verf-run"),
+                       (["map-fit", str(tmp_path / "no-such-dataset"), "/proc/m.pt"], "/proc/m.pt"),
+                       (["check", "a.png", "p.json", "1,1,1,1,8,8", "0.05", "builtin:tiny", "--rerun",
+                         "/proc/x/c.rrd"], "--rerun /proc/x/c.rrd")):
+        assert main(argv) == 1
+        assert f"{what} cannot be made: /proc refuses new files" in capsys.readouterr().err
+    check_run_folder(tmp_path / "a" / "b", replace=False)
+    assert sorted(p.name for p in tmp_path.iterdir()) == []  # the probe made in tmp_path was removed
+
+
+def test_a_name_the_system_refuses_is_one_line(tmp_path, capsys):
+    long = "x" * 300
+    for argv in (["monitor", str(tmp_path / long), "--scene", "room-drift"], ["scene-export", "tiny", long],
+                 ["check", f"{long}.png", "p.json", "1,1,1,1,8,8", "0.05", "builtin:tiny"]):
+        assert main(argv) == 1
+        err = capsys.readouterr().err
+        assert err.startswith("verf: error: File name too long (") and err.count("\n") == 1 and len(err) < 250
+
+
+def test_counts_a_run_cannot_take_are_refused_before_the_scene_is_built(capsys):
+    for argv, said in ((["evaluate", "e", "--n-tests", "1000000000"], "--n-tests must be 1 to 100,000"),
+                       (["demo", "--out", "d", "--n-tests", "0"], "--n-tests must be 1 to 100,000"),
+                       (["evaluate", "e", "--n-tests", "4", "--workers", "-1"], "--workers must be 0 (every core)"),
+                       (["demo", "--out", "d", "--workers", "-1"], "--workers must be 0"),
+                       (["monitor", "m", "--scene", "room-drift", "--frames", "0"], "needs at least 12 frames, got 0"),
+                       (["monitor", "m", "--scene", "room-drift", "--frames", "100000"], "at most 1000 frames")):
+        assert main(argv) == 1
+        err = capsys.readouterr()
+        assert said in err.err and "building scene" not in err.out + err.err

@@ -148,6 +148,7 @@ def evaluate(
     """
     from verf.evaluation import SceneSource, evaluate as run
 
+    _check_run_size(config.n_tests, config.workers)
     config.monitors.build()  # fail early on a bad monitor set or flow backend
     check_run_folder(out, replace=overwrite)  # and on a run folder it cannot create or may not replace
     view_indices = None
@@ -216,8 +217,9 @@ def demo(out: Path = Path("runs/demo"), n_tests: int = 40, seed: int = 0, worker
     from verf.scenes import build_scene
 
     t0 = time.time()
-    print("verf demo: building the built-in room scene (a textured mesh with exact ground truth) ...")
+    _check_run_size(n_tests, workers)
     check_run_folder(out, replace=True)  # before the work: a demo replaces only an earlier run
+    print("verf demo: building the built-in room scene (a textured mesh with exact ground truth) ...")
     source = SceneSource(build_scene("room"))
     res = run(source, EvaluateConfig(n_tests=n_tests, seed=seed, workers=workers), out, command=_command_line(),
               overwrite=True)
@@ -244,6 +246,7 @@ def altitude(out: Path = Path("runs/altitude"), error_m: float = 15.0, seed: int
     """
     from verf.evaluation.altitude import altitude_experiment
 
+    _check_run_size(None, workers)
     check_run_folder(out, replace=overwrite)
     altitude_experiment(out, error_m=error_m, seed=seed, workers=workers, command=_command_line(), overwrite=overwrite)
     print(f"figure: {out / 'altitude.png'}\nreport: {out / 'report.md'}")
@@ -716,6 +719,20 @@ def _check_resumed_views(out: Path, names: list[str], fit) -> None:
                                 "): resume it on the dataset it was fitted on, or --overwrite it")
 
 
+MAX_TESTS = 100_000
+"""Most --n-tests per variant: 1,000 is the protocol's full run (about 25 minutes on two cores on the room), so
+more than this is a typo, whose tests would fill memory before the first one ran."""
+
+
+def _check_run_size(n_tests: int | None, workers: int) -> None:
+    """--n-tests and --workers, refused before the scene is built when they cannot run."""
+    if n_tests is not None and not 1 <= n_tests <= MAX_TESTS:
+        raise InvalidInputError(f"--n-tests must be 1 to {MAX_TESTS:,} tests per variant (1,000 is the protocol's full "
+                                f"run), got {n_tests}")
+    if workers < 0:
+        raise InvalidInputError(f"--workers must be 0 (every core) or a number of processes, got {workers}")
+
+
 def _check_fit_budget(minutes: float | None, steps: int | None) -> None:
     """--minutes and --steps bound a fit; a budget that never ends or ends before it starts is refused."""
     import math
@@ -726,7 +743,29 @@ def _check_fit_budget(minutes: float | None, steps: int | None) -> None:
         raise InvalidInputError(f"--steps must be at least 1, got {steps}")
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised where the command is, so that it ends as Ctrl-C does: its temporary run folder removed, its
+    worker processes stopped, one line said (a supervisor's stop, `timeout`, `kill`)."""
+
+
+def _terminate(signum, frame):
+    raise Terminated
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
+    import threading
+
+    ours = threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
+    previous = signal.signal(signal.SIGTERM, _terminate) if ours else None
+    try:
+        return _main(argv)
+    finally:
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
+
+
+def _main(argv: list[str] | None) -> int:
     warnings.formatwarning = _format_warning
     args = sys.argv[1:] if argv is None else list(argv)
     chosen = next((a for a in args if not a.startswith("-")), None)
@@ -751,11 +790,19 @@ def main(argv: list[str] | None = None) -> int:
         if e.code == 2:  # a usage error (tyro): 1 like every other error, so that 2 stays "rejected" / "alert"
             return 1
         raise
+    except Terminated:
+        print("verf: terminated", file=sys.stderr)
+        return 143
     except KeyboardInterrupt:
         print("verf: interrupted", file=sys.stderr)
         return 130
     except BrokenPipeError:  # the reader of stdout went away (`verf check ... --json | head`): no traceback
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 1
+    except OSError as e:  # what the system refused (a folder it will not create, a name too long, a full disk):
+        name = str(e.filename) if e.filename else ""  # one line, as for any other bad input
+        where = f" ({name if len(name) <= 120 else name[:60] + '...' + name[-40:]})" if name else ""
+        print(f"verf: error: {e.strerror or e}{where}", file=sys.stderr)
         return 1
     return int(rc or 0)
 

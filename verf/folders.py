@@ -3,7 +3,7 @@
 ``--overwrite`` (and ``verf demo``, which always replaces its folder) deletes the folder it is given. It must never
 delete anything but an earlier verf run: not the working folder or one of its parents, not a folder of the user's own
 files. A verf run folder holds ``report.md`` beside ``results.json`` (``verf evaluate``, ``verf demo``) or
-``summary.json`` (``verf monitor``).
+``summary.json`` (``verf monitor``), a JSON object with the run's command and provenance.
 """
 
 from __future__ import annotations
@@ -40,9 +40,25 @@ def _foreign(folder: Path, own: tuple = ()) -> list[str]:
     return sorted(out)
 
 
+RUN_RESULTS_KEYS = ("command", "provenance")
+"""What every verf run's results.json or summary.json holds: a user's file that only shares the name does not."""
+
+
+def _written_by_verf(results: Path) -> bool:
+    import json
+
+    try:
+        data = json.loads(results.read_text())
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        return False
+    return isinstance(data, dict) and all(k in data for k in RUN_RESULTS_KEYS)
+
+
 def is_verf_run(folder: Path) -> bool:
-    """A folder that a verf run wrote (report.md and results.json or summary.json at its top)."""
-    return (folder / "report.md").is_file() and any((folder / name).is_file() for name in RUN_RESULTS)
+    """A folder that a verf run wrote: report.md beside a results.json or summary.json that verf wrote (a JSON object
+    with the command and the code it ran, not just a file of that name)."""
+    return (folder / "report.md").is_file() and any(
+        (folder / name).is_file() and _written_by_verf(folder / name) for name in RUN_RESULTS)
 
 
 def _file_above(path: Path) -> Path | None:
@@ -51,11 +67,23 @@ def _file_above(path: Path) -> Path | None:
     return existing if existing is not None and not existing.is_dir() else None
 
 
-def check_not_under_a_file(path: Path, what: str) -> None:
-    """InvalidInputError when ``path`` lies under a file, so that nothing can be made there (``what`` names it)."""
-    above = _file_above(Path(path))
+def check_can_be_made(path: Path, what: str) -> None:
+    """InvalidInputError when nothing can be made at ``path`` (``what`` names it): it lies under a file, or the folder
+    it would be made in refuses new files (read-only, another user's, /proc). That is tried for real, with a temporary
+    folder removed at once, so that a long command fails here and not when it writes its result."""
+    import tempfile
+
+    path = Path(path)
+    above = _file_above(path)
     if above is not None:
         raise InvalidInputError(f"{what} lies under {above}, which is a file: give a path in a folder")
+    existing = next((p for p in (path, *path.parents) if p.exists()), Path("."))
+    if existing.is_dir() and existing != path:
+        try:
+            os.rmdir(tempfile.mkdtemp(prefix=".verf-probe-", dir=existing))
+        except OSError as e:
+            raise InvalidInputError(f"{what} cannot be made: {existing} refuses new files ({e.strerror}); give a path "
+                                    "in a folder you can write") from None
 
 
 def check_folder_path(folder: str | os.PathLike, what: str, hint: str) -> Path:
@@ -64,7 +92,7 @@ def check_folder_path(folder: str | os.PathLike, what: str, hint: str) -> Path:
     folder = Path(folder)
     if folder.exists() and not folder.is_dir():
         raise InvalidInputError(f"{what} is a file: {hint}")
-    check_not_under_a_file(folder, what)
+    check_can_be_made(folder, what)
     return folder
 
 
@@ -74,7 +102,7 @@ def check_output_file(out: str | os.PathLike) -> Path:
     if out.is_dir():
         raise InvalidInputError(f"{out} is a folder: give the file to write, e.g. {out / 'map.pt'} (an MPI) or "
                                 f"{out / 'map.ply'} (Gaussians)")
-    check_not_under_a_file(out, str(out))
+    check_can_be_made(out, str(out))
     return out
 
 
@@ -98,7 +126,7 @@ def check_recording_path(path: str | os.PathLike, inputs: tuple = ()) -> Path:
     if path.suffix.lower() != ".rrd":
         raise InvalidInputError(f"--rerun {path}: a Rerun recording ends in .rrd (an existing .rrd is replaced; "
                                 f"nothing else is), e.g. {path.with_suffix('.rrd').name}")
-    check_not_under_a_file(path, f"--rerun {path}")
+    check_can_be_made(path, f"--rerun {path}")
     return path
 
 
@@ -135,4 +163,4 @@ def check_run_folder(out: str | os.PathLike, replace: bool, inputs: tuple = (), 
     return out
 
 
-__all__ = ["check_folder_path", "check_not_under_a_file", "check_output_file", "check_recording_path", "check_run_folder", "is_verf_run", "RUN_FILES", "RUN_RESULTS"]
+__all__ = ["check_folder_path", "check_can_be_made", "check_output_file", "check_recording_path", "check_run_folder", "is_verf_run", "RUN_FILES", "RUN_RESULTS"]

@@ -523,6 +523,11 @@ def split_name(name: str) -> tuple[str, str]:
     return scene, profile
 
 
+MAX_DRIFT_FRAMES = 1000
+"""Most frames of a built-in run: its photos are rendered up front (1,000 room frames: about 2.3 GB, 10 minutes of
+checks on two cores)."""
+
+
 def make_drift_run(name: str, seed: int = 0, n_frames: int | None = None, plan=None, scene=None) -> RecordedRun:
     """The built-in drift run ``name`` (see DRIFT_RUNS; ``tiny-PROFILE`` for tests), drawn from ``seed``.
 
@@ -535,10 +540,13 @@ def make_drift_run(name: str, seed: int = 0, n_frames: int | None = None, plan=N
     default = DEFAULT_FRAMES[profile]
     if profile == "drift":  # the first runs' lengths
         default = {"room": 100, "terrain": 80, "tiny": 30}[scene_name]
-    scene = scene or build_scene(scene_name)
-    n = n_frames or default
+    n = default if n_frames is None else n_frames
     if n < 12:
         raise InvalidInputError(f"a drift run needs at least 12 frames, got {n}")
+    if n > MAX_DRIFT_FRAMES:
+        raise InvalidInputError(f"a built-in run holds at most {MAX_DRIFT_FRAMES} frames (all are rendered into memory "
+                                f"before the run starts, 2-3 MB each), got {n}")
+    scene = scene or build_scene(scene_name)
     n_key = int(np.ceil((n - 1) / per_gap)) + 1
     idx = (first + np.arange(n_key)) % len(scene.views)
     truth = interpolate_path(scene.views[idx], per_gap)[:n]

@@ -16,6 +16,7 @@ import os
 import sys
 import time
 from collections import deque
+from contextlib import closing
 from concurrent.futures import ProcessPoolExecutor
 
 import numpy as np
@@ -114,12 +115,16 @@ def _ordered(run: RecordedRun, config: MonitoringConfig, workers: int, capture: 
             pending.append(ex.submit(_check, t))
             if len(pending) >= 2 * workers:
                 break
-        while pending:
-            res = pending.popleft().result()  # a worker's VerfError (its setup's included) is raised here
-            nxt = next(it, None)
-            if nxt is not None:
-                pending.append(ex.submit(_check, nxt))
-            yield res
+        try:
+            while pending:
+                res = pending.popleft().result()  # a worker's VerfError (its setup's included) is raised here
+                nxt = next(it, None)
+                if nxt is not None:
+                    pending.append(ex.submit(_check, nxt))
+                yield res
+        except BaseException:  # an error, Ctrl-C, SIGTERM, or the caller closing the run: wait only for the frames
+            ex.shutdown(wait=False, cancel_futures=True)  # being checked now, not for those queued behind them
+            raise
 
 
 def monitor_run(run: RecordedRun, config: MonitoringConfig = MonitoringConfig(), workers: int = 0,
@@ -140,12 +145,15 @@ def monitor_run(run: RecordedRun, config: MonitoringConfig = MonitoringConfig(),
                 on_frame(result, view)
             bar.update()
 
-        for i, verdicts, fused, gate, secs, view in _ordered(run, config, workers, capture=on_frame is not None):
-            while nxt < i:  # frames without an estimate before this one
-                add(_missing(rec, run, nxt))
-                nxt += 1
-            add(rec.record(float(run.timestamps[i]), verdicts, fused, gate, run.world_from_est[i], latency_s=secs, index=i), view)
-            nxt = i + 1
+        # closed, and so its pool shut down, however the loop ends (not when the interpreter exits)
+        with closing(_ordered(run, config, workers, capture=on_frame is not None)) as checked:
+            for i, verdicts, fused, gate, secs, view in checked:
+                while nxt < i:  # frames without an estimate before this one
+                    add(_missing(rec, run, nxt))
+                    nxt += 1
+                add(rec.record(float(run.timestamps[i]), verdicts, fused, gate, run.world_from_est[i], latency_s=secs,
+                               index=i), view)
+                nxt = i + 1
         while nxt < len(run):
             add(_missing(rec, run, nxt))
             nxt += 1
