@@ -320,3 +320,17 @@ def test_check_names_a_photo_that_is_not_the_cameras_size_in_the_commands_terms(
         err = capsys.readouterr().err
         assert f"is {size[0]}x{size[1]} but INTRINSICS" in err and f"are for {w}x{h}" in err and said in err
         assert "Intrinsics.scaled" not in err  # the library's advice, not the command's
+
+
+def test_a_camera_with_skew_and_a_map_check_without_a_finite_epsilon_are_refused(exported, tmp_path, capsys):
+    d = exported
+    K = json.loads((d / "intrinsics.json").read_text())
+    args = [str(d / "sensor_0.png"), str(d / "pose_true_0.json"), str(tmp_path / "K.json"), "0.05", str(d / "map.npz")]
+    (tmp_path / "K.json").write_text(json.dumps({**K, "skew": 50.0}))
+    assert main(["check", *args]) == 1
+    assert "skew 50.0: verf's pinhole has no skew" in capsys.readouterr().err
+    (tmp_path / "K.json").write_text(json.dumps({**K, "skew": 0}))
+    assert main(["check", *args]) == 0  # no skew, said so: the pinhole it is
+    for eps in ("nan", "inf", "0"):
+        assert main(["map-check", str(d / "map.npz"), str(d), "--epsilon", eps]) == 1
+        assert "epsilon must be a positive finite distance" in capsys.readouterr().err

@@ -455,6 +455,9 @@ def map_check(
     if Path(map).is_dir() and Path(dataset).suffix.lower() in map_suffixes and Path(dataset).is_file():
         raise InvalidInputError(f"{map} is a folder and {dataset} a map file: the map comes first, "
                                 f"`verf map-check {dataset} {map}`")
+    from verf.monitors.base import check_epsilon
+
+    check_epsilon(epsilon)  # before the work: the poses 1 and 2 epsilon from each view need a finite distance
     _check_report_folder(Path(out) if out is not None else Path(map).with_suffix(""), "map-check's report folder")
     check_dataset_path(dataset, data)
     result = check_map(map, dataset, out, epsilon, max_side=max_side, max_views=max_views, options=data)
@@ -546,11 +549,11 @@ def read_camera(spec: str):
 
 OTHER_DISTORTION_KEYS = ("k4", "k5", "k6", "s1", "s2", "s3", "s4", "tauX", "tauY", "d", "D", "dist", "distortion",
                          "distortion_coefficients", "dist_coeffs", "distortion_coeffs", "K1", "K2", "K3", "P1", "P2")
+"""Keys of other camera files (OpenCV's 8- and 12-coefficient and fisheye models, ROS CameraInfo's D) that verf does
+not read: a file with any of them is refused rather than read as an undistorted pinhole."""
 PINHOLE_MODELS = ("pinhole", "opencv", "plumb_bob", "radtan", "radial-tangential", "brown")
 """Camera or distortion model names that mean verf's pinhole with OpenCV k1 k2 p1 p2 k3; a file naming another model
 (fisheye, equidistant, ...) is refused."""
-"""Keys of other camera files (OpenCV's 8- and 12-coefficient and fisheye models, ROS CameraInfo's D) that verf does
-not read: a file with any of them is refused rather than read as an undistorted pinhole."""
 
 
 def _refuse_other_distortion(path: Path) -> None:
@@ -561,6 +564,10 @@ def _refuse_other_distortion(path: Path) -> None:
     if isinstance(data, dict):
         other += [f"{k}: {data[k]!r}" for k in ("camera_model", "distortion_model", "model")
                   if k in data and str(data[k]).lower() not in PINHOLE_MODELS]
+        skew = next((k for k in ("skew", "s") if k in data and data[k] not in (0, 0.0)), None)
+        if skew is not None:
+            raise InvalidInputError(f"{path}: {skew} {data[skew]!r}: verf's pinhole has no skew (its pixels' axes are "
+                                    "perpendicular); resample the images onto a camera without skew first")
     if other:
         raise InvalidInputError(f"{path}: {', '.join(other)} not read; verf takes a pinhole (fx fy cx cy width height) "
                                 "with OpenCV's k1 k2 p1 p2 k3 (0 where absent): undistort the images with the other "

@@ -111,6 +111,12 @@ def test_image_folder_names(tmp_path):
     assert list(t) == [2.5] and p[0].name == "x.png"
     with pytest.raises(DatasetError, match="no images"):
         image_folder_times(tmp_path)
+    (tmp_path / "b" / "y.png").write_bytes(b"")
+    for text, match in (("2.5 x.png\nnan y.png\n", r"rgb.txt:2: the time stamp 'nan' is not a finite number"),
+                        ("2.5 x.png\n2.5 y.png\n", "the images x.png and y.png share the time stamp 2.5")):
+        (tmp_path / "b" / "rgb.txt").write_text(text)
+        with pytest.raises(DatasetError, match=match):
+            image_folder_times(tmp_path / "b")
 
 
 @pytest.mark.parametrize("argv, match", [
@@ -123,6 +129,7 @@ def test_image_folder_names(tmp_path):
     (["--images", "imgs", "--trajectory", "t.txt", "--intrinsics", "1,1,1,1,8,8", "--map", "builtin:tiny",
       "--epsilon", "0.05", "--cam-from-body", "1 2 3"], "16 numbers"),
     (["--scene", "room-drift", "--cam-from-body", "1 2 3"], "drop --cam-from-body"),
+    (["--scene", "room-drift", "--realtime", "--max-queue", "0"], "--max-queue must be at least 1 frame"),
 ])
 def test_cli_errors(tmp_path, capsys, argv, match):
     assert main(["monitor", str(tmp_path / "out"), *argv]) == 1

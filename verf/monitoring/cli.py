@@ -190,6 +190,8 @@ def monitor(
         check_recording_path(rerun, inputs=files)
     if realtime and not (math.isfinite(budget_ms) and budget_ms > 0):
         raise InvalidInputError(f"--budget-ms must be a positive number of milliseconds, got {budget_ms}")
+    if realtime and max_queue < 1:
+        raise InvalidInputError(f"--max-queue must be at least 1 frame (the one waiting for its check), got {max_queue}")
     if not (math.isfinite(speed) and speed > 0):
         raise InvalidInputError(f"--speed must be a positive replay speed (1: as recorded), got {speed}")
     if workers < 0:

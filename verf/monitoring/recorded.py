@@ -6,6 +6,7 @@ Images are loaded lazily, by index, through an image source that worker processe
 
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -172,6 +173,8 @@ def image_folder_times(folder: Path) -> tuple[np.ndarray, list[Path]]:
                     times.append(float(parts[0]))
                 except ValueError:
                     raise DatasetError(f"{lst}:{lineno}: {parts[0]!r} is not a time stamp") from None
+                if not math.isfinite(times[-1]):
+                    raise DatasetError(f"{lst}:{lineno}: the time stamp {parts[0]!r} is not a finite number of seconds")
                 p = folder / parts[1]
                 if not p.is_file():
                     raise DatasetError(f"{lst}:{lineno}: image {p} not found")
@@ -193,7 +196,13 @@ def image_folder_times(folder: Path) -> tuple[np.ndarray, list[Path]]:
     if not times:
         raise DatasetError(f"{folder}: the image list is empty")
     order = np.argsort(times, kind="stable")
-    return np.asarray(times)[order], [paths[i] for i in order]
+    ts = np.asarray(times)[order]
+    same = np.nonzero(np.diff(ts) == 0)[0]
+    if len(same):  # which photo is the frame at that time? Not guessed (a trajectory's duplicate stamps are refused too)
+        a, b = paths[order[same[0]]].name, paths[order[same[0] + 1]].name
+        raise DatasetError(f"{folder}: the images {a} and {b} share the time stamp {float(ts[same[0]])!r}; each frame "
+                           "needs its own")
+    return ts, [paths[i] for i in order]
 
 
 def folder_run(images: Path, trajectory: Path, intrinsics: Intrinsics, epsilon: float, map_spec: str,
