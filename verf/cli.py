@@ -755,7 +755,13 @@ class Terminated(KeyboardInterrupt):
     worker processes stopped, one line said (a supervisor's stop, `timeout`, `kill`)."""
 
 
+_SIGTERM_RECEIVED: list[bool] = []
+"""Set by the SIGTERM handler: a fit that catches the interrupt to save its state raises a KeyboardInterrupt of its
+own, which is still a termination."""
+
+
 def _terminate(signum, frame):
+    _SIGTERM_RECEIVED.append(True)
     raise Terminated
 
 
@@ -765,6 +771,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ours = threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
     previous = signal.signal(signal.SIGTERM, _terminate) if ours else None
+    _SIGTERM_RECEIVED.clear()
     try:
         return _main(argv)
     finally:
@@ -797,12 +804,10 @@ def _main(argv: list[str] | None) -> int:
         if e.code == 2:  # a usage error (tyro): 1 like every other error, so that 2 stays "rejected" / "alert"
             return 1
         raise
-    except Terminated:
-        print("verf: terminated", file=sys.stderr)
-        return 143
-    except KeyboardInterrupt:
-        print("verf: interrupted", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (Terminated); a fit's says where it saved its state
+        terminated = isinstance(e, Terminated) or bool(_SIGTERM_RECEIVED)
+        print(f"verf: {'terminated' if terminated else 'interrupted'}" + (f": {e}" if str(e) else ""), file=sys.stderr)
+        return 143 if terminated else 130
     except BrokenPipeError:  # the reader of stdout went away (`verf check ... --json | head`): no traceback
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
         return 1
