@@ -41,7 +41,8 @@ def test_a_folder_of_other_files_is_never_replaced(tmp_path):
         (own / "precious.txt").unlink(missing_ok=True)
         (own / "results.json").write_text(lookalike)
         assert not is_verf_run(own)
-        with pytest.raises(InvalidInputError, match="not a verf run"):
+        with pytest.raises(InvalidInputError, match="not a verf run .its results.json holds no command and "
+                                                    "provenance, so verf did not write it"):
             check_run_folder(own, replace=True)
     assert (own / "report.md").read_text().startswith("a report of mine")
 
@@ -276,13 +277,20 @@ def test_a_name_the_system_refuses_is_one_line(tmp_path, capsys):
         assert err.startswith("verf: error: File name too long (") and err.count("\n") == 1 and len(err) < 250
 
 
-def test_counts_a_run_cannot_take_are_refused_before_the_scene_is_built(capsys):
-    for argv, said in ((["evaluate", "e", "--n-tests", "1000000000"], "--n-tests must be 1 to 100,000"),
-                       (["demo", "--out", "d", "--n-tests", "0"], "--n-tests must be 1 to 100,000"),
-                       (["evaluate", "e", "--n-tests", "4", "--workers", "-1"], "--workers must be 0 (every core)"),
-                       (["demo", "--out", "d", "--workers", "-1"], "--workers must be 0"),
-                       (["monitor", "m", "--scene", "room-drift", "--frames", "0"], "needs at least 12 frames, got 0"),
-                       (["monitor", "m", "--scene", "room-drift", "--frames", "100000"], "at most 1000 frames")):
+def test_counts_a_run_cannot_take_are_refused_before_the_scene_is_built(tmp_path, capsys, monkeypatch):
+    import verf.scenes
+
+    def built(*args, **kwargs):
+        raise AssertionError("the scene was built before the counts were checked")
+
+    monkeypatch.setattr(verf.scenes, "build_scene", built)
+    run = str(tmp_path / "run")
+    for argv, said in ((["evaluate", run, "--n-tests", "1000000000"], "--n-tests must be 1 to 100,000"),
+                       (["demo", "--out", run, "--n-tests", "0"], "--n-tests must be 1 to 100,000"),
+                       (["evaluate", run, "--n-tests", "4", "--workers", "-1"], "--workers must be 0 (every core)"),
+                       (["demo", "--out", run, "--workers", "-1"], "--workers must be 0"),
+                       (["monitor", run, "--scene", "room-drift", "--frames", "0"], "needs at least 12 frames, got 0"),
+                       (["monitor", run, "--scene", "room-drift", "--frames", "100000"], "at most 1000 frames")):
         assert main(argv) == 1
-        err = capsys.readouterr()
-        assert said in err.err and "building scene" not in err.out + err.err
+        assert said in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()

@@ -7,6 +7,7 @@ Each command's options are the fields of the config dataclasses it runs (``Evalu
 import json
 import os
 import shlex
+import signal
 import sys
 import warnings
 from pathlib import Path
@@ -168,7 +169,8 @@ def evaluate(
 
         if map is None:
             raise VerfError("--dataset needs --map (a learned map made with `verf map-fit`)")
-        check_dataset_path(dataset, data)
+        pool = config.workers or os.cpu_count() or 1  # each process of the pool gets the photos again
+        check_dataset_path(dataset, data, worker_copies=pool if pool > 1 and config.executor == "process" else 0)
         source, view_indices = photo_source(dataset, map, sensor_views, epsilon, max_side, options=data)
     else:
         from verf.scenes import build_scene
@@ -389,7 +391,11 @@ def _map_fit_command():
         if held_out:
             print(f"checking the map on the held-out views (verf map-check --max-side {FIT_CHECK_MAX_SIDE} "
                   f"--max-views {FIT_CHECK_MAX_VIEWS}) ...", file=sys.stderr)
-            return map_check(str(out), dataset, max_side=FIT_CHECK_MAX_SIDE, max_views=FIT_CHECK_MAX_VIEWS, data=data)
+            from verf.evaluation.map_check import check_map
+
+            del ds  # the check reads the dataset again; its path, camera and size were checked before the fit
+            return _report_map_check(check_map(out, dataset, None, max_side=FIT_CHECK_MAX_SIDE,
+                                               max_views=FIT_CHECK_MAX_VIEWS, options=data))
         return 0
 
     map_fit.__doc__ = _MAP_FIT_DOC
@@ -460,7 +466,12 @@ def map_check(
     check_epsilon(epsilon)  # before the work: the poses 1 and 2 epsilon from each view need a finite distance
     _check_report_folder(Path(out) if out is not None else Path(map).with_suffix(""), "map-check's report folder")
     check_dataset_path(dataset, data)
-    result = check_map(map, dataset, out, epsilon, max_side=max_side, max_views=max_views, options=data)
+    return _report_map_check(check_map(map, dataset, out, epsilon, max_side=max_side, max_views=max_views,
+                                       options=data))
+
+
+def _report_map_check(result: dict) -> int:
+    """Print a map check's result (per view, per distance, its sentence); its exit code."""
     for q in result["per_view"]:
         print(f"view {q['view']}: PSNR {q['psnr']:.2f} dB, SSIM {q['ssim']:.3f}")
     for d, f in result["reliability_pass_fraction"].items():
@@ -564,7 +575,7 @@ def _refuse_other_distortion(path: Path) -> None:
     if isinstance(data, dict):
         other += [f"{k}: {data[k]!r}" for k in ("camera_model", "distortion_model", "model")
                   if k in data and str(data[k]).lower() not in PINHOLE_MODELS]
-        skew = next((k for k in ("skew", "s") if k in data and data[k] not in (0, 0.0)), None)
+        skew = next((k for k in ("skew", "s") if data.get(k) not in (None, 0, 0.0)), None)
         if skew is not None:
             raise InvalidInputError(f"{path}: {skew} {data[skew]!r}: verf's pinhole has no skew (its pixels' axes are "
                                     "perpendicular); resample the images onto a camera without skew first")
@@ -597,10 +608,11 @@ def _check_map_suffix(out: Path, representation: str, why: str | None = None) ->
                             f"{out.with_suffix(suffixes[0]).name}{other}")
 
 
-def check_dataset_path(path: Path, options: DatasetOptions | None = None) -> None:
+def check_dataset_path(path: Path, options: DatasetOptions | None = None, worker_copies: int = 0) -> None:
     """A dataset is a folder (LLFF, NeX, COLMAP model, TUM RGB-D) or a transforms.json: any other file is refused by
     name here, where the readers would say only that no dataset exists at the path. A TUM RGB-D folder without its
-    camera (a sequence as the benchmark publishes it) is refused with the file to write, before the frames load."""
+    camera (a sequence as the benchmark publishes it) is refused with the file to write, before the frames load, and so
+    is one too long for the free memory (``worker_copies``: processes that each get a copy of its colour frames)."""
     path = Path(path)
     if path.is_file() and path.suffix.lower() != ".json":
         raise InvalidInputError(f"dataset {path} is a file: give the dataset's folder (an LLFF or NeX scene, a COLMAP "
@@ -619,7 +631,7 @@ def check_dataset_path(path: Path, options: DatasetOptions | None = None) -> Non
                                 "(fx fy cx cy width height, and OpenCV's k1 k2 p1 p2 k3 for a lens with distortion) "
                                 f"or give --data.intrinsics FILE{hint}")
     if is_tum_rgbd_dir(path):
-        _check_tum_memory(path, options or DatasetOptions())
+        _check_tum_memory(path, options or DatasetOptions(), worker_copies)
 
 
 DATASET_MEMORY_SHARE = 0.8
@@ -644,8 +656,9 @@ def _free_memory_bytes() -> int | None:
         return None
 
 
-def _check_tum_memory(path: Path, options: DatasetOptions) -> None:
-    """Refuse a TUM RGB-D run too long to hold in this machine's memory, naming the --data.stride that fits."""
+def _check_tum_memory(path: Path, options: DatasetOptions, worker_copies: int = 0) -> None:
+    """Refuse a TUM RGB-D run too long to hold in this machine's memory, naming the --data.stride that fits: verf holds
+    every frame as float32 colour and depth, and each of ``worker_copies`` processes gets the colour frames again."""
     from verf.datasets.tum_rgbd import read_intrinsics, read_list
 
     free = _free_memory_bytes()
@@ -653,22 +666,30 @@ def _check_tum_memory(path: Path, options: DatasetOptions) -> None:
         return
     camera, _, _ = read_intrinsics(Path(options.intrinsics) if options.intrinsics else path / "intrinsics.json")
     total = len(read_list(path / "rgb.txt", "colour images")[0])
-    per_frame = int(camera.width) * int(camera.height) * 16  # float32 RGB and float32 depth
-    frames = -(-total // options.stride)
-    if frames * per_frame <= DATASET_MEMORY_SHARE * free:
-        return
-    stride = options.stride
-    while -(-total // stride) * per_frame > SUGGESTED_MEMORY_SHARE * free and stride < total:
-        stride += 1
-    used = "" if options.stride == 1 else f" ({frames} read with --data.stride {options.stride})"
+    pixels = int(camera.width) * int(camera.height)
+    per_frame = pixels * 16 + worker_copies * pixels * 12  # float32 RGB and depth, and RGB in each worker
+
     def size(n_bytes: float) -> str:
         return f"{n_bytes / 1e9:.1f} GB" if n_bytes >= 1e8 else f"{n_bytes / 1e6:.0f} MB"
 
+    def frames(stride: int) -> int:
+        return -(-total // stride)
+
+    if frames(options.stride) * per_frame <= DATASET_MEMORY_SHARE * free:
+        return
+    held = "as verf holds them (float32 colour and depth" + (
+        f", the colour again in each of {worker_copies} worker processes)" if worker_copies else ")")
+    used = "" if options.stride == 1 else f" ({frames(options.stride)} read with --data.stride {options.stride})"
+    said = f"{path} holds {total} frames{used}, about {size(frames(options.stride) * per_frame)} {held}, and this " \
+           f"machine has {size(free)} free"
+    if per_frame > SUGGESTED_MEMORY_SHARE * free:
+        raise InvalidInputError(f"{said}: not even one frame fits; free memory" +
+                                (", or give --workers 1" if worker_copies > 1 else ""))
+    stride = next(s for s in range(options.stride, total + 1) if frames(s) * per_frame <= SUGGESTED_MEMORY_SHARE * free)
     raise InvalidInputError(
-        f"{path} holds {total} frames{used}, about {size(frames * per_frame)} as verf holds them (float32 colour and "
-        f"depth), and this machine has {size(free)} free: give --data.stride {stride} ({-(-total // stride)} frames, "
-        f"{size(-(-total // stride) * per_frame)}), the same to every command that reads this folder (its held-out "
-        "frames are then the same)")
+        f"{said}: give --data.stride {stride} ({frames(stride)} frames, {size(frames(stride) * per_frame)}), the same to "
+        "every command that reads this folder (its held-out frames are then the same)"
+        + (", or fewer --workers" if worker_copies > 1 else ""))
 
 
 MAP_CHECK_FILES = ("map_check.json", "map_check.png")
@@ -755,28 +776,36 @@ class Terminated(KeyboardInterrupt):
     worker processes stopped, one line said (a supervisor's stop, `timeout`, `kill`)."""
 
 
-_SIGTERM_RECEIVED: list[bool] = []
-"""Set by the SIGTERM handler: a fit that catches the interrupt to save its state raises a KeyboardInterrupt of its
-own, which is still a termination."""
+_STOP_SIGNALS: list[int] = []
+"""The stop signals received during this command (SIGINT, SIGTERM): a fit that catches the interrupt to save its
+state raises a KeyboardInterrupt of its own, which is still a termination when SIGTERM caused it."""
 
 
-def _terminate(signum, frame):
-    _SIGTERM_RECEIVED.append(True)
-    raise Terminated
+def _stop(signum, frame):
+    """The first Ctrl-C or SIGTERM: raised as KeyboardInterrupt (Terminated) where the command is; the ones after it
+    are ignored, so that a second Ctrl-C cannot cut the cleanup short or end the process on a traceback (SIGKILL
+    still ends it)."""
+    _STOP_SIGNALS.append(signum)
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, signal.SIG_IGN)
+    raise Terminated if signum == signal.SIGTERM else KeyboardInterrupt
 
 
 def main(argv: list[str] | None = None) -> int:
-    import signal
     import threading
 
-    ours = threading.current_thread() is threading.main_thread() and signal.getsignal(signal.SIGTERM) == signal.SIG_DFL
-    previous = signal.signal(signal.SIGTERM, _terminate) if ours else None
-    _SIGTERM_RECEIVED.clear()
+    defaults = {signal.SIGINT: signal.default_int_handler, signal.SIGTERM: signal.SIG_DFL}
+    previous = {}  # only where Python's defaults stand (not in a thread, nor where the caller set its own handlers)
+    if threading.current_thread() is threading.main_thread():
+        previous = {sig: signal.signal(sig, _stop) for sig, default in defaults.items()
+                    if signal.getsignal(sig) == default}
+    _STOP_SIGNALS.clear()
     try:
         return _main(argv)
-    finally:
-        if previous is not None:
-            signal.signal(signal.SIGTERM, previous)
+    finally:  # after a stop signal the process is ending: later ones stay ignored while the interpreter exits
+        if not _STOP_SIGNALS:
+            for sig, handler in previous.items():
+                signal.signal(sig, handler)
 
 
 def _main(argv: list[str] | None) -> int:
@@ -805,7 +834,7 @@ def _main(argv: list[str] | None) -> int:
             return 1
         raise
     except KeyboardInterrupt as e:  # Ctrl-C, or SIGTERM (Terminated); a fit's says where it saved its state
-        terminated = isinstance(e, Terminated) or bool(_SIGTERM_RECEIVED)
+        terminated = isinstance(e, Terminated) or signal.SIGTERM in _STOP_SIGNALS
         print(f"verf: {'terminated' if terminated else 'interrupted'}" + (f": {e}" if str(e) else ""), file=sys.stderr)
         return 143 if terminated else 130
     except BrokenPipeError:  # the reader of stdout went away (`verf check ... --json | head`): no traceback

@@ -78,11 +78,14 @@ def check_can_be_made(path: Path, what: str) -> None:
     if above is not None:
         raise InvalidInputError(f"{what} lies under {above}, which is a file: give a path in a folder")
     existing = next((p for p in (path, *path.parents) if p.exists()), Path("."))
-    if existing.is_dir() and existing != path:
+    # where the command will create files: in the folder itself when it exists (a report, a replaced run), and beside
+    # the path (a temporary file or folder moved into place), or in the nearest folder above that exists
+    places = [existing] if existing != path else ([path] if path.is_dir() else []) + [path.parent]
+    for place in places:
         try:
-            os.rmdir(tempfile.mkdtemp(prefix=".verf-probe-", dir=existing))
+            os.rmdir(tempfile.mkdtemp(prefix=".verf-probe-", dir=place))
         except OSError as e:
-            raise InvalidInputError(f"{what} cannot be made: {existing} refuses new files ({e.strerror}); give a path "
+            raise InvalidInputError(f"{what} cannot be made: {place} refuses new files ({e.strerror}); give a path "
                                     "in a folder you can write") from None
 
 
@@ -152,9 +155,11 @@ def check_run_folder(out: str | os.PathLike, replace: bool, inputs: tuple = (), 
         raise InvalidInputError(f"run folder {out} exists and is not empty: give another folder, or pass --overwrite "
                                 "(which replaces only an earlier verf run)")
     if not is_verf_run(out):
-        raise InvalidInputError(f"run folder {out} holds files that are not a verf run (no report.md with "
-                                f"{' or '.join(RUN_RESULTS)}), and replacing it would delete them: give a new folder, "
-                                "or empty this one yourself")
+        named = (out / "report.md").is_file() and any((out / name).is_file() for name in RUN_RESULTS)
+        why = (f"its {' or '.join(n for n in RUN_RESULTS if (out / n).is_file())} holds no {' and '.join(RUN_RESULTS_KEYS)}"
+               ", so verf did not write it" if named else f"no report.md with {' or '.join(RUN_RESULTS)}")
+        raise InvalidInputError(f"run folder {out} holds files that are not a verf run ({why}), and replacing it would "
+                                "delete them: give a new folder, or empty this one yourself")
     foreign = _foreign(out, own)
     if foreign:
         shown = ", ".join(foreign[:5]) + (f" and {len(foreign) - 5} more" if len(foreign) > 5 else "")

@@ -128,8 +128,9 @@ def test_dropout_scoring():
     assert s["dropout"]["reported_blind"] and s["dropout"]["frames_blind"] == 2
     fr[2].decision = A  # a dropout frame judged good is not "reported blind"
     assert not score_run(fr, 1.0, {"dropout": [1, 4]}, blind_after=2)["dropout"]["reported_blind"]
-    fr[2].decision = C  # a one-frame dropout (a run cut short) never reaches the blind state: not reported blind
+    fr[2].decision = C  # a one-frame dropout (a run cut short): reported blind only if blind at that frame
     assert not score_run(fr, 1.0, {"dropout": [1, 2]}, blind_after=2)["dropout"]["reported_blind"]
+    assert score_run(fr, 1.0, {"dropout": [2, 3]}, blind_after=2)["dropout"]["reported_blind"]  # already blind there
     assert score_run(frames([0.1], [False]), 1.0) is not None
     no_truth = [FrameResult(index=0, timestamp=0.0, status="checked", decision=A)]
     assert score_run(no_truth, 1.0) is None

@@ -57,6 +57,30 @@ def _init(map_spec, intrinsics, epsilon, config, images, capture: bool = False) 
         _W["capture"] = ViewCapture(_W["checker"])
 
 
+def _init_worker(*args) -> None:
+    """A pool worker's setup: Ctrl-C reaches the whole process group, and the parent, not each worker, handles it
+    (it stops the workers), so that one Ctrl-C is one line, not a traceback per worker."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    _init(*args)
+
+
+def _stop_workers(ex: ProcessPoolExecutor) -> None:
+    """Stop a pool now: queued frames cancelled, and the frames being checked abandoned, their workers terminated
+    (an interrupted run discards them). Python 3.14's ``terminate_workers`` does this; before it, the pool's own
+    process table is the only handle on its workers."""
+    ex.shutdown(wait=False, cancel_futures=True)
+    terminate = getattr(ex, "terminate_workers", None)
+    if terminate is not None:
+        terminate()
+    else:
+        for proc in list((getattr(ex, "_processes", None) or {}).values()):
+            if proc.is_alive():
+                proc.terminate()
+    ex.shutdown(wait=True)
+
+
 def _check(task):
     if "setup_error" in _W:
         raise _W["setup_error"]
@@ -108,7 +132,8 @@ def _ordered(run: RecordedRun, config: MonitoringConfig, workers: int, capture: 
             _W.clear()
         return
     # spawn, not fork: a forked child can deadlock on thread pools (OpenBLAS, OpenCV) the parent started.
-    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init, initargs=args) as ex:
+    with ProcessPoolExecutor(workers, mp_context=mp.get_context("spawn"), initializer=_init_worker,
+                             initargs=args) as ex:
         pending: deque = deque()
         it = iter(tasks)
         for t in it:
@@ -122,8 +147,8 @@ def _ordered(run: RecordedRun, config: MonitoringConfig, workers: int, capture: 
                 if nxt is not None:
                     pending.append(ex.submit(_check, nxt))
                 yield res
-        except BaseException:  # an error, Ctrl-C, SIGTERM, or the caller closing the run: wait only for the frames
-            ex.shutdown(wait=False, cancel_futures=True)  # being checked now, not for those queued behind them
+        except BaseException:  # an error, Ctrl-C, SIGTERM, or the caller closing the run: the pool stops now
+            _stop_workers(ex)
             raise
 
 

@@ -124,8 +124,8 @@ def score_run(results: Sequence[FrameResult], epsilon: float, events: dict | Non
             "first_frame": a, "last_frame": b - 1,
             "frames_blind": int(blind.sum()), "frames_accepted": int(accepted),
             "blind_from_frame": int(a + np.nonzero(blind)[0][0]) if blind.any() else None,
-            # a dropout no longer than the blind state's lag cannot be reported as blind (not "all of none")
-            "reported_blind": bool(accepted == 0 and len(blind) > lag and blind[lag:].all()),
+            # blind from the lag on, or, in a dropout no longer than the lag, at its last frame (not "all of none")
+            "reported_blind": bool(accepted == 0 and len(blind) and blind[min(lag, len(blind) - 1):].all()),
         }
     return out
 
