@@ -391,11 +391,8 @@ def _map_fit_command():
         if held_out:
             print(f"checking the map on the held-out views (verf map-check --max-side {FIT_CHECK_MAX_SIDE} "
                   f"--max-views {FIT_CHECK_MAX_VIEWS}) ...", file=sys.stderr)
-            from verf.evaluation.map_check import check_map
-
             del ds  # the check reads the dataset again; its path, camera and size were checked before the fit
-            return _report_map_check(check_map(out, dataset, None, max_side=FIT_CHECK_MAX_SIDE,
-                                               max_views=FIT_CHECK_MAX_VIEWS, options=data))
+            return _closing_map_check(out, dataset, data)
         return 0
 
     map_fit.__doc__ = _MAP_FIT_DOC
@@ -468,6 +465,15 @@ def map_check(
     check_dataset_path(dataset, data)
     return _report_map_check(check_map(map, dataset, out, epsilon, max_side=max_side, max_views=max_views,
                                        options=data))
+
+
+def _closing_map_check(map_path: Path, dataset: Path, data: DatasetOptions) -> int:
+    """`verf map-check` as `verf map-fit` closes, on the photos shrunk and the probes capped (FIT_CHECK_*); its exit
+    code."""
+    from verf.evaluation.map_check import check_map
+
+    return _report_map_check(check_map(map_path, dataset, None, max_side=FIT_CHECK_MAX_SIDE,
+                                       max_views=FIT_CHECK_MAX_VIEWS, options=data))
 
 
 def _report_map_check(result: dict) -> int:

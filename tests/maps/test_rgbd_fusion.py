@@ -109,13 +109,12 @@ def test_map_fit_cli_fuses_an_rgbd_folder(room_run, tmp_path, monkeypatch):
     from verf.datasets.options import DatasetOptions, read_dataset
 
     calls = []
-    monkeypatch.setattr(cli, "map_check", lambda m, d, **kw: calls.append((m, d, kw)))
+    monkeypatch.setattr(cli, "_closing_map_check", lambda m, d, data: calls.append((m, d, data)) or 0)
     out = tmp_path / "map.ply"
     assert cli.main(["map-fit", str(room_run), str(out), "--rgbd.voxel-size", "0.08", "--rgbd.max-keyframes", "6",
                      "--rgbd.fit-views", "3", "--rgbd.fit-iterations", "10", "--steps", "3"]) == 0
     assert len(load_map(str(out)).splats) > 500
-    assert calls == [(str(out), room_run, {"max_side": cli.FIT_CHECK_MAX_SIDE, "max_views": cli.FIT_CHECK_MAX_VIEWS,
-                                           "data": DatasetOptions()})]  # the closing check, shrunk, read alike
+    assert calls == [(out, room_run, DatasetOptions())]  # the closing check, on the dataset read alike
     record = json.loads(out.with_name(out.name + ".fit.json").read_text())
     ds = read_dataset(room_run)
     assert record["train_names"] == [ds.image_names[i] for i in record["train_indices"]]  # the frames, by name
@@ -131,7 +130,7 @@ def test_map_fit_cli_refinement_options(room_run, tmp_path, monkeypatch, capsys)
 
     seen = []
     monkeypatch.setattr(rgbd_fusion, "fuse_rgbd", lambda ds, cfg, out, **kw: seen.append((cfg, kw)))
-    monkeypatch.setattr(cli, "map_check", lambda m, d, **kw: None)
+    monkeypatch.setattr(cli, "_closing_map_check", lambda m, d, data: 0)
     assert cli.main(["map-fit", str(room_run), str(tmp_path / "m.ply"), "--rgbd.refine-minutes", "0"]) == 0
     assert cli.main(["map-fit", str(room_run), str(tmp_path / "m.ply"), "--minutes", "7", "--rgbd.refine-minutes",
                      "2.5", "--rgbd.refine-max-side", "320"]) == 0
