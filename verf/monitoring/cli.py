@@ -150,7 +150,7 @@ def monitor(
         overwrite: Replace an existing run folder (only one that holds an earlier verf run).
         rerun: Also write a Rerun recording (.rrd, e.g. OUT/run.rrd) of the run: per frame the photo, the render at the estimate, the consistent matches and the verdict; over time the confidences, alerts and blind spans; in 3D the estimate, VERF-PnP's corrected pose and the truth beside the map as a point cloud. Open it with `rerun FILE.rrd`.
     """
-    from verf.cli import _command_line
+    from verf.cli import _check_run_size, _command_line
     from verf.monitoring.alerts import AlertConfig
     from verf.monitoring.frames import MonitoringConfig
     from verf.monitoring.runner import monitor_to_folder
@@ -195,8 +195,7 @@ def monitor(
         raise InvalidInputError(f"--max-queue must be at least 1 frame (the one waiting for its check), got {max_queue}")
     if not (math.isfinite(speed) and speed > 0):
         raise InvalidInputError(f"--speed must be a positive replay speed (1: as recorded), got {speed}")
-    if workers < 0:
-        raise InvalidInputError(f"--workers must be 0 (every core) or a number of processes, got {workers}")
+    _check_run_size(None, workers)
     if rerun is not None:
         from verf.monitoring.rerun_log import require_rerun
 
