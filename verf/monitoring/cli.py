@@ -103,6 +103,7 @@ def monitor(
     seed: int = 0,
     overwrite: bool = False,
     rerun: Path | None = None,
+    rerun_connect: str | None = None,
 ) -> int:
     """Monitor a whole run: a verdict per frame, alerts when the estimate has left epsilon, a timeline plot.
 
@@ -149,6 +150,7 @@ def monitor(
         seed: With --scene: seed of the drift and the sensor noise.
         overwrite: Replace an existing run folder (only one that holds an earlier verf run).
         rerun: Also write a Rerun recording (.rrd, e.g. OUT/run.rrd) of the run: per frame the photo, the render at the estimate, the consistent matches and the verdict; over time the confidences, alerts and blind spans; in 3D the estimate, VERF-PnP's corrected pose and the truth beside the map as a point cloud. Open it with `rerun FILE.rrd`.
+        rerun_connect: Also stream that recording live, frame by frame as each is decided, to a Rerun viewer that is already running: its port (9876 is where `rerun` on this machine listens), HOST:PORT, or rerun+http://HOST:PORT/proxy. From a robot: `rerun --serve-grpc` on it (or `rerun` on your laptop) and give that address; refused before the run when nothing listens there. A viewer closed during the run loses the live view, not the run or the --rerun file. With --realtime the live view shows the photo, not the render at the estimate, which would take time from the checks.
     """
     from verf.cli import _check_run_size, _command_line
     from verf.monitoring.alerts import AlertConfig
@@ -196,10 +198,14 @@ def monitor(
     if not (math.isfinite(speed) and speed > 0):
         raise InvalidInputError(f"--speed must be a positive replay speed (1: as recorded), got {speed}")
     _check_run_size(None, workers)
-    if rerun is not None:
-        from verf.monitoring.rerun_log import require_rerun
+    live = None
+    if rerun is not None or rerun_connect is not None:
+        from verf.monitoring.rerun_log import check_viewer, require_rerun, viewer_url
 
         require_rerun()  # before the run: rerun-sdk is an optional import
+        if rerun_connect is not None:
+            live = viewer_url(rerun_connect)
+            check_viewer(live)
     config = MonitoringConfig(methods=tuple(methods), decide_by=decide_by,
                               alert=AlertConfig(k=k, n=n, m=m, blind_after=blind_after), flow=flow)
     body = _read_matrix(cam_from_body) if cam_from_body else None
@@ -243,7 +249,7 @@ def monitor(
                           distortion)
     summary = monitor_to_folder(run, config, out, workers=workers, command=_command_line(), overwrite=overwrite,
                                 realtime_budget_s=budget_ms / 1000.0 if realtime else None, max_queue=max_queue,
-                                speed=speed, rerun=rerun)
+                                speed=speed, rerun=rerun, rerun_live=live)
     print(f"{summary['frames']} frames: {summary['frames_checked']} checked, {summary['frames_skipped']} skipped, "
           f"{summary['frames_without_estimate']} without an estimate")
     if summary["alert_spans"]:
@@ -259,6 +265,8 @@ def monitor(
     print(f"report: {out / 'report.md'}\ntimeline: {out / 'timeline.png'}")
     if rerun is not None:
         print(f"rerun recording: {rerun} (open it with `rerun {rerun}`)")
+    if live is not None:
+        print(f"rerun live view: streamed to {live}")
     if summary["alert_raised"]:
         return 2
     return 3 if summary["blind_spans"] else 0

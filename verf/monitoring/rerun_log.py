@@ -14,17 +14,22 @@ What it holds, with the timelines ``frame`` (the frame's index) and ``time`` (se
   (camera_xyz RDF: verf's OpenCV camera frame) that Rerun draws as a frustum; ``world/map`` (static Points3D)
   the map as a point cloud and ``world/path/*`` (static LineStrips3D) the whole trajectories.
 
-rerun-sdk is imported only here, and only when a recording is asked for. Nothing is spawned or served: the
-stream goes to a file, so it works headless.
+rerun-sdk is imported only here, and only when a recording is asked for. Nothing is spawned or served. The
+stream goes to a file, which works headless, and/or live to a Rerun viewer that is already listening (``rerun`` on
+this machine listens on port 9876; ``rerun --serve-grpc`` on another, then ``rerun --connect`` to it): see
+:func:`viewer_url`. A viewer that goes away during a run loses the live view, not the run or its file.
 """
 
 from __future__ import annotations
 
+import socket
+import sys
 import uuid
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Iterator, Mapping, Sequence
+from urllib.parse import urlsplit
 
 import numpy as np
 
@@ -39,6 +44,10 @@ CLOUD_STRIDE = 4
 JPEG_QUALITY = 90
 """The photos and renders are stored as JPEG of this quality (a tenth of the raw size); None: raw RGB."""
 DECISION_VALUE = {"accept": 1.0, "reject": 0.0, "cannot-verify": -1.0}
+VIEWER_SCHEMES = ("rerun", "rerun+http", "rerun+https")
+"""The schemes of a Rerun viewer's gRPC address (as ``rerun --connect`` takes them)."""
+VIEWER_PROBE_S = 3.0
+"""Seconds to wait for a viewer's port to answer before the run starts."""
 
 
 def require_rerun():
@@ -49,6 +58,42 @@ def require_rerun():
         raise BackendUnavailableError(
             f"--rerun needs rerun-sdk ({e}); install it with `pip install rerun-sdk`") from None
     return rr
+
+
+def viewer_url(spec: str) -> str:
+    """The gRPC address of a Rerun viewer from ``--rerun-connect``: a port (9876: ``rerun+http://127.0.0.1:9876/proxy``,
+    the viewer ``rerun`` starts on this machine), ``HOST:PORT``, or a URL ``rerun+http://HOST:PORT/proxy``
+    (``rerun://`` and ``rerun+https://`` too), as ``rerun --connect`` takes it. InvalidInputError otherwise."""
+    text = str(spec).strip()
+    if text.isdigit():
+        text = f"127.0.0.1:{text}"
+    if "://" not in text:
+        text = f"rerun+http://{text}/proxy"
+    try:
+        parts = urlsplit(text)
+        port = parts.port
+    except ValueError as e:
+        raise InvalidInputError(f"--rerun-connect {spec}: {e}") from None
+    if parts.scheme not in VIEWER_SCHEMES or not parts.hostname or parts.path != "/proxy" or port is None \
+            or not 0 < port < 65536:
+        raise InvalidInputError(
+            f"--rerun-connect {spec}: give a viewer's port (9876), HOST:PORT, or a URL "
+            f"rerun+http://HOST:PORT/proxy (scheme {', '.join(s + '://' for s in VIEWER_SCHEMES)}, path /proxy)")
+    return text
+
+
+def check_viewer(url: str, timeout_s: float = VIEWER_PROBE_S) -> None:
+    """Refuse, before a run starts, a viewer address where nothing listens (BackendUnavailableError): the SDK
+    would otherwise retry in the background and give up only when the run ends."""
+    parts = urlsplit(url)
+    try:
+        with socket.create_connection((parts.hostname, parts.port), timeout=timeout_s):
+            pass
+    except OSError as e:
+        raise BackendUnavailableError(
+            f"--rerun-connect {url}: no Rerun viewer is listening there ({e.strerror or e}). Start one first: `rerun` "
+            f"on this machine listens on port 9876; on another machine run `rerun --serve-grpc` and give its "
+            f"HOST:PORT") from None
 
 
 @dataclass
@@ -181,20 +226,27 @@ def map_cloud(scene_map, intrinsics, poses: Sequence[np.ndarray], max_points: in
 
 
 class RerunLog:
-    """A recording stream saved to ``path``; log frames in order with :meth:`frame`, then :meth:`close`."""
+    """A recording stream saved to ``path`` and/or streamed live to the viewer at ``live`` (a :func:`viewer_url`);
+    log frames in order with :meth:`frame`, then :meth:`close`."""
 
     def __init__(self, path, intrinsics, epsilon: float, name: str = "verf", methods: Sequence[str] = (),
-                 jpeg_quality: int | None = JPEG_QUALITY):
+                 jpeg_quality: int | None = JPEG_QUALITY, live: str | None = None):
         rr = require_rerun()
+        if path is None and live is None:
+            raise InvalidInputError("a Rerun recording needs a file, a live viewer, or both")
         self.jpeg_quality = jpeg_quality
         self.rr = rr
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path = None if path is None else Path(path)
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.live = live
         self.intrinsics = intrinsics
         self.epsilon = float(epsilon)
         self.methods = tuple(methods)
         self.rec = rr.RecordingStream("verf", recording_id=uuid.uuid4())  # two files never merge in a viewer
-        self.rec.save(str(self.path), default_blueprint=self._blueprint())
+        sinks = ([rr.FileSink(str(self.path))] if self.path is not None else []) + \
+            ([rr.GrpcSink(live)] if live is not None else [])
+        self.rec.set_sinks(*sinks, default_blueprint=self._blueprint())
         self.rec.set_log_time_enabled(False)  # only the frame and time timelines
         self.rec.send_recording_name(name)
         self.t0: float | None = None
@@ -354,18 +406,26 @@ class RerunLog:
                  static=True)
 
     def close(self) -> None:
-        """Flush and close the file (its footer written): the recording is then complete."""
-        if not self.closed:
+        """Flush and close the file (its footer written): the recording is then complete. A live viewer that went
+        away during the run is said on stderr; the run and the file are not affected."""
+        if self.closed:
+            return
+        self.closed = True
+        try:
             self.rec.flush()
-            self.rec.disconnect()
-            self.closed = True
+        except RuntimeError as e:  # the gRPC sink's: the viewer closed or the network dropped
+            if self.live is None:
+                raise
+            print(f"warning: the live view at {self.live} was lost ({e})"
+                  + ("; the recording file is complete" if self.path is not None else ""), file=sys.stderr)
+        self.rec.disconnect()
 
 
 class RunLog(RerunLog):
     """A recording of a recorded run: the map cloud and the paths first, then frames in order."""
 
-    def __init__(self, path, run, scene_map, methods: Sequence[str] = ()):
-        super().__init__(path, run.intrinsics, run.epsilon, name=run.name or "run", methods=methods)
+    def __init__(self, path, run, scene_map, methods: Sequence[str] = (), live: str | None = None):
+        super().__init__(path, run.intrinsics, run.epsilon, name=run.name or "run", methods=methods, live=live)
         self.run = run
         self.scene_map = scene_map
         self.true_error = run.true_errors()[0]
@@ -373,6 +433,13 @@ class RunLog(RerunLog):
         self.map_points(scene_map, truth if truth is not None and any(T is not None for T in truth)
                         else run.world_from_est)
         self.paths({"estimate": run.world_from_est, **({"truth": truth} if truth is not None else {})})
+
+    def photo_view(self, i: int) -> FrameView:
+        """The photo of frame i alone (what a live view of a real-time replay shows; an unreadable one: none)."""
+        try:
+            return FrameView(photo=_u8(self.run.images.load(i)))
+        except InvalidInputError:
+            return FrameView()
 
     def view_without_matches(self, i: int) -> FrameView | None:
         """The photo and the render at the estimate of frame i (no matches: they are the monitors')."""
@@ -399,19 +466,21 @@ class RunLog(RerunLog):
 
 
 @contextmanager
-def open_run_log(path, run, scene_map, methods: Sequence[str], out=None, tmp=None) -> Iterator[RunLog]:
-    """A RunLog at ``path``, closed on leaving. With ``out`` and ``tmp`` (a run folder being written in a temporary
-    folder, ``verf.evaluation.report.run_folder``): a path inside ``out`` is written at its place in ``tmp``."""
-    target = Path(path)
-    if out is not None and tmp is not None:
+def open_run_log(path, run, scene_map, methods: Sequence[str], out=None, tmp=None,
+                 live: str | None = None) -> Iterator[RunLog]:
+    """A RunLog at ``path`` (None: none) and/or live to the viewer at ``live``, closed on leaving. With ``out`` and
+    ``tmp`` (a run folder being written in a temporary folder, ``verf.evaluation.report.run_folder``): a path inside
+    ``out`` is written at its place in ``tmp``."""
+    target = None if path is None else Path(path)
+    if target is not None and out is not None and tmp is not None:
         p, o = target.resolve(), Path(out).resolve()
         if p == o:
             raise InvalidInputError(f"--rerun {path}: give a file (e.g. {Path(out) / 'run.rrd'}), not the run folder")
         if p.is_relative_to(o):
             target = Path(tmp) / p.relative_to(o)
-    if target.is_dir():
+    if target is not None and target.is_dir():
         raise InvalidInputError(f"--rerun {path} is a folder; give a file name ending in .rrd")
-    log = RunLog(target, run, scene_map, methods)
+    log = RunLog(target, run, scene_map, methods, live=live)
     try:
         yield log
     finally:

@@ -194,8 +194,11 @@ def _missing(rec: RunRecorder, run: RecordedRun, i: int) -> FrameResult:
 
 
 def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float, max_queue: int = 1,
-                    speed: float = 1.0, progress: bool = True) -> tuple[list[FrameResult], dict]:
-    """Feed the run at its time stamps (times ``1/speed``) to a RealtimeMonitor; -> results and stats."""
+                    speed: float = 1.0, progress: bool = True, on_frame=None) -> tuple[list[FrameResult], dict]:
+    """Feed the run at its time stamps (times ``1/speed``) to a RealtimeMonitor; -> results and stats.
+
+    ``on_frame(result)``, when given, is called on each frame as it is decided (checked, skipped or without an
+    estimate), in the order the decisions come, before the truth is filled in."""
     mon = TrajectoryMonitor(_resolve_map(run.map_spec), run.intrinsics, run.epsilon, config)
     rt = RealtimeMonitor(mon, budget_s, max_queue)
     out: list[FrameResult] = []
@@ -205,6 +208,19 @@ def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float,
     t_start = time.perf_counter()
     t0 = float(run.timestamps[0])
     seq_to_frame: list[int] = []
+
+    def decided(results: list[FrameResult]) -> None:
+        for r in results:  # the realtime monitor numbered its own submissions: map back to frame indices
+            r.index = seq_to_frame[r.index]
+            if r.index in unusable and r.status == "checked":  # the blank stand-in's reason replaced by the real one
+                r.reason = unusable[r.index]
+                for record in (*r.verdicts.values(), *([r.fused] if r.fused else [])):
+                    record["reason"] = unusable[r.index]
+            out.append(r)
+            if on_frame is not None:
+                on_frame(r)
+        bar.update(len(results))
+
     for i in range(len(run)):
         due = (float(run.timestamps[i]) - t0) / speed
         wait = due - (time.perf_counter() - t_start)
@@ -214,6 +230,9 @@ def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float,
         if T is None:
             missing[i] = FrameResult(index=i, timestamp=float(run.timestamps[i]), status="no-estimate",
                                      reason=run.missing_reason[i] if run.missing_reason else "no estimate")
+            if on_frame is not None:  # the state so far (the frames still being checked are not in it yet)
+                _carry_state(missing[i], out)
+                on_frame(missing[i])
             continue
         try:
             image = run.images.load(i)
@@ -226,28 +245,26 @@ def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float,
             image = np.zeros((*run.intrinsics.shape, 3), np.float32)
         rt.submit(float(run.timestamps[i]), image, T)
         seq_to_frame.append(i)
-        got = rt.results()
-        out.extend(got)
-        bar.update(len(got))
-    out.extend(rt.close())
+        decided(rt.results())
+    decided(rt.close())
     bar.update(len(run) - bar.n)
     bar.close()
-    for r in out:  # the realtime monitor numbered its own submissions: map back to frame indices
-        r.index = seq_to_frame[r.index]
-        if r.index in unusable and r.status == "checked":  # the blank stand-in's reason replaced by the real one
-            r.reason = unusable[r.index]
-            for record in (*r.verdicts.values(), *([r.fused] if r.fused else [])):
-                record["reason"] = unusable[r.index]
-    for i, r in missing.items():  # no estimate: the state is that of the frame before
-        prev = [x for x in out if x.index < i]
-        if prev:
-            r.alert, r.blind = prev[-1].alert, prev[-1].blind
-        out.append(r)
+    for r in missing.values():  # no estimate: the state is that of the frame before
+        _carry_state(r, out)
+    out.extend(missing.values())
     out.sort(key=lambda r: r.index)
     add_truth(run, out)
     stats = {"budget_s": budget_s, "max_queue": max_queue, "speed": speed, "max_queue_seen": rt.max_queue_seen,
              "wall_s": time.perf_counter() - t_start}
     return out, stats
+
+
+def _carry_state(result: FrameResult, decided: list[FrameResult]) -> None:
+    """A frame without an estimate keeps the alert and blind state of the decided frame before it."""
+    prev = [x for x in decided if x.index < result.index and x.status != "no-estimate"]
+    if prev:
+        last = max(prev, key=lambda x: x.index)
+        result.alert, result.blind = last.alert, last.blind
 
 
 def add_truth(run: RecordedRun, results: list[FrameResult]) -> None:
@@ -264,12 +281,15 @@ def add_truth(run: RecordedRun, results: list[FrameResult]) -> None:
 
 def monitor_to_folder(run: RecordedRun, config: MonitoringConfig, out, workers: int = 0, command: str = "",
                       overwrite: bool = False, realtime_budget_s: float | None = None, max_queue: int = 1,
-                      speed: float = 1.0, progress: bool = True, rerun=None) -> dict:
+                      speed: float = 1.0, progress: bool = True, rerun=None, rerun_live: str | None = None) -> dict:
     """Monitor a run and write its folder (frames.jsonl, frames.csv, summary.json, timeline.png, report.md).
 
     ``rerun``: also write a Rerun recording of the run to this .rrd path (verf.monitoring.rerun_log; a path inside
-    ``out`` is written with the folder). -> the summary (also in summary.json), with 'score' and 'bar' when the run
-    has ground truth.
+    ``out`` is written with the folder). ``rerun_live``: also stream it, frame by frame as each is decided, to the
+    Rerun viewer at this address (``rerun_log.viewer_url``). In real time (``realtime_budget_s``), a file alone is
+    written after the replay, with the render at each estimate; a live view is logged during it, without that render
+    (drawing it would take time from the checks being timed). -> the summary (also in summary.json), with 'score'
+    and 'bar' when the run has ground truth.
     """
     from dataclasses import asdict
 
@@ -281,10 +301,12 @@ def monitor_to_folder(run: RecordedRun, config: MonitoringConfig, out, workers: 
 
     t0 = time.perf_counter()
     rt_stats = None
-    with run_folder(out, overwrite=overwrite) as tmp, _rerun_log(rerun, run, config, out, tmp) as log:
+    with run_folder(out, overwrite=overwrite) as tmp, _rerun_log(rerun, rerun_live, run, config, out, tmp) as log:
         if realtime_budget_s is not None:
-            results, rt_stats = replay_realtime(run, config, realtime_budget_s, max_queue, speed, progress)
-            if log is not None:  # after the replay, so as not to slow it: photo and render, no matches
+            live = None if log is None or rerun_live is None else (lambda r: log.frame(r, log.photo_view(r.index)))
+            results, rt_stats = replay_realtime(run, config, realtime_budget_s, max_queue, speed, progress,
+                                                on_frame=live)
+            if log is not None and live is None:  # after the replay, so as not to slow it: photo and render
                 for r in results:
                     log.frame(r, log.view_without_matches(r.index))
         else:
@@ -314,12 +336,13 @@ def monitor_to_folder(run: RecordedRun, config: MonitoringConfig, out, workers: 
     return summary
 
 
-def _rerun_log(path, run: RecordedRun, config: MonitoringConfig, out, tmp):
-    """A context: the run's RunLog at ``path`` (closed on leaving), or None when ``path`` is None."""
+def _rerun_log(path, live: str | None, run: RecordedRun, config: MonitoringConfig, out, tmp):
+    """A context: the run's RunLog to the file ``path`` and/or the viewer ``live`` (closed on leaving), or None when
+    both are None."""
     from contextlib import nullcontext
 
-    if path is None:
+    if path is None and live is None:
         return nullcontext(None)
     from verf.monitoring.rerun_log import open_run_log
 
-    return open_run_log(path, run, _resolve_map(run.map_spec), config.methods, out, tmp)
+    return open_run_log(path, run, _resolve_map(run.map_spec), config.methods, out, tmp, live=live)

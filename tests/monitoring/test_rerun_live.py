@@ -1,0 +1,173 @@
+"""`verf monitor --rerun-connect`: the run streamed live to a Rerun viewer, here Rerun's own receiver
+(`rerun --port P --save FILE`, the viewer's server without its window), read back with Rerun's reader. A viewer
+that is not there is refused before the run; one that goes away during it loses the live view, not the run."""
+
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+import warnings
+from pathlib import Path
+
+import pytest
+
+rr = pytest.importorskip("rerun")
+pytest.importorskip("rerun.chunk")
+
+from test_rerun import column, read_recording  # noqa: E402  (the same reader as the file recordings)
+from verf.cli import main  # noqa: E402
+from verf.errors import BackendUnavailableError, InvalidInputError  # noqa: E402
+from verf.monitoring.rerun_log import check_viewer, viewer_url  # noqa: E402
+
+RERUN = shutil.which("rerun") or str(Path(sys.executable).with_name("rerun"))
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Receiver:
+    """`rerun --port P --save FILE`: a gRPC server that writes what it receives to FILE."""
+
+    def __init__(self, path: Path):
+        self.port, self.path = _free_port(), path
+        self.proc = subprocess.Popen([RERUN, "--port", str(self.port), "--save", str(path)],
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        deadline = time.monotonic() + 30
+        while True:
+            try:
+                socket.create_connection(("127.0.0.1", self.port), timeout=0.5).close()
+                break
+            except OSError:
+                if self.proc.poll() is not None or time.monotonic() > deadline:
+                    raise RuntimeError("rerun's receiver did not start")
+                time.sleep(0.1)
+
+    def stop(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGINT)
+            try:
+                self.proc.wait(10)
+            except subprocess.TimeoutExpired:
+                self.proc.kill()
+                self.proc.wait()
+
+    def read(self) -> dict:
+        self.stop()
+        with warnings.catch_warnings():  # a receiver stopped by a signal may leave the file without its footer
+            warnings.simplefilter("ignore")
+            return read_recording(self.path)
+
+
+@pytest.fixture
+def receiver(tmp_path):
+    if not os.path.exists(RERUN):
+        pytest.skip("the rerun command line is not installed")
+    r = Receiver(tmp_path / "live.rrd")
+    yield r
+    r.stop()
+
+
+@pytest.fixture
+def tiny_run(monkeypatch):
+    """The tiny scene's drift run standing in for room-drift, so that a run takes seconds."""
+    from verf.monitoring import drift
+
+    real = drift.make_drift_run
+    made = {}
+
+    def tiny_instead(name, seed=0, n_frames=None, **kw):
+        made["run"] = real("tiny-drift", seed=seed, n_frames=n_frames)
+        return made["run"]
+
+    monkeypatch.setattr(drift, "make_drift_run", tiny_instead)
+    return made
+
+
+def test_viewer_addresses():
+    assert viewer_url("9876") == "rerun+http://127.0.0.1:9876/proxy"
+    assert viewer_url("robot.local:9000") == "rerun+http://robot.local:9000/proxy"
+    assert viewer_url("rerun+https://10.0.0.2:443/proxy") == "rerun+https://10.0.0.2:443/proxy"
+    for bad in ("http://127.0.0.1:9876/proxy", "rerun+http://127.0.0.1:9876/", "rerun+http://:9876/proxy",
+                "127.0.0.1", "70000", "host:port", ""):
+        with pytest.raises(InvalidInputError, match="--rerun-connect"):
+            viewer_url(bad)
+
+
+def test_monitor_streams_every_frame_live(tmp_path, receiver, tiny_run):
+    out = tmp_path / "run"
+    code = main(["monitor", str(out), "--scene", "room-drift", "--frames", "12", "--workers", "1",
+                 "--rerun-connect", str(receiver.port)])
+    assert code in (0, 2, 3)
+    records = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
+    assert len(records) == 12
+    rec = receiver.read()
+    for m in ("verf-light", "verf-pnp"):  # what the viewer got is the run log, frame for frame
+        frames, vals = column(rec[f"/confidence/{m}"], "Scalars:scalars")
+        assert frames == list(range(12))
+        assert [v[0] for v in vals] == pytest.approx([r["verdicts"][m]["confidence"] for r in records], rel=1e-12)
+    frames, vals = column(rec["/state/alert"], "Scalars:scalars")
+    assert [v[0] for v in vals] == [float(r["alert"]) for r in records]
+    assert column(rec["/camera/render"], "EncodedImage:blob")[0]  # batch mode: the render at the estimate too
+    assert "/world/map" in rec and "/run/summary" in rec
+    assert [p.name for p in tmp_path.rglob("*.rrd")] == ["live.rrd"]  # the receiver's: no file was asked for
+
+
+def test_realtime_replay_is_live_with_the_photo(tmp_path, receiver, tiny_run):
+    out = tmp_path / "run"
+    code = main(["monitor", str(out), "--scene", "room-drift", "--frames", "12", "--realtime", "--budget-ms", "5000",
+                 "--speed", "20", "--rerun-connect", f"127.0.0.1:{receiver.port}"])
+    assert code in (0, 2, 3)
+    records = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
+    rec = receiver.read()
+    frames, vals = column(rec["/state/decision"], "Scalars:scalars")
+    decided = [r["index"] for r in records if r["decision"] is not None]
+    assert decided and frames == decided
+    assert column(rec["/camera/photo"], "EncodedImage:blob")[0] == [r["index"] for r in records]
+    assert "/camera/render" not in rec or not column(rec["/camera/render"], "EncodedImage:blob")[0]
+
+
+def test_no_viewer_is_refused_before_the_run(tmp_path, tiny_run, capsys):
+    port = _free_port()  # nothing listens there
+    with pytest.raises(BackendUnavailableError, match="no Rerun viewer is listening"):
+        check_viewer(viewer_url(str(port)), timeout_s=1.0)
+    out = tmp_path / "run"
+    assert main(["monitor", str(out), "--scene", "room-drift", "--frames", "12", "--rerun-connect", str(port)]) == 1
+    err = capsys.readouterr().err
+    assert "no Rerun viewer is listening" in err and "Traceback" not in err
+    assert "run" not in tiny_run and not out.exists()  # refused before the run was built
+    assert main(["monitor", str(out), "--scene", "room-drift", "--rerun-connect", "http://x:1/"]) == 1
+    assert "--rerun-connect http://x:1/" in capsys.readouterr().err
+
+
+def test_a_viewer_that_goes_away_loses_the_live_view_not_the_run(tmp_path, receiver, tiny_run, monkeypatch, capsys):
+    from verf.monitoring import rerun_log
+
+    real_frame = rerun_log.RunLog.frame
+    seen = []
+
+    def frame_then_close_viewer(self, result, *a, **kw):
+        real_frame(self, result, *a, **kw)
+        seen.append(result.index)
+        if len(seen) == 3:
+            receiver.stop()
+
+    monkeypatch.setattr(rerun_log.RunLog, "frame", frame_then_close_viewer)
+    out = tmp_path / "run"
+    rrd = out / "run.rrd"
+    code = main(["monitor", str(out), "--scene", "room-drift", "--frames", "12", "--workers", "1",
+                 "--rerun", str(rrd), "--rerun-connect", str(receiver.port)])
+    assert code in (0, 2, 3)
+    assert seen == list(range(12))
+    assert len((out / "frames.jsonl").read_text().splitlines()) == 12
+    frames, _ = column(read_recording(rrd)["/state/alert"], "Scalars:scalars")
+    assert frames == list(range(12))  # the file has every frame
+    err = capsys.readouterr().err
+    assert f"the live view at rerun+http://127.0.0.1:{receiver.port}/proxy was lost" in err
+    assert "Traceback" not in err
