@@ -72,22 +72,25 @@ def test_a_run_too_long_for_the_free_memory_is_refused_with_the_stride_that_fits
 
 
 def test_the_memory_check_counts_each_worker_and_a_frame_too_large_for_any_stride(tmp_path, capsys, monkeypatch):
-    """monitor's pool gives each worker the colour frames again (0.57 MB each here): 12 frames fit a 15 MB machine
-    alone (9 MB), not with two workers (23 MB); a machine with 0.9 MB free cannot hold one frame, whatever the stride."""
+    """evaluate's pool gives each worker the colour frames again (0.57 MB each here): 12 frames fit a 15 MB machine
+    alone (9 MB), not with two workers (23 MB). monitor's workers share one copy (recorded.ArrayImages), so two of
+    them fit. A machine with 0.9 MB free cannot hold one frame, whatever the stride."""
     import verf.cli as cli
 
     run = tmp_path / "run"
     assert main(["scene-export", "tiny", str(run), "--format", "tum-rgbd"]) == 0
     capsys.readouterr()
     monkeypatch.setattr(cli, "_free_memory_bytes", lambda: 15_000_000)
-    argv = ["monitor", str(tmp_path / "m"), "--dataset", str(run), "--trajectory", str(tmp_path / "est.txt"),
-            "--map", str(run / "map.npz"), "--epsilon", "0.05"]
-    assert main([*argv, "--workers", "2"]) == 1
+    assert main(["evaluate", str(tmp_path / "e"), "--dataset", str(run), "--map", str(run / "map.npz"),
+                 "--workers", "2"]) == 1
     err = capsys.readouterr().err
     assert "the colour again in each of 2 worker processes" in err and "give --data.stride 4 (3 frames" in err
     assert "or fewer --workers" in err
-    assert main([*argv, "--workers", "1"]) == 1  # one process: the frames fit; on to the missing trajectory
-    assert "est.txt" in capsys.readouterr().err
+    argv = ["monitor", str(tmp_path / "m"), "--dataset", str(run), "--trajectory", str(tmp_path / "est.txt"),
+            "--map", str(run / "map.npz"), "--epsilon", "0.05"]
+    assert main([*argv, "--workers", "2"]) == 1  # shared: the frames fit; on to the missing trajectory
+    err = capsys.readouterr().err
+    assert "est.txt" in err and "worker processes" not in err
     monkeypatch.setattr(cli, "_free_memory_bytes", lambda: 900_000)
     assert main(["map-check", str(run / "map.npz"), str(run), "--data.stride", "12"]) == 1
     assert "not even one frame fits" in capsys.readouterr().err

@@ -5,7 +5,6 @@ write its run folder."""
 from __future__ import annotations
 
 import math
-import os
 import sys
 from pathlib import Path
 from typing import Annotated, Literal
@@ -232,8 +231,7 @@ def monitor(
                                         "stamps)")
             from verf.cli import check_dataset_path
 
-            pool = 0 if realtime else workers or os.cpu_count() or 1  # each process of the pool gets the frames again
-            check_dataset_path(dataset, data, worker_copies=pool if pool > 1 else 0)
+            check_dataset_path(dataset, data)  # the pool's processes share the frames (recorded.ArrayImages)
             print(f"reading the dataset {dataset} ...", file=sys.stderr)
             run = dataset_run(dataset, trajectory, eps, map, tolerance, ground_truth, body, frames, data)
         elif images is not None:

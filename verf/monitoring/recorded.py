@@ -7,7 +7,10 @@ Images are loaded lazily, by index, through an image source that worker processe
 from __future__ import annotations
 
 import math
+import mmap
+import os
 import re
+import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -43,10 +46,16 @@ class PathImages:
 
 class ArrayImages:
     """Images held in memory: uint8 RGB (decoded bag messages), or float32 RGB in [0, 1] (a dataset reader's
-    undistorted images), returned as float32 RGB."""
+    undistorted images), returned as float32 RGB.
+
+    Sent to worker processes, the frames are not copied into each: the first pickling writes them once to a
+    temporary file (removed when this object goes), and every worker maps that file read-only, so the pool shares
+    one copy through the page cache. A file that cannot be written (a full disk) falls back to copies, said once."""
 
     def __init__(self, images):
         self.images = list(images)
+        self._shared: tuple[str, list] | None = None  # (file, [(offset, shape, dtype), ...]) once written
+        self._mapped = False  # a worker's: the images are views of the shared file
 
     def __len__(self) -> int:
         return len(self.images)
@@ -54,8 +63,59 @@ class ArrayImages:
     def load(self, i: int) -> np.ndarray:
         im = self.images[i]
         if im.dtype == np.float32:
-            return im
+            return np.array(im) if self._mapped else im  # a copy of a mapped frame: it is the caller's to change
         return im.astype(np.float32) / 255.0
+
+    def __getstate__(self):
+        if self._shared is None:
+            self._shared = _write_frames(self.images)
+            if self._shared is not None:
+                weakref.finalize(self, _remove, self._shared[0])  # also at exit
+        if self._shared is None:
+            return {"images": self.images}
+        return {"file": self._shared[0], "layout": self._shared[1]}
+
+    def __setstate__(self, state):
+        if "images" in state:
+            self.images, self._shared, self._mapped = state["images"], None, False
+            return
+        self._shared, self._mapped = (state["file"], state["layout"]), True
+        with open(state["file"], "rb") as f:
+            mm = mmap.mmap(f.fileno(), 0, access=mmap.ACCESS_READ) if state["layout"] else None
+        self.images = [np.ndarray(shape, np.dtype(dtype), buffer=mm, offset=off) for off, shape, dtype in state["layout"]]
+
+
+def _write_frames(images) -> tuple[str, list] | None:
+    """Write the frames one after another to a temporary file; -> (its path, their layout); None (copies instead)
+    when it cannot be written."""
+    import sys
+    import tempfile
+
+    layout, offset = [], 0
+    try:
+        fd, path = tempfile.mkstemp(prefix="verf-frames-", suffix=".bin")
+        with os.fdopen(fd, "wb") as f:
+            for im in images:
+                a = np.ascontiguousarray(im)
+                layout.append((offset, a.shape, a.dtype.str))
+                f.write(a.tobytes())
+                offset += a.nbytes
+    except OSError as e:
+        print(f"warning: the frames could not be written for the worker processes to share ({e}); each worker "
+              "gets its own copy", file=sys.stderr)
+        try:
+            os.unlink(path)
+        except (OSError, UnboundLocalError):
+            pass
+        return None
+    return path, layout
+
+
+def _remove(path: str) -> None:
+    try:
+        os.unlink(path)
+    except OSError:
+        pass
 
 
 class UndistortedImages:

@@ -1,0 +1,98 @@
+"""A run's in-memory frames (a dataset's undistorted photos, a bag's decoded images) reach monitor's worker
+processes as one shared, read-only file, not as a copy in each worker; the verdicts are the same as with one
+process."""
+
+import gc
+import json
+import pickle
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from verf.cli import main
+from verf.monitoring import recorded
+from verf.monitoring.recorded import ArrayImages
+from verf.monitoring.tum import read_tum, write_tum
+from verf.scenes import build_scene
+from verf.scenes.export import export_tum_rgbd
+
+
+def _frames(n=20, dtype=np.float32):
+    rng = np.random.default_rng(0)
+    if dtype == np.uint8:
+        return [rng.integers(0, 256, (60, 80, 3), dtype=np.uint8) for _ in range(n)]
+    return [rng.random((60, 80, 3), dtype=np.float32) for _ in range(n)]
+
+
+@pytest.mark.parametrize("dtype", [np.float32, np.uint8])
+def test_pickled_frames_are_a_file_the_workers_map(dtype):
+    frames = _frames(dtype=dtype)
+    images = ArrayImages(frames)
+    blob = pickle.dumps(images)
+    assert len(blob) < 5_000 < sum(f.nbytes for f in frames)  # the file's name and layout, not the frames
+    path = images._shared[0]
+    assert pickle.dumps(images) == blob  # written once, whatever the number of workers
+    worker = pickle.loads(blob)
+    assert len(worker) == len(frames)
+    for i in (0, 7, 19):
+        got = worker.load(i)
+        assert got.dtype == np.float32
+        np.testing.assert_array_equal(got, images.load(i))
+        got[:] = 0  # the caller's copy: the shared frame is not changed
+        assert np.array_equal(worker.load(i), images.load(i))
+    del images, worker
+    gc.collect()
+    import os
+
+    assert not os.path.exists(path)  # removed with the object that wrote it
+
+
+def test_a_file_that_cannot_be_written_falls_back_to_copies(monkeypatch, capsys):
+    import tempfile
+
+    def full_disk(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(tempfile, "mkstemp", full_disk)
+    frames = _frames(5)
+    images = ArrayImages(frames)
+    worker = pickle.loads(pickle.dumps(images))
+    assert "could not be written for the worker processes to share" in capsys.readouterr().err
+    np.testing.assert_array_equal(worker.load(3), frames[3])
+
+
+def test_two_workers_decide_as_one(tmp_path, monkeypatch):
+    import tempfile
+
+    written = []
+    real_write = recorded._write_frames
+
+    def counted(images):
+        written.append(len(images))
+        return real_write(images)
+
+    monkeypatch.setattr(recorded, "_write_frames", counted)
+    before = set(Path(tempfile.gettempdir()).glob("verf-frames-*"))
+    room = build_scene("room")
+    tum = export_tum_rgbd(room, tmp_path / "tum", n_frames=8, seed=0)
+    gt = read_tum(tum / "groundtruth.txt")
+    est = np.array(gt.world_from_cam, float)
+    est[[2, 5], 0, 3] += 3 * room.epsilon
+    write_tum(tmp_path / "est.tum", gt.timestamps, est)
+    argv = ["--dataset", str(tum), "--trajectory", str(tmp_path / "est.tum"), "--map", str(tum / "map.npz"),
+            "--epsilon", str(room.epsilon)]
+    runs = {}
+    for w in (1, 2):
+        out = tmp_path / f"w{w}"
+        assert main(["monitor", str(out), *argv, "--workers", str(w)]) in (0, 2, 3)
+        runs[w] = [json.loads(x) for x in (out / "frames.jsonl").read_text().splitlines()]
+    keys = ("index", "decision", "alert", "blind")
+    assert [[f[k] for k in keys] for f in runs[1]] == [[f[k] for k in keys] for f in runs[2]]
+    for a, b in zip(runs[1], runs[2]):
+        for m in a["verdicts"]:
+            assert a["verdicts"][m]["confidence"] == pytest.approx(b["verdicts"][m]["confidence"], abs=1e-9)
+    assert runs[1][2]["decision"] != "accept" and runs[1][0]["decision"] == "accept"
+    assert written == [8]  # the two-worker run wrote its 8 frames once; the one-process run, never
+    gc.collect()
+    assert set(Path(tempfile.gettempdir()).glob("verf-frames-*")) == before  # and removed them
