@@ -208,3 +208,29 @@ def test_a_run_that_went_blind_exits_3(tmp_path, room, tum):
     summary = json.loads((tmp_path / "out" / "summary.json").read_text())
     assert summary["blind_spans"] and not summary["alert_raised"] and rc == 3
     assert len(gt) == N_EXPORT
+
+
+def test_estimate_gaps_reported_and_with_a_bound_not_fully_monitored(tmp_path, room, tum, capsys):
+    """Frames 3 and 4 have no estimate: summary.json and report.md give the gap and how long the estimator was
+    silent (frame 2's time to frame 5's). It changes the exit code only with --max-estimate-gap under that time."""
+    gt = read_tum(tum / "groundtruth.txt")
+    keep = [i for i in range(N_EXPORT) if i not in (3, 4)]
+    write_tum(tmp_path / "est.tum", gt.timestamps[keep], np.asarray(gt.world_from_cam)[keep])
+    rgb_t = [float(x.split()[0]) for x in (tum / "rgb.txt").read_text().splitlines() if not x.startswith("#")]
+    silent = rgb_t[5] - rgb_t[2]
+    argv = ["--dataset", str(tum), "--trajectory", str(tmp_path / "est.tum"), "--map", str(tum / "map.npz"),
+            "--epsilon", str(room.epsilon), "--workers", "1"]
+    assert main(["monitor", str(tmp_path / "a"), *argv]) == 0  # every frame with an estimate accepted
+    out = capsys.readouterr().out
+    assert f"no estimate in 1 stretch of frames; the longest {silent:.2f} s (frames 3-4)" in out
+    s = json.loads((tmp_path / "a" / "summary.json").read_text())
+    assert [(g["first_frame"], g["last_frame"], g["frames"]) for g in s["estimate_gaps"]] == [(3, 4, 2)]
+    assert s["estimate_gaps"][0]["silent_s"] == pytest.approx(silent) == s["longest_estimate_gap_s"]
+    assert "| 3-4 | 2 |" in (tmp_path / "a" / "report.md").read_text()
+    assert main(["monitor", str(tmp_path / "b"), *argv, "--max-estimate-gap", f"{2 * silent:g}"]) == 0
+    capsys.readouterr()
+    assert main(["monitor", str(tmp_path / "c"), *argv, "--max-estimate-gap", f"{silent / 2:g}"]) == 3
+    assert "NO ESTIMATE in 1 stretch" in capsys.readouterr().out
+    for bad in ("0", "-1", "nan"):
+        assert main(["monitor", str(tmp_path / "d"), *argv, "--max-estimate-gap", bad]) == 1
+        assert "--max-estimate-gap must be a positive number of seconds" in capsys.readouterr().err

@@ -91,6 +91,7 @@ def monitor(
     n: int = 3,
     m: int = 2,
     blind_after: int = 2,
+    max_estimate_gap: float | None = None,
     flow: Literal["dis", "dis-fast", "dis-ultrafast", "farneback"] = "dis",
     workers: int = 0,
     realtime: bool = False,
@@ -114,7 +115,7 @@ def monitor(
     optical frame. Writes OUT/frames.jsonl, frames.csv, summary.json, timeline.png and report.md.
     Exit code 0 when no alert was raised and every frame with an estimate was verified or refused, 2 when an alert
     was raised, 3 when none was but the run went blind (frames that could not be verified: localisation unmonitored
-    there, which is not "fine").
+    there, which is not "fine"), or, with --max-estimate-gap, the estimator was silent for longer than that.
 
     Args:
         out: Run folder to create (refused if it exists and is not empty, unless --overwrite).
@@ -138,6 +139,7 @@ def monitor(
         n: The alert window, in verified frames.
         m: Clear the alert after m consecutive accepted frames.
         blind_after: Raise the blind state after this many consecutive cannot-verify frames.
+        max_estimate_gap: Exit 3 (not fully monitored) when the estimator gave no pose for longer than this many seconds at a stretch (from the estimate before a gap of frames without one to the estimate after it). Default: off; every gap is reported (summary.json estimate_gaps, report.md) but the estimator's own silence does not change the exit code, since a robot's localisation knows when it has no pose.
         flow: Dense optical flow backend of every monitor.
         workers: Parallel processes for the frames (0: every core); not with --realtime, which checks one frame at a time.
         realtime: Replay the run at its recorded rate through the real-time monitor: frames the checks cannot keep up with are skipped and reported.
@@ -197,6 +199,8 @@ def monitor(
     if not (math.isfinite(speed) and speed > 0):
         raise InvalidInputError(f"--speed must be a positive replay speed (1: as recorded), got {speed}")
     _check_run_size(None, workers)
+    if max_estimate_gap is not None and not (math.isfinite(max_estimate_gap) and max_estimate_gap > 0):
+        raise InvalidInputError(f"--max-estimate-gap must be a positive number of seconds, got {max_estimate_gap}")
     live = None
     if rerun is not None or rerun_connect is not None:
         from verf.monitoring.rerun_log import check_viewer, require_rerun, viewer_url
@@ -258,6 +262,13 @@ def monitor(
     if summary["blind_spans"]:
         print("BLIND (cannot verify) spans (frames): " + ", ".join(f"{a['first_frame']}-{a['last_frame']}"
                                                               for a in summary["blind_spans"]))
+    gaps = summary["estimate_gaps"]
+    silent = max_estimate_gap is not None and summary["longest_estimate_gap_s"] > max_estimate_gap
+    if gaps:
+        g = max(gaps, key=lambda x: x["silent_s"])
+        print(("NO ESTIMATE" if silent else "no estimate") + f" in {len(gaps)} stretch{'es' if len(gaps) > 1 else ''} "
+              f"of frames; the longest {g['silent_s']:.2f} s (frames {g['first_frame']}-{g['last_frame']})"
+              + (f", over --max-estimate-gap {max_estimate_gap:g} s" if silent else ""))
     if summary.get("bar"):
         print("bar: " + ", ".join(f"{k_}={'yes' if v else 'NO'}" for k_, v in summary["bar"].items()))
     print(f"report: {out / 'report.md'}\ntimeline: {out / 'timeline.png'}")
@@ -267,7 +278,7 @@ def monitor(
         print(f"rerun live view: streamed to {live}")
     if summary["alert_raised"]:
         return 2
-    return 3 if summary["blind_spans"] else 0
+    return 3 if summary["blind_spans"] or silent else 0
 
 
 def _check_map_spec(spec: str) -> None:

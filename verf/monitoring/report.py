@@ -13,6 +13,8 @@ from verf.monitoring.frames import FrameResult
 from verf.monitoring.scoring import spans
 
 COLOURS = {"verf-light": "tab:blue", "verf-pnp": "tab:orange", "disparity": "tab:green", "fused": "black"}
+MAX_GAP_ROWS = 20
+"""report.md lists at most this many estimate gaps (the longest)."""
 DECISION_COLOURS = {"accept": "#2ca02c", "reject": "#d62728", "cannot-verify": "#7f7f7f", "skipped": "#ff9f1c",
                     "no-estimate": "#9467bd"}
 
@@ -184,6 +186,16 @@ def report_markdown(summary: dict, score: dict | None, bar: dict | None, command
         lines += ["| blind span | frames | from (s) | to (s) |", "|---|---|---|---|"]
         lines += [f"| {a['first_frame']}-{a['last_frame']} | {a['frames']} | {a['start_s']:.2f} | {a['end_s']:.2f} |"
                   for a in s["blind_spans"]]
+        lines.append("")
+    gaps = s.get("estimate_gaps") or []
+    if gaps:
+        longest = sorted(gaps, key=lambda g: -g["silent_s"])[:MAX_GAP_ROWS]
+        lines += [f"The estimator gave no pose in {len(gaps)} stretch{'es' if len(gaps) > 1 else ''} of frames; the "
+                  f"longest lasted {longest[0]['silent_s']:.2f} s" + (f" (the {MAX_GAP_ROWS} longest below)"
+                                                                      if len(gaps) > MAX_GAP_ROWS else "") + ".", "",
+                  "| estimate gap | frames | from (s) | to (s) | without an estimate (s) |", "|---|---|---|---|---|"]
+        lines += [f"| {g['first_frame']}-{g['last_frame']} | {g['frames']} | {g['start_s']:.2f} | {g['end_s']:.2f} | "
+                  f"{g['silent_s']:.2f} |" for g in sorted(longest, key=lambda g: g["first_frame"])]
         lines.append("")
     if score is not None:
         lines += ["## Scores against ground truth", "", score_markdown(score), ""]

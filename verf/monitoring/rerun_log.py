@@ -398,7 +398,8 @@ class RerunLog:
         lines = [f"# {summary.get('run', 'run')}", "",
                  f"{summary.get('frames')} frames: {summary.get('frames_checked')} checked, "
                  f"{summary.get('frames_skipped')} skipped, {summary.get('frames_without_estimate')} without an estimate", ""]
-        for key, title in (("alert_spans", "Alert spans"), ("blind_spans", "Blind spans")):
+        for key, title in (("alert_spans", "Alert spans"), ("blind_spans", "Blind spans"),
+                           ("estimate_gaps", "Frames without an estimate")):
             spans = summary.get(key) or []
             lines.append(f"{title} (frames): " + (", ".join(f"{a['first_frame']}-{a['last_frame']}" for a in spans)
                                                   if spans else "none"))

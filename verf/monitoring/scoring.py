@@ -1,7 +1,9 @@
 """Summaries and scores of a monitored run.
 
 Without ground truth: frames checked / skipped / without estimate, alert and blind spans, time to
-first alert. With ground truth (the true position error e at every frame, epsilon):
+first alert, and the **estimate gaps**: maximal runs of frames without an estimate, each with the seconds the
+estimator was silent (from the frame with an estimate before the gap to the one after it; the run's first or last
+frame where the gap starts or ends the run). With ground truth (the true position error e at every frame, epsilon):
 
 - a **bad span** is a maximal run of frames with e >= epsilon. Its **detection delay** is the number
   of frames from its first frame to the first frame with the alert up (0 when the alert is up at the
@@ -55,6 +57,10 @@ def run_summary(results: Sequence[FrameResult], epsilon: float, events: dict | N
                  "frames": b - a} for a, b in spans(flags)]
 
     alert_spans = span_list(alert)
+    gaps = span_list([st == "no-estimate" for st in status])
+    for g in gaps:  # how long the estimator was silent: from the estimate before the gap to the one after it
+        a, b = g["first_frame"], g["last_frame"] + 1
+        g["silent_s"] = float(t[min(b, n - 1)] - t[max(a - 1, 0)])
     first_alert = alert_spans[0] if alert_spans else None
     decisions = {d: sum(r.decision == d for r in results) for d in ("accept", "reject", "cannot-verify")}
     lat = [r.latency_s for r in results if r.status == "checked" and r.latency_s is not None]
@@ -67,6 +73,8 @@ def run_summary(results: Sequence[FrameResult], epsilon: float, events: dict | N
         "alert_raised": bool(alert_spans),
         "alert_spans": alert_spans,
         "blind_spans": span_list(blind),
+        "estimate_gaps": gaps,
+        "longest_estimate_gap_s": max((g["silent_s"] for g in gaps), default=0.0),
         "time_to_first_alert_s": None if first_alert is None else first_alert["start_s"],
         "frame_of_first_alert": None if first_alert is None else first_alert["first_frame"],
         "latency_s": {"median": float(np.median(lat)) if lat else None, "p95": float(np.percentile(lat, 95)) if lat else None},
