@@ -171,3 +171,27 @@ def test_a_viewer_that_goes_away_loses_the_live_view_not_the_run(tmp_path, recei
     err = capsys.readouterr().err
     assert f"the live view at rerun+http://127.0.0.1:{receiver.port}/proxy was lost" in err
     assert "Traceback" not in err
+
+
+def test_a_node_streams_its_results_as_docs_usage_shows(receiver, tiny_scene):
+    """docs/usage.md's ROS 2 node: a RealtimeMonitor's results, logged live with RerunLog(None, ..., live=...)."""
+    import numpy as np
+
+    from verf import TrajectoryMonitor
+    from verf.monitoring import RealtimeMonitor
+    from verf.monitoring.rerun_log import RerunLog
+
+    s = tiny_scene
+    rt = RealtimeMonitor(TrajectoryMonitor(s.map, s.intrinsics, epsilon=s.epsilon), budget_s=30.0, max_queue=4)
+    rng = np.random.default_rng(0)
+    for i in range(3):
+        rt.submit(float(i), s.sensor_image(s.views[i], rng), s.views[i])
+    results = rt.close()
+    log = RerunLog(None, s.intrinsics, s.epsilon, name="verf node", live=viewer_url(str(receiver.port)))
+    for r in results:
+        log.frame(r)
+    log.close()
+    rec = receiver.read()
+    frames, vals = column(rec["/state/decision"], "Scalars:scalars")
+    assert frames == [r.index for r in results] == [0, 1, 2]
+    assert [v[0] for v in vals] == [{"accept": 1.0, "reject": 0.0, "cannot-verify": -1.0}[r.decision] for r in results]
