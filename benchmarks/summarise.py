@@ -588,7 +588,7 @@ def check(results: Path = RESULTS, root: Path = REPO) -> int:
     n = len(list(p for p in results.rglob("*.json") if "archive" not in p.relative_to(results).parts[:-1]))
     if problems:
         print(f"{len(problems)} problem(s) in {n} results file(s) under {results}: regenerate them with the commands "
-              "they record, or move them to results/archive/", file=sys.stderr)
+              "they record, in the order benchmarks/REGENERATE.md gives, or move them to results/archive/", file=sys.stderr)
         return 1
     print(f"{n} results file(s) under {results}: all current")
     return 0
