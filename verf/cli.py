@@ -617,8 +617,9 @@ def _check_map_suffix(out: Path, representation: str, why: str | None = None) ->
 def check_dataset_path(path: Path, options: DatasetOptions | None = None, worker_copies: int = 0) -> None:
     """A dataset is a folder (LLFF, NeX, COLMAP model, TUM RGB-D) or a transforms.json: any other file is refused by
     name here, where the readers would say only that no dataset exists at the path. A TUM RGB-D folder without its
-    camera (a sequence as the benchmark publishes it) is refused with the file to write, before the frames load, and so
-    is one too long for the free memory (``worker_copies``: processes that each get a copy of its colour frames)."""
+    camera (a sequence as the benchmark publishes it) is refused with the file to write, before the frames load; so is
+    a camera file with skew or another lens model (as ``--intrinsics`` is), and a run too long for the free memory
+    (``worker_copies``: processes that each get a copy of its colour frames)."""
     path = Path(path)
     if path.is_file() and path.suffix.lower() != ".json":
         raise InvalidInputError(f"dataset {path} is a file: give the dataset's folder (an LLFF or NeX scene, a COLMAP "
@@ -637,6 +638,9 @@ def check_dataset_path(path: Path, options: DatasetOptions | None = None, worker
                                 "(fx fy cx cy width height, and OpenCV's k1 k2 p1 p2 k3 for a lens with distortion) "
                                 f"or give --data.intrinsics FILE{hint}")
     if is_tum_rgbd_dir(path):
+        camera = Path(options.intrinsics) if options is not None and options.intrinsics else path / "intrinsics.json"
+        if camera.is_file():  # the checks of --intrinsics: no skew, no other lens model
+            _refuse_other_distortion(camera)
         _check_tum_memory(path, options or DatasetOptions(), worker_copies)
 
 

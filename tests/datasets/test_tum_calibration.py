@@ -94,3 +94,25 @@ def test_the_memory_check_counts_each_worker_and_a_frame_too_large_for_any_strid
     monkeypatch.setattr(cli, "_free_memory_bytes", lambda: 900_000)
     assert main(["map-check", str(run / "map.npz"), str(run), "--data.stride", "12"]) == 1
     assert "not even one frame fits" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("extra, said", [({"skew": 0.4}, "skew 0.4: verf's pinhole has no skew"),
+                                         ({"k4": 0.01}, "k4 not read"),
+                                         ({"distortion_model": "equidistant"}, "distortion_model: 'equidistant' not read")])
+def test_a_tum_camera_with_skew_or_another_lens_is_refused_as_intrinsics_is(tmp_path, capsys, extra, said):
+    """The folder's intrinsics.json (or --data.intrinsics) gets the checks `verf check --intrinsics` makes, in every
+    command that reads the folder, before its frames load."""
+    run = tmp_path / "run"
+    assert main(["scene-export", "tiny", str(run), "--format", "tum-rgbd"]) == 0
+    capsys.readouterr()
+    camera = json.loads((run / "intrinsics.json").read_text())
+    (run / "intrinsics.json").write_text(json.dumps({**camera, **extra}))
+    assert main(["map-check", str(run / "map.npz"), str(run), "--max-views", "1"]) == 1
+    err = capsys.readouterr().err
+    assert said in err and str(run / "intrinsics.json") in err and "Traceback" not in err
+    other = tmp_path / "K.json"
+    other.write_text(json.dumps({**camera, **extra}))
+    (run / "intrinsics.json").write_text(json.dumps(camera))
+    assert main(["map-check", str(run / "map.npz"), str(run), "--max-views", "1", "--data.intrinsics", str(other)]) == 1
+    assert said in capsys.readouterr().err
+    assert main(["map-check", str(run / "map.npz"), str(run), "--max-views", "1"]) == 0  # the clean file is read
