@@ -76,18 +76,28 @@ def receiver(tmp_path):
 
 @pytest.fixture
 def tiny_run(monkeypatch):
-    """The tiny scene's drift run standing in for room-drift, so that a run takes seconds."""
+    """The tiny scene's drift run standing in for room-drift, so that a run takes seconds; frames listed in
+    ``made["drop"]`` lose their estimate."""
     from verf.monitoring import drift
 
     real = drift.make_drift_run
-    made = {}
+    made = {"drop": []}
 
     def tiny_instead(name, seed=0, n_frames=None, **kw):
-        made["run"] = real("tiny-drift", seed=seed, n_frames=n_frames)
-        return made["run"]
+        run = real("tiny-drift", seed=seed, n_frames=n_frames)
+        for i in made["drop"]:
+            run.world_from_est[i] = None
+        made["run"] = run
+        return run
 
     monkeypatch.setattr(drift, "make_drift_run", tiny_instead)
     return made
+
+
+def _exit_code_of(out: Path) -> int:
+    """What monitor's exit code must be, from the run's summary."""
+    s = json.loads((out / "summary.json").read_text())
+    return 2 if s["alert_raised"] else 3 if s["blind_spans"] else 0
 
 
 def test_viewer_addresses():
@@ -104,7 +114,7 @@ def test_monitor_streams_every_frame_live(tmp_path, receiver, tiny_run):
     out = tmp_path / "run"
     code = main(["monitor", str(out), "--scene", "room-drift", "--frames", "12", "--workers", "1",
                  "--rerun-connect", str(receiver.port)])
-    assert code in (0, 2, 3)
+    assert code == _exit_code_of(out)
     records = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
     assert len(records) == 12
     rec = receiver.read()
@@ -119,18 +129,33 @@ def test_monitor_streams_every_frame_live(tmp_path, receiver, tiny_run):
     assert [p.name for p in tmp_path.rglob("*.rrd")] == ["live.rrd"]  # the receiver's: no file was asked for
 
 
-def test_realtime_replay_is_live_with_the_photo(tmp_path, receiver, tiny_run):
+def test_realtime_replay_is_live_with_the_photo_and_the_file_keeps_the_render(tmp_path, receiver, tiny_run):
+    """Frames 0 and 6 have no estimate. Live: every frame in frame order, each with the alert and blind state
+    frames.jsonl ends with (a frame without an estimate is sent once the frames before it are decided), the photo and
+    no render. The --rerun file is written after the replay, with the render at each estimate."""
+    tiny_run["drop"] = [0, 6]
     out = tmp_path / "run"
+    rrd = tmp_path / "file.rrd"
     code = main(["monitor", str(out), "--scene", "room-drift", "--frames", "12", "--realtime", "--budget-ms", "5000",
-                 "--speed", "20", "--rerun-connect", f"127.0.0.1:{receiver.port}"])
-    assert code in (0, 2, 3)
+                 "--speed", "20", "--rerun", str(rrd), "--rerun-connect", f"127.0.0.1:{receiver.port}"])
+    assert code == _exit_code_of(out)
     records = [json.loads(line) for line in (out / "frames.jsonl").read_text().splitlines()]
-    rec = receiver.read()
-    frames, vals = column(rec["/state/decision"], "Scalars:scalars")
-    decided = [r["index"] for r in records if r["decision"] is not None]
-    assert decided and frames == decided
-    assert column(rec["/camera/photo"], "EncodedImage:blob")[0] == [r["index"] for r in records]
-    assert "/camera/render" not in rec or not column(rec["/camera/render"], "EncodedImage:blob")[0]
+    assert [r["status"] for r in records].count("no-estimate") == 2
+    assert (records[6]["alert"], records[6]["blind"]) == (records[5]["alert"], records[5]["blind"])  # the frame before
+    assert (records[0]["alert"], records[0]["blind"]) == (False, False)
+    live, file = receiver.read(), read_recording(rrd)
+    for rec in (live, file):
+        frames, vals = column(rec["/state/decision"], "Scalars:scalars")
+        assert frames == [r["index"] for r in records if r["decision"] is not None]
+        for state in ("alert", "blind"):
+            frames, vals = column(rec[f"/state/{state}"], "Scalars:scalars")
+            assert frames == list(range(12)) and [v[0] for v in vals] == [float(r[state]) for r in records]
+    assert column(live["/camera/photo"], "EncodedImage:blob")[0] == list(range(12))
+    assert "/camera/render" not in live or not column(live["/camera/render"], "EncodedImage:blob")[0]
+    with_estimate = [r["index"] for r in records if r["status"] != "no-estimate"]  # checked or skipped
+    assert column(file["/camera/render"], "EncodedImage:blob")[0] == with_estimate
+    frames, _ = column(live["/verdict"], "TextLog:text")
+    assert frames == list(range(12))  # sent in frame order
 
 
 def test_no_viewer_is_refused_before_the_run(tmp_path, tiny_run, capsys):
@@ -146,7 +171,7 @@ def test_no_viewer_is_refused_before_the_run(tmp_path, tiny_run, capsys):
     assert "--rerun-connect http://x:1/" in capsys.readouterr().err
 
 
-def test_a_viewer_that_goes_away_loses_the_live_view_not_the_run(tmp_path, receiver, tiny_run, monkeypatch, capsys):
+def test_a_viewer_that_goes_away_loses_the_live_view_not_the_run(tmp_path, receiver, tiny_run, monkeypatch, capfd):
     from verf.monitoring import rerun_log
 
     real_frame = rerun_log.RunLog.frame
@@ -154,23 +179,52 @@ def test_a_viewer_that_goes_away_loses_the_live_view_not_the_run(tmp_path, recei
 
     def frame_then_close_viewer(self, result, *a, **kw):
         real_frame(self, result, *a, **kw)
-        seen.append(result.index)
-        if len(seen) == 3:
-            receiver.stop()
+        if self.live is not None:
+            seen.append(result.index)
+            if len(seen) == 3:
+                receiver.stop()
 
     monkeypatch.setattr(rerun_log.RunLog, "frame", frame_then_close_viewer)
     out = tmp_path / "run"
     rrd = out / "run.rrd"
     code = main(["monitor", str(out), "--scene", "room-drift", "--frames", "12", "--workers", "1",
                  "--rerun", str(rrd), "--rerun-connect", str(receiver.port)])
-    assert code in (0, 2, 3)
+    assert code == _exit_code_of(out)
     assert seen == list(range(12))
     assert len((out / "frames.jsonl").read_text().splitlines()) == 12
     frames, _ = column(read_recording(rrd)["/state/alert"], "Scalars:scalars")
     assert frames == list(range(12))  # the file has every frame
-    err = capsys.readouterr().err
+    err = capfd.readouterr().err  # said by the live view's own process
     assert f"the live view at rerun+http://127.0.0.1:{receiver.port}/proxy was lost" in err
     assert "Traceback" not in err
+
+
+def test_a_viewer_that_stops_answering_cannot_hang_the_run(tmp_path, tiny_run, monkeypatch, capsys):
+    """Something on the port accepts the connection and never answers: the Rerun SDK would wait without end to flush
+    to it. The live view's process is stopped after LIVE_CLOSE_S, and the run ends with its folder and file."""
+    import threading
+
+    from verf.monitoring import rerun_log
+
+    monkeypatch.setattr(rerun_log, "LIVE_CLOSE_S", 2.0)
+    server = socket.socket()
+    server.bind(("127.0.0.1", 0))
+    server.listen(8)
+    held = []
+    threading.Thread(target=lambda: [held.append(server.accept()) for _ in range(8)], daemon=True).start()
+    out = tmp_path / "run"
+    t0 = time.monotonic()
+    try:
+        code = main(["monitor", str(out), "--scene", "room-drift", "--frames", "12", "--workers", "1",
+                     "--rerun", str(out / "run.rrd"), "--rerun-connect", str(server.getsockname()[1])])
+    finally:
+        server.close()
+    assert code == _exit_code_of(out)
+    assert time.monotonic() - t0 < 60
+    assert len((out / "frames.jsonl").read_text().splitlines()) == 12
+    assert column(read_recording(out / "run.rrd")["/state/alert"], "Scalars:scalars")[0] == list(range(12))
+    err = capsys.readouterr().err
+    assert "did not finish sending within 2 s (the viewer stopped answering) and was stopped" in err
 
 
 def test_a_node_streams_its_results_as_docs_usage_shows(receiver, tiny_scene):

@@ -27,3 +27,13 @@ def test_estimate_gaps(statuses, want):
     assert [g[2] for g in got] == pytest.approx([w[2] for w in want])
     assert s["longest_estimate_gap_s"] == pytest.approx(max((w[2] for w in want), default=0.0))
     assert s["frames_without_estimate"] == statuses.count("n")
+
+
+def test_a_run_without_any_estimate_is_one_whole_gap_and_an_empty_run_none():
+    for statuses in ("n", "nnn"):
+        s = run_summary(_run(["no-estimate"] * len(statuses)), epsilon=0.05)
+        assert [g["whole_run"] for g in s["estimate_gaps"]] == [True]
+    s = run_summary(_run(["checked", "no-estimate"]), epsilon=0.05)
+    assert [g["whole_run"] for g in s["estimate_gaps"]] == [False]
+    s = run_summary([], epsilon=0.05)
+    assert s["estimate_gaps"] == [] and s["longest_estimate_gap_s"] == 0.0

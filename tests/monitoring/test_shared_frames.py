@@ -4,6 +4,7 @@ process."""
 
 import gc
 import json
+import os
 import pickle
 from pathlib import Path
 
@@ -25,6 +26,17 @@ def _frames(n=20, dtype=np.float32):
     return [rng.random((60, 80, 3), dtype=np.float32) for _ in range(n)]
 
 
+@pytest.fixture(autouse=True)
+def own_temp_folder(tmp_path, monkeypatch):
+    """The shared files go to this test's folder, so that other runs on the machine cannot disturb the counts."""
+    import tempfile
+
+    folder = tmp_path / "tmp"
+    folder.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(folder))
+    return folder
+
+
 @pytest.mark.parametrize("dtype", [np.float32, np.uint8])
 def test_pickled_frames_are_a_file_the_workers_map(dtype):
     frames = _frames(dtype=dtype)
@@ -43,23 +55,55 @@ def test_pickled_frames_are_a_file_the_workers_map(dtype):
         assert np.array_equal(worker.load(i), images.load(i))
     del images, worker
     gc.collect()
-    import os
-
     assert not os.path.exists(path)  # removed with the object that wrote it
 
 
 def test_a_file_that_cannot_be_written_falls_back_to_copies(monkeypatch, capsys):
+    import shutil
     import tempfile
 
     def full_disk(*a, **k):
         raise OSError(28, "No space left on device")
 
-    monkeypatch.setattr(tempfile, "mkstemp", full_disk)
     frames = _frames(5)
-    images = ArrayImages(frames)
-    worker = pickle.loads(pickle.dumps(images))
+    monkeypatch.setattr(tempfile, "mkstemp", full_disk)
+    worker = pickle.loads(pickle.dumps(ArrayImages(frames)))
     assert "could not be written for the worker processes to share" in capsys.readouterr().err
     np.testing.assert_array_equal(worker.load(3), frames[3])
+    monkeypatch.undo()
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: shutil._ntuple_diskusage(10**9, 10**9 - 1000, 1000))
+    worker = pickle.loads(pickle.dumps(ArrayImages(frames)))  # not tried: too little room for 5 frames
+    err = capsys.readouterr().err
+    assert "could not be written for the worker processes to share" in err and "GB free in" in err
+    np.testing.assert_array_equal(worker.load(4), frames[4])
+
+
+def test_mixed_and_empty_frames_and_a_worker_pickled_again(own_temp_folder):
+    frames = [np.zeros((3, 5, 3), np.uint8), np.ones((7, 9, 3), np.float32), np.zeros((0, 4, 3), np.float32),
+              np.full((2, 2, 3), 0.5, np.float32)]
+    images = ArrayImages(frames)
+    worker = pickle.loads(pickle.dumps(images))
+    assert all(im.flags.aligned for im in worker.images)  # float32 after 45 bytes of uint8: padded
+    for i in range(len(frames)):
+        np.testing.assert_array_equal(worker.load(i), images.load(i))
+    again = pickle.loads(pickle.dumps(worker))  # the same file, not a second one
+    np.testing.assert_array_equal(again.load(3), frames[3])
+    assert len(list(own_temp_folder.glob("verf-frames-*"))) == 1
+    parent = ArrayImages([np.zeros((0, 4, 3), np.float32)])  # the file lives as long as the object that wrote it
+    assert pickle.loads(pickle.dumps(parent)).load(0).shape == (0, 4, 3)
+
+
+def test_a_file_left_by_a_killed_run_is_removed_by_the_next(own_temp_folder):
+    import subprocess
+    import sys
+
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
+    orphan = own_temp_folder / f"verf-frames-{int(dead.stdout)}-abc.bin"
+    orphan.write_bytes(b"x" * 100)
+    mine = own_temp_folder / f"verf-frames-{os.getpid()}-def.bin"  # this process is alive: kept
+    mine.write_bytes(b"x")
+    pickle.dumps(ArrayImages(_frames(2)))
+    assert not orphan.exists() and mine.exists()
 
 
 def test_two_workers_decide_as_one(tmp_path, monkeypatch):
@@ -73,7 +117,6 @@ def test_two_workers_decide_as_one(tmp_path, monkeypatch):
         return real_write(images)
 
     monkeypatch.setattr(recorded, "_write_frames", counted)
-    before = set(Path(tempfile.gettempdir()).glob("verf-frames-*"))
     room = build_scene("room")
     tum = export_tum_rgbd(room, tmp_path / "tum", n_frames=8, seed=0)
     gt = read_tum(tum / "groundtruth.txt")
@@ -95,4 +138,4 @@ def test_two_workers_decide_as_one(tmp_path, monkeypatch):
     assert runs[1][2]["decision"] != "accept" and runs[1][0]["decision"] == "accept"
     assert written == [8]  # the two-worker run wrote its 8 frames once; the one-process run, never
     gc.collect()
-    assert set(Path(tempfile.gettempdir()).glob("verf-frames-*")) == before  # and removed them
+    assert not list(Path(tempfile.gettempdir()).glob("verf-frames-*"))  # and removed them

@@ -139,7 +139,7 @@ def monitor(
         n: The alert window, in verified frames.
         m: Clear the alert after m consecutive accepted frames.
         blind_after: Raise the blind state after this many consecutive cannot-verify frames.
-        max_estimate_gap: Exit 3 (not fully monitored) when the estimator gave no pose for longer than this many seconds at a stretch (from the estimate before a gap of frames without one to the estimate after it). Default: off; every gap is reported (summary.json estimate_gaps, report.md) but the estimator's own silence does not change the exit code, since a robot's localisation knows when it has no pose.
+        max_estimate_gap: Exit 3 (not fully monitored) when the estimator gave no pose for longer than this many seconds at a stretch (from the estimate before a gap of frames without one to the estimate after it), or gave none at all. Default: off; every gap is reported (summary.json estimate_gaps, report.md) but the estimator's own silence does not change the exit code, since a robot's localisation knows when it has no pose.
         flow: Dense optical flow backend of every monitor.
         workers: Parallel processes for the frames (0: every core); not with --realtime, which checks one frame at a time.
         realtime: Replay the run at its recorded rate through the real-time monitor: frames the checks cannot keep up with are skipped and reported.
@@ -151,7 +151,7 @@ def monitor(
         seed: With --scene: seed of the drift and the sensor noise.
         overwrite: Replace an existing run folder (only one that holds an earlier verf run).
         rerun: Also write a Rerun recording (.rrd, e.g. OUT/run.rrd) of the run: per frame the photo, the render at the estimate, the consistent matches and the verdict; over time the confidences, alerts and blind spans; in 3D the estimate, VERF-PnP's corrected pose and the truth beside the map as a point cloud. Open it with `rerun FILE.rrd`.
-        rerun_connect: Also stream that recording live, frame by frame as each is decided, to a Rerun viewer that is already running: its port (9876 is where `rerun` on this machine listens), HOST:PORT, or rerun+http://HOST:PORT/proxy. From a robot: `rerun --serve-grpc` on it (or `rerun` on your laptop) and give that address; refused before the run when nothing listens there. A viewer closed during the run loses the live view, not the run or the --rerun file. With --realtime the live view shows the photo, not the render at the estimate, which would take time from the checks.
+        rerun_connect: Also stream that recording live, frame by frame as each is decided, to a Rerun viewer that is already running: its port (9876 is where `rerun` on this machine listens), HOST:PORT, or rerun+http://HOST:PORT/proxy. From a robot: `rerun --serve-grpc` on it (or `rerun` on your laptop) and give that address; refused before the run when nothing listens there. The stream is sent from a process of its own: a viewer that is closed or stops answering during the run loses the live view (5 s after the run at most), not the run or the --rerun file. With --realtime the live view shows the photo, not the render at the estimate, which would take time from the checks; the --rerun file is written after the replay, with it.
     """
     from verf.cli import _check_run_size, _command_line
     from verf.monitoring.alerts import AlertConfig
@@ -263,7 +263,8 @@ def monitor(
         print("BLIND (cannot verify) spans (frames): " + ", ".join(f"{a['first_frame']}-{a['last_frame']}"
                                                               for a in summary["blind_spans"]))
     gaps = summary["estimate_gaps"]
-    silent = max_estimate_gap is not None and summary["longest_estimate_gap_s"] > max_estimate_gap
+    silent = max_estimate_gap is not None and (summary["longest_estimate_gap_s"] > max_estimate_gap
+                                               or any(g["whole_run"] for g in gaps))
     if gaps:
         g = max(gaps, key=lambda x: x["silent_s"])
         print(("NO ESTIMATE" if silent else "no estimate") + f" in {len(gaps)} stretch{'es' if len(gaps) > 1 else ''} "

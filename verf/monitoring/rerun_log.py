@@ -17,7 +17,8 @@ What it holds, with the timelines ``frame`` (the frame's index) and ``time`` (se
 rerun-sdk is imported only here, and only when a recording is asked for. Nothing is spawned or served. The
 stream goes to a file, which works headless, and/or live to a Rerun viewer that is already listening (``rerun`` on
 this machine listens on port 9876; ``rerun --serve-grpc`` on another, then ``rerun --connect`` to it): see
-:func:`viewer_url`. A viewer that goes away during a run loses the live view, not the run or its file.
+:func:`viewer_url`. The live stream is sent from a process of its own, so a viewer that goes away or stops
+answering during a run loses the live view, not the run or its file.
 """
 
 from __future__ import annotations
@@ -48,6 +49,12 @@ VIEWER_SCHEMES = ("rerun", "rerun+http", "rerun+https")
 """The schemes of a Rerun viewer's gRPC address (as ``rerun --connect`` takes them)."""
 VIEWER_PROBE_S = 3.0
 """Seconds to wait for a viewer's port to answer before the run starts."""
+MAX_SPANS_LISTED = 20
+"""The run's summary document lists at most this many spans of each kind (summary.json holds them all)."""
+LIVE_QUEUE = 512
+"""Log calls that may wait for the live view's process (a frame is about 20); more are dropped, not waited for."""
+LIVE_CLOSE_S = 5.0
+"""Seconds the live view's process has, once the run ends, to send what it still holds."""
 
 
 def require_rerun():
@@ -225,60 +232,155 @@ def map_cloud(scene_map, intrinsics, poses: Sequence[np.ndarray], max_points: in
 # --------------------------------------------------------------------------------------------------
 
 
+def _blueprint(rr):
+    """The viewer's layout: the 3-D view, the photo and the render, the time series and the verdicts."""
+    try:
+        import rerun.blueprint as rrb
+
+        return rrb.Blueprint(rrb.Horizontal(
+            rrb.Spatial3DView(origin="world", name="3D: estimate, corrected, truth, map"),
+            rrb.Vertical(rrb.Spatial2DView(origin="camera/photo", name="photo + matches"),
+                         rrb.Spatial2DView(origin="camera/render", name="render at the estimate")),
+            rrb.Vertical(rrb.TimeSeriesView(origin="confidence", name="confidence"),
+                         rrb.TimeSeriesView(origin="state", name="decision, alert, blind"),
+                         rrb.TimeSeriesView(origin="error", name="error / epsilon"),
+                         rrb.TextLogView(origin="/", name="verdicts and events")),
+        ), collapse_panels=False)
+    except Exception:  # noqa: BLE001 - a blueprint is a convenience; the data is the recording
+        return None
+
+
+def _stream(rr, recording_id: str):
+    rec = rr.RecordingStream("verf", recording_id=recording_id)
+    rec.set_log_time_enabled(False)  # only the frame and time timelines
+    return rec
+
+
+def _relay_main(url: str, recording_id: str, name: str, calls) -> None:
+    """The live view's process: log calls from the queue to a gRPC stream to the viewer at ``url``, until 'close'."""
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the process group: the run, not this, handles it
+    rr = require_rerun()
+    rec = _stream(rr, recording_id)
+    rec.set_sinks(rr.GrpcSink(url), default_blueprint=_blueprint(rr))
+    rec.send_recording_name(name)
+    while True:
+        call = calls.get()
+        if call[0] == "close":
+            break
+        if call[0] == "log":
+            rec.log(call[1], call[2], static=call[3])
+        else:
+            rec.set_time(call[1], **call[2])
+    try:
+        rec.flush()
+    except RuntimeError as e:  # the viewer closed or the network dropped
+        print(f"warning: the live view at {url} was lost ({e}); the run and its files are not affected",
+              file=sys.stderr, flush=True)
+    rec.disconnect()
+
+
+class _LiveRelay:
+    """The live view, sent from its own process. The Rerun SDK waits without end to flush to a viewer that accepts
+    the connection and then stops answering (a stalled network, another service on the port), even when the stream
+    is dropped; here that can stall only this process, which :meth:`close` stops after LIVE_CLOSE_S. The run hands
+    it log calls and never waits for it: when LIVE_QUEUE calls are waiting, the newest are dropped."""
+
+    def __init__(self, url: str, recording_id: str, name: str):
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self.url = url
+        self.calls = ctx.Queue(maxsize=LIVE_QUEUE)
+        self.dropped = 0
+        self.proc = ctx.Process(target=_relay_main, args=(url, recording_id, name, self.calls), daemon=True,
+                                name="verf-rerun-live")
+        self.proc.start()
+
+    def send(self, *call) -> None:
+        import queue
+
+        try:
+            self.calls.put_nowait(call)
+        except queue.Full:
+            self.dropped += 1
+
+    def close(self) -> list[str]:
+        """Stop the relay (at most LIVE_CLOSE_S for what it still has to send); -> warnings for the user."""
+        import queue
+
+        out = []
+        try:
+            self.calls.put(("close",), timeout=1.0)
+        except queue.Full:
+            pass
+        self.proc.join(LIVE_CLOSE_S)
+        if self.proc.is_alive():
+            self.proc.terminate()
+            self.proc.join(2.0)
+            if self.proc.is_alive():
+                self.proc.kill()
+                self.proc.join()
+            out.append(f"the live view at {self.url} did not finish sending within {LIVE_CLOSE_S:g} s (the viewer "
+                       "stopped answering) and was stopped; the run and its files are not affected")
+        if self.dropped:
+            out.append(f"the live view fell behind and dropped {self.dropped} of its log calls")
+        self.calls.close()
+        self.calls.cancel_join_thread()
+        return out
+
+
 class RerunLog:
-    """A recording stream saved to ``path`` and/or streamed live to the viewer at ``live`` (a :func:`viewer_url`);
-    log frames in order with :meth:`frame`, then :meth:`close`."""
+    """A recording saved to ``path`` and/or streamed live to the viewer at ``live`` (a :func:`viewer_url`, from a
+    process of its own: :class:`_LiveRelay`); log frames in order with :meth:`frame`, then :meth:`close`."""
 
     def __init__(self, path, intrinsics, epsilon: float, name: str = "verf", methods: Sequence[str] = (),
-                 jpeg_quality: int | None = JPEG_QUALITY, live: str | None = None):
+                 jpeg_quality: int | None = JPEG_QUALITY, live: str | None = None, t0: float | None = None):
         rr = require_rerun()
         if path is None and live is None:
             raise InvalidInputError("a Rerun recording needs a file, a live viewer, or both")
         self.jpeg_quality = jpeg_quality
         self.rr = rr
         self.path = None if path is None else Path(path)
-        if self.path is not None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
         self.live = live
         self.intrinsics = intrinsics
         self.epsilon = float(epsilon)
         self.methods = tuple(methods)
-        self.rec = rr.RecordingStream("verf", recording_id=uuid.uuid4())  # two files never merge in a viewer
-        sinks = ([rr.FileSink(str(self.path))] if self.path is not None else []) + \
-            ([rr.GrpcSink(live)] if live is not None else [])
-        self.rec.set_sinks(*sinks, default_blueprint=self._blueprint())
-        self.rec.set_log_time_enabled(False)  # only the frame and time timelines
-        self.rec.send_recording_name(name)
-        self.t0: float | None = None
+        recording_id = str(uuid.uuid4())  # two recordings never merge in a viewer
+        self.rec = None
+        if self.path is not None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self.rec = _stream(rr, recording_id)
+            self.rec.save(str(self.path), default_blueprint=_blueprint(rr))
+            self.rec.send_recording_name(name)
+        self._relay = None if live is None else _LiveRelay(live, recording_id, name)
+        self.t0: float | None = t0
+        """The zero of the ``time`` timeline (the run's first frame); None: the first frame logged."""
         self.closed = False
         about = [f"# verf: {name}", "", f"epsilon {self.epsilon:g}; monitors: {', '.join(self.methods) or '-'}",
                  "", "Poses are world_from_cam in the OpenCV camera frame (x right, y down, z forward)."]
         self.log("run/about", rr.TextDocument("\n".join(about), media_type=rr.MediaType.MARKDOWN), static=True)
 
-    def _blueprint(self):
-        try:
-            import rerun.blueprint as rrb
-
-            return rrb.Blueprint(rrb.Horizontal(
-                rrb.Spatial3DView(origin="world", name="3D: estimate, corrected, truth, map"),
-                rrb.Vertical(rrb.Spatial2DView(origin="camera/photo", name="photo + matches"),
-                             rrb.Spatial2DView(origin="camera/render", name="render at the estimate")),
-                rrb.Vertical(rrb.TimeSeriesView(origin="confidence", name="confidence"),
-                             rrb.TimeSeriesView(origin="state", name="decision, alert, blind"),
-                             rrb.TimeSeriesView(origin="error", name="error / epsilon"),
-                             rrb.TextLogView(origin="/", name="verdicts and events")),
-            ), collapse_panels=False)
-        except Exception:  # noqa: BLE001 - a blueprint is a convenience; the data is the recording
-            return None
-
     def log(self, path: str, what, static: bool = False) -> None:
-        self.rec.log(path, what, static=static)
+        if self.rec is not None:
+            self.rec.log(path, what, static=static)
+        if self._relay is not None:
+            self._relay.send("log", path, what, static)
+
+    def _set_time(self, timeline: str, **value) -> None:
+        if self.rec is not None:
+            self.rec.set_time(timeline, **value)
+        if self._relay is not None:
+            self._relay.send("time", timeline, value)
 
     # static ------------------------------------------------------------------------------------------
-    def map_points(self, scene_map, poses: Sequence[np.ndarray]) -> str:
-        """Log the map's point cloud at world/map; -> how it was made (or why there is none)."""
+    def map_points(self, scene_map, poses: Sequence[np.ndarray], cloud=None) -> str:
+        """Log the map's point cloud at world/map (``cloud``: map_cloud's answer, made already); -> how it was made
+        (or why there is none)."""
         rr = self.rr
-        cloud = map_cloud(scene_map, self.intrinsics, [p for p in poses if p is not None])
+        if cloud is None:
+            cloud = map_cloud(scene_map, self.intrinsics, [p for p in poses if p is not None])
         if cloud is None:
             how = f"no point cloud: the map ({type(scene_map).__name__}) has neither Gaussians nor render_depth"
         else:
@@ -301,8 +403,8 @@ class RerunLog:
     def _time(self, index: int, timestamp: float) -> None:
         if self.t0 is None:
             self.t0 = float(timestamp)
-        self.rec.set_time("frame", sequence=int(index))
-        self.rec.set_time("time", duration=float(timestamp) - self.t0)
+        self._set_time("frame", sequence=int(index))
+        self._set_time("time", duration=float(timestamp) - self.t0)
 
     def camera(self, entity: str, world_from_cam, colour) -> None:
         """Transform3D (world_from_cam) at ``entity`` and its frustum (Pinhole, RDF) at ``entity/cam``; cleared when
@@ -401,44 +503,52 @@ class RerunLog:
         for key, title in (("alert_spans", "Alert spans"), ("blind_spans", "Blind spans"),
                            ("estimate_gaps", "Frames without an estimate")):
             spans = summary.get(key) or []
-            lines.append(f"{title} (frames): " + (", ".join(f"{a['first_frame']}-{a['last_frame']}" for a in spans)
-                                                  if spans else "none"))
+            listed = ", ".join(f"{a['first_frame']}-{a['last_frame']}" for a in spans[:MAX_SPANS_LISTED])
+            more = f", and {len(spans) - MAX_SPANS_LISTED} more (summary.json)" if len(spans) > MAX_SPANS_LISTED else ""
+            lines.append(f"{title} (frames): " + (listed + more if spans else "none"))
         self.log("run/summary", self.rr.TextDocument("\n".join(lines), media_type=self.rr.MediaType.MARKDOWN),
                  static=True)
 
     def close(self) -> None:
-        """Flush and close the file (its footer written): the recording is then complete. A live viewer that went
-        away during the run is said on stderr; the run and the file are not affected."""
+        """Flush and close the file (its footer written): the recording is then complete. A live view that was lost
+        or stopped answering is said on stderr; the run and the file are not affected."""
         if self.closed:
             return
         self.closed = True
         try:
-            self.rec.flush()
-        except RuntimeError as e:  # the gRPC sink's: the viewer closed or the network dropped
-            if self.live is None:
-                raise
-            print(f"warning: the live view at {self.live} was lost ({e})"
-                  + ("; the recording file is complete" if self.path is not None else ""), file=sys.stderr)
-        self.rec.disconnect()
+            if self.rec is not None:
+                self.rec.flush()
+                self.rec.disconnect()
+        finally:
+            if self._relay is not None:
+                for warning in self._relay.close():
+                    print(f"warning: {warning}", file=sys.stderr)
+
+
+def cloud_poses(run) -> Sequence:
+    """The poses a run's map cloud is drawn from: the truth where the run has it, else the estimate."""
+    truth = run.world_from_gt
+    return truth if truth is not None and any(T is not None for T in truth) else run.world_from_est
 
 
 class RunLog(RerunLog):
     """A recording of a recorded run: the map cloud and the paths first, then frames in order."""
 
-    def __init__(self, path, run, scene_map, methods: Sequence[str] = (), live: str | None = None):
-        super().__init__(path, run.intrinsics, run.epsilon, name=run.name or "run", methods=methods, live=live)
+    def __init__(self, path, run, scene_map, methods: Sequence[str] = (), live: str | None = None, cloud=None):
+        super().__init__(path, run.intrinsics, run.epsilon, name=run.name or "run", methods=methods, live=live,
+                         t0=float(run.timestamps[0]) if len(run) else None)
         self.run = run
         self.scene_map = scene_map
         self.true_error = run.true_errors()[0]
+        self.map_points(scene_map, cloud_poses(run), cloud=cloud)
         truth = run.world_from_gt
-        self.map_points(scene_map, truth if truth is not None and any(T is not None for T in truth)
-                        else run.world_from_est)
         self.paths({"estimate": run.world_from_est, **({"truth": truth} if truth is not None else {})})
 
-    def photo_view(self, i: int) -> FrameView:
-        """The photo of frame i alone (what a live view of a real-time replay shows; an unreadable one: none)."""
+    def photo_view(self, i: int, image=None) -> FrameView:
+        """The photo of frame i alone (``image``: already loaded), as a frame without an estimate and the live view of
+        a real-time replay show it; an unreadable photo: none."""
         try:
-            return FrameView(photo=_u8(self.run.images.load(i)))
+            return FrameView(photo=_u8(self.run.images.load(i) if image is None else image))
         except InvalidInputError:
             return FrameView()
 
@@ -455,7 +565,7 @@ class RunLog(RerunLog):
         i = result.index
         gt = self.run.world_from_gt[i] if self.run.world_from_gt is not None else None
         if view is None and result.status == "no-estimate":  # nothing was checked, but the photo is there
-            view = FrameView(photo=_u8(self.run.images.load(i)))
+            view = self.photo_view(i)
         if result.true_error_over_epsilon is None and np.isfinite(self.true_error[i]):
             from dataclasses import replace  # the run's runner fills the truth in later: show it now
 
@@ -467,11 +577,11 @@ class RunLog(RerunLog):
 
 
 @contextmanager
-def open_run_log(path, run, scene_map, methods: Sequence[str], out=None, tmp=None,
-                 live: str | None = None) -> Iterator[RunLog]:
-    """A RunLog at ``path`` (None: none) and/or live to the viewer at ``live``, closed on leaving. With ``out`` and
-    ``tmp`` (a run folder being written in a temporary folder, ``verf.evaluation.report.run_folder``): a path inside
-    ``out`` is written at its place in ``tmp``."""
+def open_run_logs(path, run, scene_map, methods: Sequence[str], out=None, tmp=None,
+                  live: str | None = None) -> Iterator[tuple[RunLog | None, RunLog | None]]:
+    """(a RunLog to the file ``path``, a RunLog live to the viewer ``live``), either None when not asked for, closed on
+    leaving; the map's point cloud is made once for both. With ``out`` and ``tmp`` (a run folder being written in a
+    temporary folder, ``verf.evaluation.report.run_folder``): a path inside ``out`` is written at its place in ``tmp``."""
     target = None if path is None else Path(path)
     if target is not None and out is not None and tmp is not None:
         p, o = target.resolve(), Path(out).resolve()
@@ -481,11 +591,19 @@ def open_run_log(path, run, scene_map, methods: Sequence[str], out=None, tmp=Non
             target = Path(tmp) / p.relative_to(o)
     if target is not None and target.is_dir():
         raise InvalidInputError(f"--rerun {path} is a folder; give a file name ending in .rrd")
-    log = RunLog(target, run, scene_map, methods, live=live)
+    cloud = map_cloud(scene_map, run.intrinsics, [p for p in cloud_poses(run) if p is not None])
+    file_log = live_log = None
     try:
-        yield log
+        file_log = None if target is None else RunLog(target, run, scene_map, methods, cloud=cloud)
+        live_log = None if live is None else RunLog(None, run, scene_map, methods, live=live, cloud=cloud)
+        yield file_log, live_log
     finally:
-        log.close()
+        try:
+            if file_log is not None:
+                file_log.close()
+        finally:
+            if live_log is not None:
+                live_log.close()
 
 
 def log_check(path, image, world_from_est, intrinsics, epsilon: float, scene_map, verdicts: Mapping,

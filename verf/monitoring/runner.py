@@ -197,8 +197,9 @@ def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float,
                     speed: float = 1.0, progress: bool = True, on_frame=None) -> tuple[list[FrameResult], dict]:
     """Feed the run at its time stamps (times ``1/speed``) to a RealtimeMonitor; -> results and stats.
 
-    ``on_frame(result)``, when given, is called on each frame as it is decided (checked, skipped or without an
-    estimate), in the order the decisions come, before the truth is filled in."""
+    ``on_frame(result, image)``, when given, is called on each frame in frame order as it is decided, before the truth
+    is filled in: a checked or skipped frame with the photo it was given (None for a frame without an estimate, sent
+    once every frame before it is decided, so that its alert and blind state are final)."""
     mon = TrajectoryMonitor(_resolve_map(run.map_spec), run.intrinsics, run.epsilon, config)
     rt = RealtimeMonitor(mon, budget_s, max_queue)
     out: list[FrameResult] = []
@@ -208,6 +209,14 @@ def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float,
     t_start = time.perf_counter()
     t0 = float(run.timestamps[0])
     seq_to_frame: list[int] = []
+    photos: dict[int, np.ndarray] = {}  # with on_frame: the photos of the frames still being checked
+    waiting: deque = deque()  # with on_frame: (frame without an estimate, frames submitted before it)
+
+    def emit_waiting() -> None:
+        while waiting and waiting[0][1] <= len(out):
+            r = waiting.popleft()[0]
+            _carry_state(r, out)
+            on_frame(r, None)
 
     def decided(results: list[FrameResult]) -> None:
         for r in results:  # the realtime monitor numbered its own submissions: map back to frame indices
@@ -218,7 +227,8 @@ def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float,
                     record["reason"] = unusable[r.index]
             out.append(r)
             if on_frame is not None:
-                on_frame(r)
+                on_frame(r, photos.pop(r.index, None))
+                emit_waiting()
         bar.update(len(results))
 
     for i in range(len(run)):
@@ -230,15 +240,17 @@ def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float,
         if T is None:
             missing[i] = FrameResult(index=i, timestamp=float(run.timestamps[i]), status="no-estimate",
                                      reason=run.missing_reason[i] if run.missing_reason else "no estimate")
-            if on_frame is not None:  # the state so far (the frames still being checked are not in it yet)
-                _carry_state(missing[i], out)
-                on_frame(missing[i])
+            if on_frame is not None:
+                waiting.append((missing[i], len(seq_to_frame)))
+                emit_waiting()
             continue
         try:
             image = run.images.load(i)
             if image.shape[:2] != run.intrinsics.shape:
                 raise InvalidImageError(f"it is {image.shape[1]}x{image.shape[0]}, the camera "
                                         f"{run.intrinsics.width}x{run.intrinsics.height}")
+            if on_frame is not None:
+                photos[i] = image
         except InvalidImageError as e:  # this frame, not the replay, fails: checked as a dead camera's blank frame,
             # which the sensor gate refuses (cannot verify, counted by the blind state), and said so below
             unusable[i] = f"cannot verify: the frame cannot be used ({frame_name(run.images, i)}: {e})"
@@ -247,9 +259,11 @@ def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float,
         seq_to_frame.append(i)
         decided(rt.results())
     decided(rt.close())
+    if on_frame is not None:
+        emit_waiting()
     bar.update(len(run) - bar.n)
     bar.close()
-    for r in missing.values():  # no estimate: the state is that of the frame before
+    for r in missing.values():  # no estimate: the state is that of the checked frame before
         _carry_state(r, out)
     out.extend(missing.values())
     out.sort(key=lambda r: r.index)
@@ -260,11 +274,11 @@ def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float,
 
 
 def _carry_state(result: FrameResult, decided: list[FrameResult]) -> None:
-    """A frame without an estimate keeps the alert and blind state of the decided frame before it."""
-    prev = [x for x in decided if x.index < result.index and x.status != "no-estimate"]
+    """A frame without an estimate keeps the alert and blind state of the last decided frame before it (``decided``:
+    the checked and skipped frames, in frame order)."""
+    prev = [x for x in decided if x.index < result.index]
     if prev:
-        last = max(prev, key=lambda x: x.index)
-        result.alert, result.blind = last.alert, last.blind
+        result.alert, result.blind = prev[-1].alert, prev[-1].blind
 
 
 def add_truth(run: RecordedRun, results: list[FrameResult]) -> None:
@@ -286,8 +300,8 @@ def monitor_to_folder(run: RecordedRun, config: MonitoringConfig, out, workers: 
 
     ``rerun``: also write a Rerun recording of the run to this .rrd path (verf.monitoring.rerun_log; a path inside
     ``out`` is written with the folder). ``rerun_live``: also stream it, frame by frame as each is decided, to the
-    Rerun viewer at this address (``rerun_log.viewer_url``). In real time (``realtime_budget_s``), a file alone is
-    written after the replay, with the render at each estimate; a live view is logged during it, without that render
+    Rerun viewer at this address (``rerun_log.viewer_url``). In real time (``realtime_budget_s``) the file is written
+    after the replay, with the render at each estimate, and the live view is sent during it without that render
     (drawing it would take time from the checks being timed). -> the summary (also in summary.json), with 'score'
     and 'bar' when the run has ground truth.
     """
@@ -301,16 +315,19 @@ def monitor_to_folder(run: RecordedRun, config: MonitoringConfig, out, workers: 
 
     t0 = time.perf_counter()
     rt_stats = None
-    with run_folder(out, overwrite=overwrite) as tmp, _rerun_log(rerun, rerun_live, run, config, out, tmp) as log:
+    with run_folder(out, overwrite=overwrite) as tmp, _rerun_logs(rerun, rerun_live, run, config, out, tmp) as (
+            file_log, live_log):
+        logs = [g for g in (file_log, live_log) if g is not None]
         if realtime_budget_s is not None:
-            live = None if log is None or rerun_live is None else (lambda r: log.frame(r, log.photo_view(r.index)))
+            live = None if live_log is None else (lambda r, image: live_log.frame(r, live_log.photo_view(r.index, image)))
             results, rt_stats = replay_realtime(run, config, realtime_budget_s, max_queue, speed, progress,
                                                 on_frame=live)
-            if log is not None and live is None:  # after the replay, so as not to slow it: photo and render
+            if file_log is not None:  # after the replay, so as not to slow it: photo and render, no matches
                 for r in results:
-                    log.frame(r, log.view_without_matches(r.index))
+                    file_log.frame(r, file_log.view_without_matches(r.index))
         else:
-            results = monitor_run(run, config, workers, progress, on_frame=None if log is None else log.frame)
+            on_frame = None if not logs else (lambda r, view: [g.frame(r, view) for g in logs])
+            results = monitor_run(run, config, workers, progress, on_frame=on_frame)
         summary = run_summary(results, run.epsilon, run.events)
         cfg = asdict(config)
         cfg.pop("fuse", None)
@@ -330,19 +347,19 @@ def monitor_to_folder(run: RecordedRun, config: MonitoringConfig, out, workers: 
                           f"verf monitor: {run.name} ({len(results)} frames, epsilon {run.epsilon:g} {run.units})".strip(),
                           run.events)
         (tmp / "report.md").write_text(rep.report_markdown(summary, score, bar, command, summary["machine"]))
-        if log is not None:
-            log.finish(summary)
+        for g in logs:
+            g.finish(summary)
     summary["results"] = results
     return summary
 
 
-def _rerun_log(path, live: str | None, run: RecordedRun, config: MonitoringConfig, out, tmp):
-    """A context: the run's RunLog to the file ``path`` and/or the viewer ``live`` (closed on leaving), or None when
-    both are None."""
+def _rerun_logs(path, live: str | None, run: RecordedRun, config: MonitoringConfig, out, tmp):
+    """A context: (the run's RunLog to the file ``path``, its RunLog live to the viewer ``live``), each None when not
+    asked for (rerun_log.open_run_logs), closed on leaving."""
     from contextlib import nullcontext
 
     if path is None and live is None:
-        return nullcontext(None)
-    from verf.monitoring.rerun_log import open_run_log
+        return nullcontext((None, None))
+    from verf.monitoring.rerun_log import open_run_logs
 
-    return open_run_log(path, run, _resolve_map(run.map_spec), config.methods, out, tmp, live=live)
+    return open_run_logs(path, run, _resolve_map(run.map_spec), config.methods, out, tmp, live=live)

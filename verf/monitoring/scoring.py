@@ -3,7 +3,7 @@
 Without ground truth: frames checked / skipped / without estimate, alert and blind spans, time to
 first alert, and the **estimate gaps**: maximal runs of frames without an estimate, each with the seconds the
 estimator was silent (from the frame with an estimate before the gap to the one after it; the run's first or last
-frame where the gap starts or ends the run). With ground truth (the true position error e at every frame, epsilon):
+frame where the gap starts or ends the run; ``whole_run`` when no frame had an estimate). With ground truth (the true position error e at every frame, epsilon):
 
 - a **bad span** is a maximal run of frames with e >= epsilon. Its **detection delay** is the number
   of frames from its first frame to the first frame with the alert up (0 when the alert is up at the
@@ -61,6 +61,7 @@ def run_summary(results: Sequence[FrameResult], epsilon: float, events: dict | N
     for g in gaps:  # how long the estimator was silent: from the estimate before the gap to the one after it
         a, b = g["first_frame"], g["last_frame"] + 1
         g["silent_s"] = float(t[min(b, n - 1)] - t[max(a - 1, 0)])
+        g["whole_run"] = a == 0 and b == n  # the estimator never gave a pose
     first_alert = alert_spans[0] if alert_spans else None
     decisions = {d: sum(r.decision == d for r in results) for d in ("accept", "reject", "cannot-verify")}
     lat = [r.latency_s for r in results if r.status == "checked" and r.latency_s is not None]
