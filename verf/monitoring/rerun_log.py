@@ -266,7 +266,10 @@ def _relay_main(url: str, recording_id: str, name: str, calls) -> None:
     rec.set_sinks(rr.GrpcSink(url), default_blueprint=_blueprint(rr))
     rec.send_recording_name(name)
     while True:
-        call = calls.get()
+        try:
+            call = calls.get()
+        except (EOFError, OSError):  # the run's process is gone (killed): send what there is and end
+            break
         if call[0] == "close":
             break
         if call[0] == "log":
