@@ -39,6 +39,7 @@ def check(
     disparity: DisparityConfig = DisparityConfig(),
     json_output: Annotated[bool, tyro.conf.arg(name="json")] = False,
     rerun: Path | None = None,
+    rerun_connect: str | None = None,
 ) -> int:
     """Check one pose estimate: is the camera that took IMAGE within EPSILON of POSE?
 
@@ -59,6 +60,7 @@ def check(
         disparity: Disparity Check.
         json_output: Print the verdicts as JSON instead of text.
         rerun: Also write a Rerun recording (.rrd) of the check: the photo, the render at the estimate, the consistent matches, the verdicts, and the estimate and VERF-PnP's corrected pose beside the map as a point cloud. Open it with `rerun FILE.rrd`.
+        rerun_connect: Also send that recording to a Rerun viewer that is already running: its port (9876 is where `rerun` on this machine listens), HOST:PORT, or rerun+http://HOST:PORT/proxy; refused before the check when nothing listens there.
     """
     from verf.datasets.transforms_json import undistort
     from verf.io import load_map, read_image, read_pose
@@ -66,12 +68,17 @@ def check(
 
     methods = {"all": METHODS, "verf-fused": ("verf-light", "verf-pnp", "verf-fused"),
                "verf-fused-safe": ("verf-light", "verf-pnp", "verf-fused-safe")}.get(method, (method,))
-    if rerun is not None:
+    live = None
+    if rerun is not None or rerun_connect is not None:
         from verf.folders import check_recording_path
-        from verf.monitoring.rerun_log import require_rerun
+        from verf.monitoring.rerun_log import check_viewer, require_rerun, viewer_url
 
-        check_recording_path(rerun)
+        if rerun is not None:
+            check_recording_path(rerun)
         require_rerun()  # before the work: rerun-sdk is an optional import
+        if rerun_connect is not None:
+            live = viewer_url(rerun_connect)
+            check_viewer(live)
     monitors = MonitorSet(light=light, pnp=pnp, disparity=disparity, methods=methods).build()
     if Path(map).is_dir():
         raise InvalidInputError(f"map {map} is a folder: give the map file (.npz, .pt, .ply or .splat) or builtin:NAME")
@@ -98,12 +105,15 @@ def check(
         for v in verdicts:
             print(v.summary())
     deciding = verdicts[-1:] if method in ("verf-fused", "verf-fused-safe") else verdicts
-    if rerun is not None:
+    if rerun is not None or live is not None:
         from verf.monitoring.rerun_log import log_check
 
         observer = next((m for m in monitors.frame.values() if callable(getattr(m, "observe", None))), None)
-        log_check(rerun, img, T, intr, epsilon, scene_map, by_method, observer, deciding)
-        print(f"rerun recording: {rerun} (open it with `rerun {rerun}`)", file=sys.stderr)
+        log_check(rerun, img, T, intr, epsilon, scene_map, by_method, observer, deciding, live=live)
+        if rerun is not None:
+            print(f"rerun recording: {rerun} (open it with `rerun {rerun}`)", file=sys.stderr)
+        if live is not None:
+            print(f"rerun live view: sent to {live}", file=sys.stderr)
     return check_exit_code(deciding)
 
 

@@ -249,3 +249,23 @@ def test_a_node_streams_its_results_as_docs_usage_shows(receiver, tiny_scene):
     frames, vals = column(rec["/state/decision"], "Scalars:scalars")
     assert frames == [r.index for r in results] == [0, 1, 2]
     assert [v[0] for v in vals] == [{"accept": 1.0, "reject": 0.0, "cannot-verify": -1.0}[r.decision] for r in results]
+
+
+def test_check_sends_its_recording_live(tmp_path, receiver, capsys):
+    """`verf check --rerun-connect`: the one frame's verdicts reach the viewer; no file is written."""
+    main(["scene-export", "tiny", str(tmp_path / "ex"), "--n-images", "1"])
+    ex = tmp_path / "ex"
+    capsys.readouterr()
+    args = ["check", str(ex / "sensor_0.png"), str(ex / "pose_near_0.json"), str(ex / "intrinsics.json"), "0.05",
+            str(ex / "map.npz"), "--json"]
+    code = main([*args, "--rerun-connect", str(receiver.port)])
+    verdicts = json.loads(capsys.readouterr().out)
+    safe = verdicts[-1]  # verf-fused-safe decides
+    assert safe["method"] == "verf-fused-safe" and code == (0 if safe["accepted"] else 2 if safe["verified"] else 3)
+    rec = receiver.read()
+    for v in verdicts:
+        frames, vals = column(rec[f"/confidence/{v['method']}"], "Scalars:scalars")
+        assert frames == [0] and vals[0][0] == pytest.approx(v["confidence"], rel=1e-12)
+    assert [p.name for p in tmp_path.rglob("*.rrd")] == ["live.rrd"]
+    assert main([*args, "--rerun-connect", str(_free_port())]) == 1  # nothing there: refused before the check
+    assert "no Rerun viewer is listening" in capsys.readouterr().err

@@ -610,15 +610,16 @@ def open_run_logs(path, run, scene_map, methods: Sequence[str], out=None, tmp=No
 
 
 def log_check(path, image, world_from_est, intrinsics, epsilon: float, scene_map, verdicts: Mapping,
-              observer=None, deciding: Sequence | None = None) -> Path:
+              observer=None, deciding: Sequence | None = None, live: str | None = None) -> Path | None:
     """A recording of one `verf check`: the photo, the render at the estimate, the consistent matches (from
     ``observer.observe``, a monitor's observation of the frame, when given), every verdict ({method: Verdict}), and
     the estimate and corrected poses beside the map's point cloud, all at frame 0. ``deciding``: the verdicts that
-    decide (all of them when None): accept when all accept, cannot verify when none verified, else reject."""
+    decide (all of them when None): accept when all accept, cannot verify when none verified, else reject. ``path``
+    None with ``live`` (a viewer_url): sent to the viewer only."""
     from verf.monitoring.frames import FrameResult, verdict_record
 
     T = np.asarray(world_from_est, float)
-    log = RerunLog(path, intrinsics, epsilon, name="check", methods=tuple(verdicts))
+    log = RerunLog(path, intrinsics, epsilon, name="check", methods=tuple(verdicts), live=live)
     try:
         log.map_points(scene_map, [T])
         observations = {}
@@ -640,4 +641,4 @@ def log_check(path, image, world_from_est, intrinsics, epsilon: float, scene_map
         log.log("verdicts", log.rr.TextDocument("\n\n".join(v.summary() for v in verdicts.values())), static=True)
     finally:
         log.close()
-    return Path(path)
+    return None if path is None else Path(path)
