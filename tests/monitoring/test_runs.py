@@ -62,6 +62,28 @@ def test_drift_run_in_a_pool_matches_one_process(tmp_path, tiny_scene):
     assert len((tmp_path / "out" / "frames.csv").read_text().splitlines()) == 13
 
 
+def test_a_frame_without_an_estimate_keeps_the_state_of_the_decided_frame_before(tiny_scene):
+    """Frames 3 and 5 are 5 epsilon off, frame 4 has no estimate: the alert rises at frame 5 (2 of the last 3
+    verified frames rejected), so frame 4 keeps frame 3's state (no alert), in the real-time replay as in batch."""
+    from verf.monitoring.runner import replay_realtime
+
+    run = make_drift_run("tiny-drift", seed=1, n_frames=12, scene=tiny_scene)
+    run.world_from_est = [np.array(T, float) for T in run.world_from_gt]
+    for i in (3, 5):
+        run.world_from_est[i][:3, 3] += [5 * run.epsilon, 0.0, 0.0]
+    run.world_from_est[4] = None
+    run.events = {}
+    batch = monitor_run(run, MonitoringConfig(), workers=1, progress=False)
+    live = []
+    real, _ = replay_realtime(run, MonitoringConfig(), budget_s=60.0, max_queue=12, speed=50.0, progress=False,
+                              on_frame=lambda r, image: live.append((r.index, r.alert, r.blind, image is not None)))
+    for results in (batch, real):
+        assert [r.decision for r in results[3:6]] == ["reject", None, "reject"]
+        assert [r.alert for r in results[2:6]] == [False, False, False, True]
+    assert [(i, a, b) for i, a, b, _ in live] == [(r.index, r.alert, r.blind) for r in real]  # in frame order
+    assert [has_photo for i, *_, has_photo in live] == [i != 4 for i in range(12)]
+
+
 def test_image_folder_with_tum_files(tmp_path, tiny_scene):
     scene = tiny_scene
     rng = np.random.default_rng(2)

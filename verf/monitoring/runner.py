@@ -11,6 +11,7 @@ keep up with.
 
 from __future__ import annotations
 
+import bisect
 import multiprocessing as mp
 import os
 import sys
@@ -213,9 +214,10 @@ def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float,
     waiting: deque = deque()  # with on_frame: (frame without an estimate, frames submitted before it)
 
     def emit_waiting() -> None:
-        while waiting and waiting[0][1] <= len(out):
+        while waiting and waiting[0][1] <= len(out):  # every frame submitted before it is decided: out[-1] is the last
             r = waiting.popleft()[0]
-            _carry_state(r, out)
+            if out:
+                r.alert, r.blind = out[-1].alert, out[-1].blind
             on_frame(r, None)
 
     def decided(results: list[FrameResult]) -> None:
@@ -263,22 +265,17 @@ def replay_realtime(run: RecordedRun, config: MonitoringConfig, budget_s: float,
         emit_waiting()
     bar.update(len(run) - bar.n)
     bar.close()
-    for r in missing.values():  # no estimate: the state is that of the checked frame before
-        _carry_state(r, out)
+    indices = [x.index for x in out]  # in frame order
+    for i, r in missing.items():  # no estimate: the state is that of the decided frame before
+        k = bisect.bisect_left(indices, i)
+        if k:
+            r.alert, r.blind = out[k - 1].alert, out[k - 1].blind
     out.extend(missing.values())
     out.sort(key=lambda r: r.index)
     add_truth(run, out)
     stats = {"budget_s": budget_s, "max_queue": max_queue, "speed": speed, "max_queue_seen": rt.max_queue_seen,
              "wall_s": time.perf_counter() - t_start}
     return out, stats
-
-
-def _carry_state(result: FrameResult, decided: list[FrameResult]) -> None:
-    """A frame without an estimate keeps the alert and blind state of the last decided frame before it (``decided``:
-    the checked and skipped frames, in frame order)."""
-    prev = [x for x in decided if x.index < result.index]
-    if prev:
-        result.alert, result.blind = prev[-1].alert, prev[-1].blind
 
 
 def add_truth(run: RecordedRun, results: list[FrameResult]) -> None:
