@@ -117,6 +117,20 @@ def check(
     return check_exit_code(deciding)
 
 
+def refuse_unused(options: dict) -> None:
+    """Refuse options given a value other than their default that the chosen source or mode does not read, rather
+    than ignore them. ``options``: {name: (value, default, whether it is read here, when it is read: "with ...")}."""
+    unused: dict[str, list[str]] = {}  # when each is read: the options given
+    for k, (value, default, read, when) in options.items():
+        if value != default and not read:
+            unused.setdefault(when, []).append(f"--{k.replace('_', '-')} {value}")
+    if unused:
+        said = [f"{' and '.join(given)} {'is' if len(given) == 1 else 'are'} only read {when}"
+                for when, given in unused.items()]
+        n = sum(len(g) for g in unused.values())
+        raise InvalidInputError("; ".join(said) + f": drop {'it' if n == 1 else 'them'}")
+
+
 def check_exit_code(deciding) -> int:
     """`verf check`'s exit code from the deciding verdicts: 0 every one accepts, 2 one that could verify rejects,
     3 none rejects but one could not verify (a script can tell a wrong pose from a frame verf cannot judge)."""
@@ -165,15 +179,12 @@ def evaluate(
     view_indices = None
     if dataset is None and data != DatasetOptions():
         raise VerfError("--data.* options say how --dataset is read; give --dataset, or drop them")
-    unused = ([f"--scene {scene}"] if dataset is not None and scene != "room" else []) + ([
-        f"--{o.replace('_', '-')}" for o, v, default in (("sensor_views", sensor_views, "held-out"),
-                                                         ("epsilon", epsilon, 0.05), ("max_side", max_side, None))
-        if v != default] if dataset is None else [])
-    if unused:  # options this source does not read: refused, not silently ignored
-        one = len(unused) == 1
-        raise InvalidInputError(f"{', '.join(unused)} {'is' if one else 'are'} " + (
-            "not read: --dataset is evaluated in place of a built-in scene" if dataset is not None else
-            "only read with --dataset (a built-in scene has its own views and epsilon)") + f": drop {'it' if one else 'them'}")
+    own = "with --dataset (a built-in scene has its own views and epsilon)"
+    refuse_unused({"scene": (scene, "room", dataset is None, "without --dataset, which is evaluated in place of a "
+                                                             "built-in scene"),
+                   "sensor_views": (sensor_views, "held-out", dataset is not None, own),
+                   "epsilon": (epsilon, 0.05, dataset is not None, own),
+                   "max_side": (max_side, None, dataset is not None, own)})
     if dataset is not None:
         from verf.datasets.evaluation import photo_source
 

@@ -45,26 +45,26 @@ def _read_matrix(spec: str):
 
 def _refuse_unused(source: str | None, realtime: bool, **given) -> None:
     """Options the chosen source (scene, images, dataset or bag) or mode does not read, given a value other than
-    their default: refused, not silently ignored."""
-    reads = {  # option: (its default, whether this source and mode read it, which ones do)
-        "frames": (None, source in ("scene", "dataset"), "--scene or --dataset"),
-        "seed": (0, source == "scene", "--scene"),
-        "tolerance": (0.02, source != "scene", "--images, --dataset or --bag (a built-in run pairs its own frames)"),
-        "trajectory": (None, source in ("images", "dataset"), "--images or --dataset (a bag holds its own poses: "
-                                                              "--pose-topic)"),
-        "image_topic": (None, source == "bag", "--bag"),
-        "pose_topic": (None, source == "bag", "--bag"),
-        "camera_info_topic": (None, source == "bag", "--bag"),
-        "budget_ms": (200.0, realtime, "--realtime"),
-        "max_queue": (1, realtime, "--realtime"),
-        "speed": (1.0, realtime, "--realtime"),
-        "workers": (0, not realtime, "a replay that is not --realtime (the real-time monitor checks one frame at a "
-                                     "time, as it comes)"),
+    their default: refused, not silently ignored (verf.cli.refuse_unused)."""
+    from verf.cli import refuse_unused
+
+    reads = {  # option: (its default, whether this source and mode read it, when it is read)
+        "frames": (None, source in ("scene", "dataset"), "with --scene or --dataset"),
+        "seed": (0, source == "scene", "with --scene"),
+        "tolerance": (0.02, source != "scene", "with --images, --dataset or --bag (a built-in run pairs its own "
+                                               "frames)"),
+        "trajectory": (None, source in ("images", "dataset"), "with --images or --dataset (a bag holds its own "
+                                                              "poses: --pose-topic)"),
+        "image_topic": (None, source == "bag", "with --bag"),
+        "pose_topic": (None, source == "bag", "with --bag"),
+        "camera_info_topic": (None, source == "bag", "with --bag"),
+        "budget_ms": (200.0, realtime, "with --realtime"),
+        "max_queue": (1, realtime, "with --realtime"),
+        "speed": (1.0, realtime, "with --realtime"),
+        "workers": (0, not realtime, "in a replay that is not --realtime (the real-time monitor checks one frame at "
+                                     "a time, as it comes)"),
     }
-    unused = [k for k, v in given.items() if v != reads[k][0] and not reads[k][1]]
-    if unused:
-        raise InvalidInputError("; ".join(f"--{k.replace('_', '-')} is only read with {reads[k][2]}" for k in unused)
-                                + ": drop it")
+    refuse_unused({k: (v, *reads[k]) for k, v in given.items()})
 
 
 def monitor(
