@@ -269,3 +269,22 @@ def test_check_sends_its_recording_live(tmp_path, receiver, capsys):
     assert [p.name for p in tmp_path.rglob("*.rrd")] == ["live.rrd"]
     assert main([*args, "--rerun-connect", str(_free_port())]) == 1  # nothing there: refused before the check
     assert "no Rerun viewer is listening" in capsys.readouterr().err
+
+
+def test_a_frame_the_live_view_cannot_take_is_dropped_whole():
+    """When the relay's queue is full, a frame's batch (its time and its data) is dropped together, never split, so
+    nothing reaches the viewer at another frame's time."""
+    import queue
+
+    from verf.monitoring.rerun_log import _LiveRelay
+
+    relay = _LiveRelay.__new__(_LiveRelay)  # the queue logic alone, without a process
+    relay.calls, relay.batch, relay.dropped = queue.Queue(maxsize=1), [], 0
+    relay.send("time", "frame", {"sequence": 0})
+    relay.send("log", "state/alert", 0.0, False)
+    relay.end_batch()
+    relay.send("time", "frame", {"sequence": 1})
+    relay.send("log", "state/alert", 1.0, False)
+    relay.end_batch()  # the queue is full: frame 1 goes whole
+    assert relay.dropped == 1 and relay.batch == []
+    assert relay.calls.get_nowait() == [("time", "frame", {"sequence": 0}), ("log", "state/alert", 0.0, False)]

@@ -51,8 +51,8 @@ VIEWER_PROBE_S = 3.0
 """Seconds to wait for a viewer's port to answer before the run starts."""
 MAX_SPANS_LISTED = 20
 """The run's summary document lists at most this many spans of each kind (summary.json holds them all)."""
-LIVE_QUEUE = 512
-"""Log calls that may wait for the live view's process (a frame is about 20); more are dropped, not waited for."""
+LIVE_QUEUE = 64
+"""Frames that may wait for the live view's process; a frame beyond them is dropped whole, not waited for."""
 LIVE_CLOSE_S = 5.0
 """Seconds the live view's process has, once the run ends, to send what it still holds."""
 
@@ -257,7 +257,7 @@ def _stream(rr, recording_id: str):
 
 
 def _relay_main(url: str, recording_id: str, name: str, calls) -> None:
-    """The live view's process: log calls from the queue to a gRPC stream to the viewer at ``url``, until 'close'."""
+    """The live view's process: batches of log calls from the queue to a gRPC stream to the viewer at ``url``, until None."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the process group: the run, not this, handles it
@@ -267,15 +267,16 @@ def _relay_main(url: str, recording_id: str, name: str, calls) -> None:
     rec.send_recording_name(name)
     while True:
         try:
-            call = calls.get()
+            batch = calls.get()
         except (EOFError, OSError):  # the run's process is gone (killed): send what there is and end
             break
-        if call[0] == "close":
+        if batch is None:  # the run ended
             break
-        if call[0] == "log":
-            rec.log(call[1], call[2], static=call[3])
-        else:
-            rec.set_time(call[1], **call[2])
+        for call in batch:  # one frame's calls, its times first: a frame arrives whole or not at all
+            if call[0] == "log":
+                rec.log(call[1], call[2], static=call[3])
+            else:
+                rec.set_time(call[1], **call[2])
     try:
         rec.flush()
     except RuntimeError as e:  # the viewer closed or the network dropped
@@ -288,7 +289,8 @@ class _LiveRelay:
     """The live view, sent from its own process. The Rerun SDK waits without end to flush to a viewer that accepts
     the connection and then stops answering (a stalled network, another service on the port), even when the stream
     is dropped; here that can stall only this process, which :meth:`close` stops after LIVE_CLOSE_S. The run hands
-    it log calls and never waits for it: when LIVE_QUEUE calls are waiting, the newest are dropped."""
+    it one batch of log calls per frame and never waits for it: when LIVE_QUEUE frames are waiting, a new frame is
+    dropped whole (its time and its data together, so nothing is shown at another frame's time)."""
 
     def __init__(self, url: str, recording_id: str, name: str):
         import multiprocessing as mp
@@ -296,16 +298,27 @@ class _LiveRelay:
         ctx = mp.get_context("spawn")
         self.url = url
         self.calls = ctx.Queue(maxsize=LIVE_QUEUE)
+        self.batch: list = []
         self.dropped = 0
-        self.proc = ctx.Process(target=_relay_main, args=(url, recording_id, name, self.calls), daemon=True,
-                                name="verf-rerun-live")
-        self.proc.start()
+        try:
+            self.proc = ctx.Process(target=_relay_main, args=(url, recording_id, name, self.calls), daemon=True,
+                                    name="verf-rerun-live")
+            self.proc.start()
+        except (AssertionError, OSError) as e:  # e.g. from a daemonic process, which may not start children
+            raise BackendUnavailableError(f"--rerun-connect {url}: the live view's process cannot start ({e})") from None
 
     def send(self, *call) -> None:
+        self.batch.append(call)
+
+    def end_batch(self) -> None:
+        """Hand the calls since the last batch (a frame's, or the static ones) to the relay, or drop them whole."""
         import queue
 
+        if not self.batch:
+            return
+        batch, self.batch = self.batch, []
         try:
-            self.calls.put_nowait(call)
+            self.calls.put_nowait(batch)
         except queue.Full:
             self.dropped += 1
 
@@ -313,9 +326,10 @@ class _LiveRelay:
         """Stop the relay (at most LIVE_CLOSE_S for what it still has to send); -> warnings for the user."""
         import queue
 
+        self.end_batch()
         out = []
         try:
-            self.calls.put(("close",), timeout=1.0)
+            self.calls.put(None, timeout=1.0)
         except queue.Full:
             pass
         self.proc.join(LIVE_CLOSE_S)
@@ -327,10 +341,13 @@ class _LiveRelay:
                 self.proc.join()
             out.append(f"the live view at {self.url} did not finish sending within {LIVE_CLOSE_S:g} s (the viewer "
                        "stopped answering) and was stopped; the run and its files are not affected")
+        elif self.proc.exitcode:
+            out.append(f"the live view's process for {self.url} ended with exit code {self.proc.exitcode}; the run "
+                       "and its files are not affected")
         if self.dropped:
-            out.append(f"the live view fell behind and dropped {self.dropped} of its log calls")
+            out.append(f"the live view fell behind and dropped {self.dropped} frames")
         self.calls.close()
-        self.calls.cancel_join_thread()
+        self.calls.cancel_join_thread()  # the relay has ended: nothing is left to deliver
         return out
 
 
@@ -404,6 +421,8 @@ class RerunLog:
 
     # per frame ---------------------------------------------------------------------------------------
     def _time(self, index: int, timestamp: float) -> None:
+        if self._relay is not None:
+            self._relay.end_batch()  # the previous frame (or the static data) goes whole
         if self.t0 is None:
             self.t0 = float(timestamp)
         self._set_time("frame", sequence=int(index))
