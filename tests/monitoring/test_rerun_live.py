@@ -224,7 +224,7 @@ def test_a_viewer_that_stops_answering_cannot_hang_the_run(tmp_path, tiny_run, m
     assert len((out / "frames.jsonl").read_text().splitlines()) == 12
     assert column(read_recording(out / "run.rrd")["/state/alert"], "Scalars:scalars")[0] == list(range(12))
     err = capsys.readouterr().err
-    assert "did not finish sending within 2 s (the viewer stopped answering) and was stopped" in err
+    assert "did not finish sending within 2 s of the run's end (the viewer stopped answering) and was stopped" in err
 
 
 def test_a_node_streams_its_results_as_docs_usage_shows(receiver, tiny_scene):
@@ -279,7 +279,7 @@ def test_a_frame_the_live_view_cannot_take_is_dropped_whole():
     from verf.monitoring.rerun_log import _LiveRelay
 
     relay = _LiveRelay.__new__(_LiveRelay)  # the queue logic alone, without a process
-    relay.calls, relay.batch, relay.dropped = queue.Queue(maxsize=1), [], 0
+    relay.calls, relay.batch, relay.dropped, relay.closed = queue.Queue(maxsize=1), [], 0, False
     relay.send("time", "frame", {"sequence": 0})
     relay.send("log", "state/alert", 0.0, False)
     relay.end_batch()
@@ -288,3 +288,30 @@ def test_a_frame_the_live_view_cannot_take_is_dropped_whole():
     relay.end_batch()  # the queue is full: frame 1 goes whole
     assert relay.dropped == 1 and relay.batch == []
     assert relay.calls.get_nowait() == [("time", "frame", {"sequence": 0}), ("log", "state/alert", 0.0, False)]
+
+
+def test_the_live_views_process_ends_with_a_killed_run(tmp_path, receiver):
+    """A run killed outright (SIGKILL: nothing of it runs again) leaves no live-view process behind."""
+    script = tmp_path / "killed.py"
+    script.write_text(
+        "import os, signal, sys\n"
+        "from verf.camera import Intrinsics\n"
+        "from verf.monitoring.rerun_log import RerunLog, viewer_url\n"
+        "if __name__ == '__main__':\n"
+        f"    log = RerunLog(None, Intrinsics(100, 100, 31.5, 23.5, 64, 48), 0.05, live=viewer_url('{receiver.port}'))\n"
+        "    log._relay.ready.wait(60)\n"
+        "    print(log._relay.proc.pid, flush=True)\n"
+        "    os.kill(os.getpid(), signal.SIGKILL)\n")
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, timeout=120)
+    assert done.returncode == -signal.SIGKILL
+    relay = int(done.stdout.split()[0])
+    deadline = time.monotonic() + 15
+    while time.monotonic() < deadline:
+        try:
+            os.kill(relay, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.2)
+    else:
+        os.kill(relay, signal.SIGKILL)
+        pytest.fail("the live view's process outlived the killed run")

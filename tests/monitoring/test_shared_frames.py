@@ -98,9 +98,9 @@ def test_a_file_left_by_a_killed_run_is_removed_by_the_next(own_temp_folder):
     import sys
 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    orphan = own_temp_folder / f"verf-frames-{int(dead.stdout)}-abc.bin"
+    orphan = own_temp_folder / f"verf-frames-{recorded._host()}-{int(dead.stdout)}-abc.bin"
     orphan.write_bytes(b"x" * 100)
-    mine = own_temp_folder / f"verf-frames-{os.getpid()}-def.bin"  # this process is alive: kept
+    mine = own_temp_folder / f"verf-frames-{recorded._host()}-{os.getpid()}-def.bin"  # this process is alive: kept
     mine.write_bytes(b"x")
     pickle.dumps(ArrayImages(_frames(2)))
     assert not orphan.exists() and mine.exists()

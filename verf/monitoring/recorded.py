@@ -97,8 +97,9 @@ class ArrayImages:
 
 
 FRAMES_FILE_PREFIX = "verf-frames-"
-"""Shared frames files are named ``verf-frames-PID-XXXX.bin`` in the temporary folder, PID the process that wrote
-them: a file whose process is gone (killed before it could remove it) is removed by the next run that writes one."""
+"""Shared frames files are named ``verf-frames-HOST-PID-XXXX.bin`` in the temporary folder, PID the process on HOST
+that wrote them: a file whose process is gone (killed before it could remove it) is removed by the next run on that
+host that writes one. (Containers that share a temporary folder have their own host names.)"""
 FRAMES_ALIGN = 64
 """Each frame starts at a multiple of this many bytes of the file (aligned float32 views, whatever came before)."""
 
@@ -121,7 +122,7 @@ def _write_frames(images) -> tuple[str, list] | None:
         free = shutil.disk_usage(tempfile.gettempdir()).free
         if offset > 0.9 * free:
             raise OSError(f"{offset / 1e9:.2f} GB needed, {free / 1e9:.2f} GB free in {tempfile.gettempdir()}")
-        fd, path = tempfile.mkstemp(prefix=f"{FRAMES_FILE_PREFIX}{os.getpid()}-", suffix=".bin")
+        fd, path = tempfile.mkstemp(prefix=f"{FRAMES_FILE_PREFIX}{_host()}-{os.getpid()}-", suffix=".bin")
         with os.fdopen(fd, "wb") as f:
             for (off, _, _), a in zip(layout, arrays):
                 f.seek(off)
@@ -136,11 +137,21 @@ def _write_frames(images) -> tuple[str, list] | None:
     return path, layout
 
 
+def _host() -> str:
+    import socket
+
+    return re.sub(r"[^A-Za-z0-9]+", "_", socket.gethostname())[:40] or "host"
+
+
 def _remove_orphans(folder: Path) -> None:
-    """Remove shared frames files whose writing process no longer runs."""
-    for f in folder.glob(f"{FRAMES_FILE_PREFIX}*-*.bin"):
+    """Remove shared frames files of this host whose writing process no longer runs (on Linux and macOS: testing a
+    process with signal 0 is not possible on Windows)."""
+    if os.name != "posix":
+        return
+    prefix = f"{FRAMES_FILE_PREFIX}{_host()}-"
+    for f in folder.glob(f"{prefix}*-*.bin"):
         try:
-            pid = int(f.name[len(FRAMES_FILE_PREFIX):].split("-", 1)[0])
+            pid = int(f.name[len(prefix):].split("-", 1)[0])
         except ValueError:
             continue
         if pid != os.getpid() and not _alive(pid):

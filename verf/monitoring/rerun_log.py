@@ -26,6 +26,7 @@ from __future__ import annotations
 import socket
 import sys
 import uuid
+import weakref
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -55,6 +56,10 @@ LIVE_QUEUE = 64
 """Frames that may wait for the live view's process; a frame beyond them is dropped whole, not waited for."""
 LIVE_CLOSE_S = 5.0
 """Seconds the live view's process has, once the run ends, to send what it still holds."""
+RELAY_START_S = 30.0
+"""Seconds the live view's process may take to start (import rerun, open the stream) before it counts as failed."""
+RELAY_POLL_S = 0.5
+"""How often the live view's process, waiting for frames, checks that the run's process is still there."""
 
 
 def require_rerun():
@@ -256,19 +261,31 @@ def _stream(rr, recording_id: str):
     return rec
 
 
-def _relay_main(url: str, recording_id: str, name: str, calls) -> None:
-    """The live view's process: batches of log calls from the queue to a gRPC stream to the viewer at ``url``, until None."""
+def _relay_main(url: str, recording_id: str, name: str, calls, ready) -> None:
+    """The live view's process: batches of log calls from the queue to a gRPC stream to the viewer at ``url``, until
+    None, or until the run's process is gone (killed: nothing would tell this one otherwise)."""
+    import multiprocessing as mp
+    import queue
     import signal
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the process group: the run, not this, handles it
+    # Ctrl-C and a supervisor's SIGTERM reach the whole process group: the run handles them and ends this one itself,
+    # after it has sent what it has (SIGKILL still ends it)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGTERM, signal.SIG_IGN)
     rr = require_rerun()
     rec = _stream(rr, recording_id)
     rec.set_sinks(rr.GrpcSink(url), default_blueprint=_blueprint(rr))
     rec.send_recording_name(name)
+    ready.set()
+    parent = mp.parent_process()
     while True:
         try:
-            batch = calls.get()
-        except (EOFError, OSError):  # the run's process is gone (killed): send what there is and end
+            batch = calls.get(timeout=RELAY_POLL_S)
+        except queue.Empty:
+            if parent is not None and not parent.is_alive():
+                break
+            continue
+        except (EOFError, OSError):
             break
         if batch is None:  # the run ended
             break
@@ -285,12 +302,47 @@ def _relay_main(url: str, recording_id: str, name: str, calls) -> None:
     rec.disconnect()
 
 
+def _stop_relay(proc, calls, ready, url: str, dropped: int) -> list[str]:
+    """End the relay: wait for it to have started (RELAY_START_S), give it LIVE_CLOSE_S to send what it holds, then
+    kill it; -> warnings for the user."""
+    import queue
+    import time
+
+    out = []
+    if not ready.wait(RELAY_START_S) and proc.is_alive():
+        proc.kill()
+        proc.join()
+        out.append(f"the live view's process for {url} did not start within {RELAY_START_S:g} s and was stopped; the "
+                   "run and its files are not affected")
+    deadline = time.monotonic() + LIVE_CLOSE_S
+    while proc.is_alive() and time.monotonic() < deadline:
+        try:
+            calls.put(None, timeout=0.2)
+            break
+        except queue.Full:  # it is still taking frames: keep asking within the deadline
+            continue
+    proc.join(max(0.0, deadline - time.monotonic()))
+    if proc.is_alive():
+        proc.kill()
+        proc.join()
+        out.append(f"the live view at {url} did not finish sending within {LIVE_CLOSE_S:g} s of the run's end (the "
+                   "viewer stopped answering) and was stopped; the run and its files are not affected")
+    elif proc.exitcode and not out:
+        out.append(f"the live view's process for {url} ended with exit code {proc.exitcode}; the run and its files "
+                   "are not affected")
+    if dropped:
+        out.append(f"the live view fell behind and dropped {dropped} frames")
+    calls.close()
+    return out
+
+
 class _LiveRelay:
     """The live view, sent from its own process. The Rerun SDK waits without end to flush to a viewer that accepts
     the connection and then stops answering (a stalled network, another service on the port), even when the stream
     is dropped; here that can stall only this process, which :meth:`close` stops after LIVE_CLOSE_S. The run hands
     it one batch of log calls per frame and never waits for it: when LIVE_QUEUE frames are waiting, a new frame is
-    dropped whole (its time and its data together, so nothing is shown at another frame's time)."""
+    dropped whole (its time and its data together, so nothing is shown at another frame's time). A relay that is
+    never closed is closed when it is collected or at exit."""
 
     def __init__(self, url: str, recording_id: str, name: str):
         import multiprocessing as mp
@@ -298,14 +350,18 @@ class _LiveRelay:
         ctx = mp.get_context("spawn")
         self.url = url
         self.calls = ctx.Queue(maxsize=LIVE_QUEUE)
+        self.calls.cancel_join_thread()  # exit never waits on a pipe the relay stopped reading
+        self.ready = ctx.Event()
         self.batch: list = []
         self.dropped = 0
+        self.closed = False
         try:
-            self.proc = ctx.Process(target=_relay_main, args=(url, recording_id, name, self.calls), daemon=True,
-                                    name="verf-rerun-live")
+            self.proc = ctx.Process(target=_relay_main, args=(url, recording_id, name, self.calls, self.ready),
+                                    daemon=True, name="verf-rerun-live")
             self.proc.start()
-        except (AssertionError, OSError) as e:  # e.g. from a daemonic process, which may not start children
+        except (AssertionError, OSError, RuntimeError) as e:  # a daemonic process may not start children, ...
             raise BackendUnavailableError(f"--rerun-connect {url}: the live view's process cannot start ({e})") from None
+        self._finalizer = weakref.finalize(self, _stop_relay, self.proc, self.calls, self.ready, url, 0)
 
     def send(self, *call) -> None:
         self.batch.append(call)
@@ -314,7 +370,7 @@ class _LiveRelay:
         """Hand the calls since the last batch (a frame's, or the static ones) to the relay, or drop them whole."""
         import queue
 
-        if not self.batch:
+        if not self.batch or self.closed:
             return
         batch, self.batch = self.batch, []
         try:
@@ -323,32 +379,13 @@ class _LiveRelay:
             self.dropped += 1
 
     def close(self) -> list[str]:
-        """Stop the relay (at most LIVE_CLOSE_S for what it still has to send); -> warnings for the user."""
-        import queue
-
+        """Stop the relay (LIVE_CLOSE_S for what it still has to send); -> warnings for the user."""
+        if self.closed:
+            return []
         self.end_batch()
-        out = []
-        try:
-            self.calls.put(None, timeout=1.0)
-        except queue.Full:
-            pass
-        self.proc.join(LIVE_CLOSE_S)
-        if self.proc.is_alive():
-            self.proc.terminate()
-            self.proc.join(2.0)
-            if self.proc.is_alive():
-                self.proc.kill()
-                self.proc.join()
-            out.append(f"the live view at {self.url} did not finish sending within {LIVE_CLOSE_S:g} s (the viewer "
-                       "stopped answering) and was stopped; the run and its files are not affected")
-        elif self.proc.exitcode:
-            out.append(f"the live view's process for {self.url} ended with exit code {self.proc.exitcode}; the run "
-                       "and its files are not affected")
-        if self.dropped:
-            out.append(f"the live view fell behind and dropped {self.dropped} frames")
-        self.calls.close()
-        self.calls.cancel_join_thread()  # the relay has ended: nothing is left to deliver
-        return out
+        self.closed = True
+        self._finalizer.detach()
+        return _stop_relay(self.proc, self.calls, self.ready, self.url, self.dropped)
 
 
 class RerunLog:
@@ -356,7 +393,8 @@ class RerunLog:
     process of its own: :class:`_LiveRelay`); log frames in order with :meth:`frame`, then :meth:`close`."""
 
     def __init__(self, path, intrinsics, epsilon: float, name: str = "verf", methods: Sequence[str] = (),
-                 jpeg_quality: int | None = JPEG_QUALITY, live: str | None = None, t0: float | None = None):
+                 jpeg_quality: int | None = JPEG_QUALITY, live: str | None = None, t0: float | None = None,
+                 encoded: dict | None = None):
         rr = require_rerun()
         if path is None and live is None:
             raise InvalidInputError("a Rerun recording needs a file, a live viewer, or both")
@@ -377,16 +415,24 @@ class RerunLog:
         self._relay = None if live is None else _LiveRelay(live, recording_id, name)
         self.t0: float | None = t0
         """The zero of the ``time`` timeline (the run's first frame); None: the first frame logged."""
+        self.encoded = {} if encoded is None else encoded
+        """Images encoded last, by array: shared by the logs of one run (a file and a live view encode once)."""
         self.closed = False
         about = [f"# verf: {name}", "", f"epsilon {self.epsilon:g}; monitors: {', '.join(self.methods) or '-'}",
                  "", "Poses are world_from_cam in the OpenCV camera frame (x right, y down, z forward)."]
         self.log("run/about", rr.TextDocument("\n".join(about), media_type=rr.MediaType.MARKDOWN), static=True)
+        self._send_live()
 
     def log(self, path: str, what, static: bool = False) -> None:
         if self.rec is not None:
             self.rec.log(path, what, static=static)
         if self._relay is not None:
             self._relay.send("log", path, what, static)
+
+    def _send_live(self) -> None:
+        """Send what was logged since the last call to the live view now, as one batch (a frame, or static data)."""
+        if self._relay is not None:
+            self._relay.end_batch()
 
     def _set_time(self, timeline: str, **value) -> None:
         if self.rec is not None:
@@ -407,6 +453,7 @@ class RerunLog:
             pts, col, how = cloud
             self.log("world/map", rr.Points3D(pts, colors=col, radii=rr.Radius.ui_points(1.5)), static=True)
         self.log("world/map/about", rr.TextDocument(how), static=True)
+        self._send_live()
         return how
 
     def paths(self, named: Mapping[str, Sequence]) -> None:
@@ -421,8 +468,7 @@ class RerunLog:
 
     # per frame ---------------------------------------------------------------------------------------
     def _time(self, index: int, timestamp: float) -> None:
-        if self._relay is not None:
-            self._relay.end_batch()  # the previous frame (or the static data) goes whole
+        self._send_live()  # anything logged since the last frame goes on its own, before this frame's time is set
         if self.t0 is None:
             self.t0 = float(timestamp)
         self._set_time("frame", sequence=int(index))
@@ -447,8 +493,15 @@ class RerunLog:
         return 2.0 * self.epsilon
 
     def _image(self, rgb: np.ndarray):
+        hit = self.encoded.get(id(rgb))
+        if hit is not None and hit[0] is rgb:  # the same photo or render, encoded for another log of this run
+            return hit[1]
         img = self.rr.Image(rgb)
-        return img.compress(jpeg_quality=self.jpeg_quality) if self.jpeg_quality else img
+        img = img.compress(jpeg_quality=self.jpeg_quality) if self.jpeg_quality else img
+        if len(self.encoded) >= 8:
+            self.encoded.clear()
+        self.encoded[id(rgb)] = (rgb, img)  # the array is kept with its id, so the id cannot be reused meanwhile
+        return img
 
     def _clear(self, *entities: str) -> None:
         for e in entities:
@@ -497,6 +550,7 @@ class RerunLog:
         self.camera("world/corrected", None if view is None else view.corrected_world_from_cam, (0, 160, 255))
         if world_from_gt is not None:
             self.camera("world/truth", world_from_gt, (0, 200, 0))
+        self._send_live()  # the viewer gets the frame now, not with the next one
 
     @staticmethod
     def _level(result) -> str:
@@ -530,6 +584,7 @@ class RerunLog:
             lines.append(f"{title} (frames): " + (listed + more if spans else "none"))
         self.log("run/summary", self.rr.TextDocument("\n".join(lines), media_type=self.rr.MediaType.MARKDOWN),
                  static=True)
+        self._send_live()
 
     def close(self) -> None:
         """Flush and close the file (its footer written): the recording is then complete. A live view that was lost
@@ -556,15 +611,21 @@ def cloud_poses(run) -> Sequence:
 class RunLog(RerunLog):
     """A recording of a recorded run: the map cloud and the paths first, then frames in order."""
 
-    def __init__(self, path, run, scene_map, methods: Sequence[str] = (), live: str | None = None, cloud=None):
+    def __init__(self, path, run, scene_map, methods: Sequence[str] = (), live: str | None = None, cloud=None,
+                 encoded: dict | None = None):
         super().__init__(path, run.intrinsics, run.epsilon, name=run.name or "run", methods=methods, live=live,
-                         t0=float(run.timestamps[0]) if len(run) else None)
-        self.run = run
-        self.scene_map = scene_map
-        self.true_error = run.true_errors()[0]
-        self.map_points(scene_map, cloud_poses(run), cloud=cloud)
-        truth = run.world_from_gt
-        self.paths({"estimate": run.world_from_est, **({"truth": truth} if truth is not None else {})})
+                         t0=float(run.timestamps[0]) if len(run) else None, encoded=encoded)
+        try:
+            self.run = run
+            self.scene_map = scene_map
+            self.true_error = run.true_errors()[0]
+            self.map_points(scene_map, cloud_poses(run), cloud=cloud)
+            truth = run.world_from_gt
+            self.paths({"estimate": run.world_from_est, **({"truth": truth} if truth is not None else {})})
+            self._send_live()
+        except BaseException:
+            self.close()  # the file and the live view's process, not left open
+            raise
 
     def photo_view(self, i: int, image=None) -> FrameView:
         """The photo of frame i alone (``image``: already loaded), as a frame without an estimate and the live view of
@@ -579,7 +640,7 @@ class RunLog(RerunLog):
         from verf.maps.base import render_checked
 
         T = self.run.world_from_est[i]
-        photo = _u8(self.run.images.load(i))
+        photo = self.photo_view(i).photo  # none for a frame that cannot be read (the run said why)
         render = None if T is None else _u8(render_checked(self.scene_map, self.run.intrinsics, T, "estimate"))
         return FrameView(photo=photo, render=render)
 
@@ -615,9 +676,11 @@ def open_run_logs(path, run, scene_map, methods: Sequence[str], out=None, tmp=No
         raise InvalidInputError(f"--rerun {path} is a folder; give a file name ending in .rrd")
     cloud = map_cloud(scene_map, run.intrinsics, [p for p in cloud_poses(run) if p is not None])
     file_log = live_log = None
+    encoded: dict = {}
     try:
-        file_log = None if target is None else RunLog(target, run, scene_map, methods, cloud=cloud)
-        live_log = None if live is None else RunLog(None, run, scene_map, methods, live=live, cloud=cloud)
+        file_log = None if target is None else RunLog(target, run, scene_map, methods, cloud=cloud, encoded=encoded)
+        live_log = None if live is None else RunLog(None, run, scene_map, methods, live=live, cloud=cloud,
+                                                    encoded=encoded)
         yield file_log, live_log
     finally:
         try:
