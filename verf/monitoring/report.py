@@ -13,8 +13,9 @@ from verf.monitoring.frames import FrameResult
 from verf.monitoring.scoring import spans
 
 COLOURS = {"verf-light": "tab:blue", "verf-pnp": "tab:orange", "disparity": "tab:green", "fused": "black"}
-MAX_GAP_ROWS = 20
-"""report.md lists at most this many estimate gaps (the longest)."""
+MAX_SPANS_LISTED = 20
+"""A run's report lists at most this many spans of a kind (report.md: the longest estimate gaps; the Rerun summary:
+the first of each kind); summary.json holds them all."""
 DECISION_COLOURS = {"accept": "#2ca02c", "reject": "#d62728", "cannot-verify": "#7f7f7f", "skipped": "#ff9f1c",
                     "no-estimate": "#9467bd"}
 
@@ -189,10 +190,10 @@ def report_markdown(summary: dict, score: dict | None, bar: dict | None, command
         lines.append("")
     gaps = s.get("estimate_gaps") or []
     if gaps:
-        longest = sorted(gaps, key=lambda g: -g["silent_s"])[:MAX_GAP_ROWS]
+        longest = sorted(gaps, key=lambda g: -g["silent_s"])[:MAX_SPANS_LISTED]
         lines += [f"The estimator gave no pose in {len(gaps)} stretch{'es' if len(gaps) > 1 else ''} of frames; the "
-                  f"longest lasted {longest[0]['silent_s']:.2f} s" + (f" (the {MAX_GAP_ROWS} longest below)"
-                                                                      if len(gaps) > MAX_GAP_ROWS else "") + ".", "",
+                  f"longest lasted {longest[0]['silent_s']:.2f} s" + (f" (the {MAX_SPANS_LISTED} longest below)"
+                                                                      if len(gaps) > MAX_SPANS_LISTED else "") + ".", "",
                   "| estimate gap | frames | from (s) | to (s) | without an estimate (s) |", "|---|---|---|---|---|"]
         lines += [f"| {g['first_frame']}-{g['last_frame']} | {g['frames']} | {g['start_s']:.2f} | {g['end_s']:.2f} | "
                   f"{g['silent_s']:.2f} |" for g in sorted(longest, key=lambda g: g["first_frame"])]

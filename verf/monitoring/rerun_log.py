@@ -50,8 +50,6 @@ VIEWER_SCHEMES = ("rerun", "rerun+http", "rerun+https")
 """The schemes of a Rerun viewer's gRPC address (as ``rerun --connect`` takes them)."""
 VIEWER_PROBE_S = 3.0
 """Seconds to wait for a viewer's port to answer before the run starts."""
-MAX_SPANS_LISTED = 20
-"""The run's summary document lists at most this many spans of each kind (summary.json holds them all)."""
 LIVE_QUEUE = 64
 """Frames that may wait for the live view's process; a frame beyond them is dropped whole, not waited for."""
 LIVE_CLOSE_S = 5.0
@@ -573,6 +571,8 @@ class RerunLog:
 
     def spans(self, summary: Mapping[str, Any]) -> None:
         """The run's alert and blind spans, a static text document at run/summary."""
+        from verf.monitoring.report import MAX_SPANS_LISTED
+
         lines = [f"# {summary.get('run', 'run')}", "",
                  f"{summary.get('frames')} frames: {summary.get('frames_checked')} checked, "
                  f"{summary.get('frames_skipped')} skipped, {summary.get('frames_without_estimate')} without an estimate", ""]
