@@ -71,14 +71,12 @@ def check(
     live = None
     if rerun is not None or rerun_connect is not None:
         from verf.folders import check_recording_path
-        from verf.monitoring.rerun_log import check_viewer, require_rerun, viewer_url
+        from verf.monitoring.rerun_log import live_viewer, require_rerun
 
         if rerun is not None:
             check_recording_path(rerun)
         require_rerun()  # before the work: rerun-sdk is an optional import
-        if rerun_connect is not None:
-            live = viewer_url(rerun_connect)
-            check_viewer(live)
+        live = None if rerun_connect is None else live_viewer(rerun_connect)
     monitors = MonitorSet(light=light, pnp=pnp, disparity=disparity, methods=methods).build()
     if Path(map).is_dir():
         raise InvalidInputError(f"map {map} is a folder: give the map file (.npz, .pt, .ply or .splat) or builtin:NAME")

@@ -203,12 +203,10 @@ def monitor(
         raise InvalidInputError(f"--max-estimate-gap must be a positive number of seconds, got {max_estimate_gap}")
     live = None
     if rerun is not None or rerun_connect is not None:
-        from verf.monitoring.rerun_log import check_viewer, require_rerun, viewer_url
+        from verf.monitoring.rerun_log import live_viewer, require_rerun
 
         require_rerun()  # before the run: rerun-sdk is an optional import
-        if rerun_connect is not None:
-            live = viewer_url(rerun_connect)
-            check_viewer(live)
+        live = None if rerun_connect is None else live_viewer(rerun_connect)
     config = MonitoringConfig(methods=tuple(methods), decide_by=decide_by,
                               alert=AlertConfig(k=k, n=n, m=m, blind_after=blind_after), flow=flow)
     body = _read_matrix(cam_from_body) if cam_from_body else None

@@ -106,6 +106,15 @@ def check_viewer(url: str, timeout_s: float = VIEWER_PROBE_S) -> None:
             f"HOST:PORT") from None
 
 
+def live_viewer(spec: str) -> str:
+    """``--rerun-connect``'s address, checked before any work is done: rerun-sdk installed, the address well formed
+    (:func:`viewer_url`) and a viewer listening there (:func:`check_viewer`); -> the viewer's URL."""
+    require_rerun()
+    url = viewer_url(spec)
+    check_viewer(url)
+    return url
+
+
 @dataclass
 class FrameView:
     """What a recording shows of one checked frame beyond its FrameResult; made where the frame was checked."""
