@@ -26,7 +26,8 @@ from verf.monitors.base import Stopwatch, Verdict, check_config, decided, unveri
 from verf.monitors.common import FlowSettings, ObservingMonitor, Observation, SensorGateConfig
 from verf.monitors.reliability import ReliabilityConfig, assess
 from verf.monitors.stereo import StereoPnPConfig, map_depth_pose
-from verf.poses import invert, make_pose, rotation_angle_deg
+from verf.errors import InvalidInputError
+from verf.poses import camera_centre, invert, make_pose, rotation_angle_deg
 
 
 @dataclass(frozen=True)
@@ -53,11 +54,21 @@ class PnPMonitorConfig:
     """The rendered stereo pair, triangulation and PnP solve (shared with VERF-Light's rotation)."""
     reliability: ReliabilityConfig = field(default_factory=ReliabilityConfig)
     """When the map cannot support a verdict at the estimate (verf.monitors.reliability)."""
+    refine_band: tuple[float, float] | None = (0.7, 1.3)
+    """Where the first offset measured (in epsilon) falls in this band, measure again from the corrected pose (a
+    second render and flow) and decide on the distance from the estimate to the second corrected pose. Dense flow
+    shortens a large offset by a few percent; from the corrected pose the residual is small and so is its
+    shortening (docs/design.md, "Short offsets near epsilon"). None: one pass, as the paper."""
 
     def __post_init__(self) -> None:
         check_types(self)
         check_config(self, positive=("sigma_rel", "max_offset_std_rel"), fractions=("cutoff", "min_inlier_fraction"),
                      counts=("min_features",))
+        if self.refine_band is not None:
+            lo, hi = self.refine_band
+            if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 <= lo < hi):
+                raise InvalidInputError(f"PnPMonitorConfig.refine_band must be (low, high) epsilons with 0 <= low < "
+                                        f"high, or None; got {self.refine_band}")
 
 
 
@@ -78,8 +89,52 @@ class VerfPnP(ObservingMonitor):
                                  n_inliers=depth.n_valid, times=sw.finish())
         else:
             verdict = self._decide(obs, scene_map, depth, sw)
+            if self._in_refine_band(verdict):
+                verdict = self._refine(obs, scene_map, verdict)
         verdict.extras["reliability"] = signals
         return verdict
+
+    def _in_refine_band(self, verdict: Verdict) -> bool:
+        band = self.config.refine_band
+        return (band is not None and verdict.verified and verdict.corrected_world_from_cam is not None
+                and band[0] <= verdict.offset_norm / verdict.epsilon <= band[1])
+
+    def _refine(self, obs: Observation, scene_map, first: Verdict) -> Verdict:
+        """The second pass: VERF-PnP again from the first pass's corrected pose. The offset is then the distance from
+        the estimate to the second corrected pose, with the first pass's uncertainty. Where the second pass does not
+        verify (its map gate included), the first pass's verdict stands, saying so."""
+        cfg, eps, T_est = self.config, obs.epsilon, obs.world_from_est
+        d1 = first.offset_norm
+        T1 = np.asarray(first.corrected_world_from_cam, float)
+        obs2 = self.observe(obs.sensor_image, T1, obs.intrinsics, eps, scene_map)
+        second = None
+        if obs2.failure is None:
+            sw2 = Stopwatch(start=obs2.times)
+            depth2 = map_depth_pose(obs2, scene_map, self.render_flow, cfg.stereo, sw2)
+            _, why = assess(obs2, depth2, cfg.reliability)
+            second = None if why is not None else self._decide(obs2, scene_map, depth2, sw2)
+        times = first.times + (obs2.times if second is None else second.times)
+        if second is None or not second.verified or second.corrected_world_from_cam is None:
+            first.times = times
+            first.extras["pass_2"] = {"ran": False, "first_offset_over_epsilon": d1 / eps,
+                                      "why": (obs2.failure if second is None and obs2.failure is not None else
+                                              (second.reason if second is not None else "the map gate at the "
+                                               "corrected pose"))}
+            return first
+        T2 = np.asarray(second.corrected_world_from_cam, float)
+        offset_world = camera_centre(T2) - camera_centre(T_est)
+        d2 = float(np.linalg.norm(offset_world))
+        sigma = math.hypot(cfg.sigma_rel * eps, first.extras["offset_std"])
+        extras = dict(first.extras, pass_2={"ran": True, "first_offset_over_epsilon": d1 / eps,
+                                            "second_offset_over_epsilon": d2 / eps,
+                                            "residual_over_epsilon": (second.offset_norm or 0.0) / eps,
+                                            "residual_std_over_epsilon": second.extras["offset_std"] / eps})
+        direction = (offset_world / d2).tolist() if d2 > 0 else first.direction_world
+        return decided(self.name, float(ndtr((eps - d2) / sigma)), cfg.cutoff, eps, n_features=first.n_features,
+                       n_inliers=first.n_inliers, n_final=first.n_final, direction_world=direction,
+                       offset_world=offset_world.tolist(), offset_norm=d2,
+                       rotation_error_deg=rotation_angle_deg(invert(T_est)[:3, :3] @ T2[:3, :3]),
+                       corrected_world_from_cam=T2.tolist(), times=times, extras=extras)
 
     def _decide(self, obs: Observation, scene_map, depth, sw: Stopwatch) -> Verdict:
         cfg, eps = self.config, obs.epsilon
