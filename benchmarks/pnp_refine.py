@@ -6,11 +6,13 @@ and the render, and the shortfall grows with the offset. Measured again from the
 new render are nearly aligned, so the second offset (the residual) is short by the same fraction of a much smaller
 length. The total, from the estimate to the second corrected pose, should then be unbiased.
 
-This script is the probe; verf's monitors do not run it. For every protocol test it runs ``VerfPnP`` at the estimate
-(pass 1, exactly today's VERF-PnP verdict), and where pass 1 verified with an offset within ``GATE`` epsilon, again at
-pass 1's corrected pose (pass 2). The refined offset is the distance from the estimate to pass 2's corrected pose, and
-its confidence uses pass 1's sigma. Where pass 2 does not verify, pass 1's verdict stands. Both are scored at VERF-PnP's
-cut-off (0.5) and at the safe operating point's bound on VERF-PnP (0.8), on the same seeded tests, with McNemar's test.
+The paired A/B of VERF-PnP's second pass (``PnPMonitorConfig.refine_band``). For every protocol test it runs
+``VerfPnP`` as verf runs it: at the estimate (pass 1, the one-pass verdict), and where pass 1 verified with an offset
+in the band, again at pass 1's corrected pose (pass 2). The refined offset is the distance from the estimate to pass
+2's corrected pose, and its confidence uses pass 1's sigma. Where pass 2 does not verify, pass 1's verdict stands. The
+verdict records pass 1's confidence, offset and time (``extras["pass_2"]``), so both arms come from one check. Both
+are scored at VERF-PnP's cut-off (0.5) and at the safe operating point's bound on VERF-PnP (0.8), on the same seeded
+tests, with McNemar's test.
 
     .venv/bin/python benchmarks/pnp_refine.py room terrain llff:fern:runs/maps/fern.pt \
         llff:fortress:runs/maps/fortress.pt room:mesh-jitter llff:horns:runs/maps/horns.pt --n-tests 200 --seed 1
@@ -23,7 +25,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 import time
 from pathlib import Path
@@ -36,43 +37,33 @@ from map_reliability import _source  # noqa: E402  (the sources of the bad-map a
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).parent / "results"
 RUNS = ROOT / "runs" / "pnp_refine"
-GATE = (0.7, 1.3)
-"""Pass 1's measured offset (in epsilon) for which pass 2 runs: where a few percent can move the decision."""
 CUTOFFS = {"verf-pnp (0.5)": 0.5, "safe bound (0.8)": 0.8}
 
 
 def _row(test, pnp, src, seed: int) -> dict:
-    from scipy.special import ndtr
-
-    from verf.poses import camera_centre
-
+    """One test through VERF-PnP as verf runs it (two passes near epsilon); pass 1's verdict is the one its
+    ``extras["pass_2"]`` records, so both arms come from the same check of the same photo."""
     eps = test.epsilon
     rng = np.random.default_rng([seed, test.index])  # as verf.evaluation.runner draws the sensor noise
     image = src.sensor_image(test.view, rng)
     K = src.intrinsics_of(test.view)
     t0 = time.perf_counter()
-    v1 = pnp.check(image, test.world_from_est, K, eps, src.map)
-    t1 = time.perf_counter() - t0
+    v = pnp.check(image, test.world_from_est, K, eps, src.map)
+    t = time.perf_counter() - t0
+    p2 = v.extras.get("pass_2")
     row = {"test": test.index, "error_over_epsilon": test.position_error / eps, "label": bool(test.label),
-           "verified": bool(v1.verified), "confidence_1": float(v1.confidence), "t_1": t1, "t_2": 0.0,
-           "offset_1": None, "offset_2": None, "confidence_2": float(v1.confidence), "pass_2": "not needed"}
-    if not v1.verified or v1.corrected_world_from_cam is None:
+           "verified": bool(v.verified), "confidence_2": float(v.confidence), "t_1": t, "t_2": 0.0,
+           "confidence_1": float(v.confidence), "offset_1": None, "offset_2": None, "pass_2": "not needed"}
+    if v.verified and v.offset_norm is not None:
+        row["offset_1"] = row["offset_2"] = v.offset_norm / eps
+    if p2 is None:
         return row
-    d1 = v1.offset_norm / eps
-    row["offset_1"] = d1
-    if not GATE[0] <= d1 <= GATE[1]:
-        return row
-    T_c1 = np.asarray(v1.corrected_world_from_cam)
-    t0 = time.perf_counter()
-    v2 = pnp.check(image, T_c1, K, eps, src.map)
-    row["t_2"] = time.perf_counter() - t0
-    if not v2.verified or v2.corrected_world_from_cam is None:
-        row["pass_2"] = "did not verify: pass 1 stands"
-        return row
-    d2 = float(np.linalg.norm(camera_centre(np.asarray(v2.corrected_world_from_cam))
-                              - camera_centre(test.world_from_est))) / eps
-    sigma = math.hypot(pnp.config.sigma_rel, v1.extras["offset_std"] / eps)
-    row.update(offset_2=d2, confidence_2=float(ndtr((1.0 - d2) / sigma)), pass_2="ran")
+    row.update(confidence_1=float(p2["first_confidence"]), offset_1=p2["first_offset_over_epsilon"],
+               t_1=float(p2["first_seconds"]), t_2=t - float(p2["first_seconds"]))
+    if p2["ran"]:
+        row.update(offset_2=p2["second_offset_over_epsilon"], pass_2="ran")
+    else:
+        row.update(offset_2=None, pass_2="did not verify: pass 1 stands")
     return row
 
 
@@ -81,7 +72,7 @@ def run_source(spec: str, n_tests: int, seed: int) -> dict:
     from verf.monitors.pnp import PnPMonitorConfig, VerfPnP
 
     src, views, kind = _source(spec)
-    pnp = VerfPnP(PnPMonitorConfig())
+    pnp = VerfPnP(PnPMonitorConfig())  # the default: two passes in the band
     out = {"spec": spec, "kind": kind, "variants": {}}
     RUNS.mkdir(parents=True, exist_ok=True)
     for variant in ("translation", "rotation"):
@@ -136,6 +127,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=1)
     args = ap.parse_args()
     from verf.evaluation.machine import machine_info
+    from verf.monitors.pnp import PnPMonitorConfig
     from verf.evaluation.provenance import loaded_sources, write_results
 
     t0 = time.time()
@@ -145,10 +137,10 @@ def main() -> None:
         sources[name] = entry
         print(f"{name}: done ({time.time() - t0:.0f} s)", file=sys.stderr, flush=True)
     out = {"command": "python " + " ".join([Path(sys.argv[0]).as_posix(), *sys.argv[1:]]),
-           "what": "VERF-PnP at the estimate (pass 1, today's verdict) and, where pass 1 measured 0.7-1.3 epsilon, again "
-                   "from pass 1's corrected pose (pass 2: the offset from the estimate to pass 2's corrected pose); "
-                   "a probe, not what verf's monitors run",
-           "seed": args.seed, "n_tests_per_variant": args.n_tests, "gate_epsilon": list(GATE),
+           "what": "VERF-PnP at the estimate (pass 1, the one-pass verdict) and, where pass 1 measured an offset in "
+                   "PnPMonitorConfig.refine_band, again from pass 1's corrected pose (pass 2, verf's default: the "
+                   "offset from the estimate to pass 2's corrected pose), both from the same check",
+           "seed": args.seed, "n_tests_per_variant": args.n_tests, "gate_epsilon": list(PnPMonitorConfig().refine_band),
            "machine": machine_info(), "wall_s": time.time() - t0, "sources": sources}
     write_results(RESULTS / "pnp_refine.json", out, loaded_sources(), script=__file__)
     print(f"wrote {RESULTS / 'pnp_refine.json'}")

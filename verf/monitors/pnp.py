@@ -115,17 +115,19 @@ class VerfPnP(ObservingMonitor):
             second = None if why is not None else self._decide(obs2, scene_map, depth2, sw2)
         times = first.times + (obs2.times if second is None else second.times)
         if second is None or not second.verified or second.corrected_world_from_cam is None:
-            first.times = times
             first.extras["pass_2"] = {"ran": False, "first_offset_over_epsilon": d1 / eps,
+                                      "first_confidence": first.confidence, "first_seconds": first.times.total,
                                       "why": (obs2.failure if second is None and obs2.failure is not None else
                                               (second.reason if second is not None else "the map gate at the "
                                                "corrected pose"))}
+            first.times = times
             return first
         T2 = np.asarray(second.corrected_world_from_cam, float)
         offset_world = camera_centre(T2) - camera_centre(T_est)
         d2 = float(np.linalg.norm(offset_world))
         sigma = math.hypot(cfg.sigma_rel * eps, first.extras["offset_std"])
         extras = dict(first.extras, pass_2={"ran": True, "first_offset_over_epsilon": d1 / eps,
+                                            "first_confidence": first.confidence, "first_seconds": first.times.total,
                                             "second_offset_over_epsilon": d2 / eps,
                                             "residual_over_epsilon": (second.offset_norm or 0.0) / eps,
                                             "residual_std_over_epsilon": second.extras["offset_std"] / eps})
