@@ -484,7 +484,10 @@ ARCHIVE_NOTES = {  # file stem (prefix) -> what it measured, one line
                              "fail); not rerun: the threads lever since leaves every verdict as it was (lever_threads_ab_r10.json)",
     "lever_threads_ab_r10": "round 10's paired A/B of the two-cores lever (verf.parallel): 0 of 3,200 tests with a "
                             "different verdict; not rerun in round 11, whose gate bound changes verdicts on purpose "
-                            "(gate_pnp_inliers_ab.json)",
+                            "(gate_pnp_inliers_ab_r11.json)",
+    "gate_pnp_inliers_ab_r11": "round 11's paired A/B of the gate's bound on the map-depth pose's inlier fraction "
+                               "(seed 0); not rerun in round 16: the code it compared against is gone, and VERF-PnP's "
+                               "second pass changed the verdicts of both arms",
     "mutation_check_r8": "round 8's mutation check, 145 of 145 mutants killed; not rerun in round 9 (4 mutants of its "
                          "new code are listed in benchmarks/mutation_check.py)",
     "essential_study": "VERF-Light's essential matrix estimated several ways",
@@ -632,9 +635,6 @@ def map_reliability_sections() -> list[str]:
                              f"{pct(be['coverage'])} -> {pct(af['coverage'])}"])
         out += table(["source, variant", "method", "refused by the gate", "accuracy [95 %]", "false-accept rate [95 %]",
                       "accepted at >= 1.25 epsilon", "coverage"], rows) + [""]
-    ab = load("gate_pnp_inliers_ab.json")
-    if ab:
-        out += _lever_section(ab, "the gate's bound on the map-depth pose's inlier fraction, seed 0")
     bm = load("bad_maps.json")
     if bm:
         out += ["## Every monitor on good and bad maps (seed 0, with the reliability gate)", "",
@@ -716,7 +716,8 @@ def speed_sections() -> list[str]:
         if stages:
             out += ["verf-fused-safe's own stage times (median ms):", ""]
             out += table(["map", "render", "flow", "geometry", "total"], stages) + [""]
-    # the A/Bs of the map-depth lever (not kept, round 9) and the threads lever (kept, round 10) are archived
+    for path in sorted(RESULTS.glob("*_ab.json")):  # benchmarks/lever_ab.py's paired A/Bs at the current code
+        out += _lever_section(load(path.name), f"{path.stem} (benchmarks/lever_ab.py)")
     return out
 
 
