@@ -188,8 +188,7 @@ def evaluate(
 
         if map is None:
             raise VerfError("--dataset needs --map (a learned map made with `verf map-fit`)")
-        pool = config.workers or os.cpu_count() or 1  # each process of the pool gets the photos again
-        check_dataset_path(dataset, data, worker_copies=pool if pool > 1 and config.executor == "process" else 0)
+        check_dataset_path(dataset, data)  # the pool's processes share the photos (verf.datasets.shared_frames)
         source, view_indices = photo_source(dataset, map, sensor_views, epsilon, max_side, options=data)
     else:
         from verf.scenes import build_scene
@@ -633,12 +632,12 @@ def _check_map_suffix(out: Path, representation: str, why: str | None = None) ->
                             f"{out.with_suffix(suffixes[0]).name}{other}")
 
 
-def check_dataset_path(path: Path, options: DatasetOptions | None = None, worker_copies: int = 0) -> None:
+def check_dataset_path(path: Path, options: DatasetOptions | None = None) -> None:
     """A dataset is a folder (LLFF, NeX, COLMAP model, TUM RGB-D) or a transforms.json: any other file is refused by
     name here, where the readers would say only that no dataset exists at the path. A TUM RGB-D folder without its
     camera (a sequence as the benchmark publishes it) is refused with the file to write, before the frames load; so is
-    a camera file with skew or another lens model (as ``--intrinsics`` is), and a run too long for the free memory
-    (``worker_copies``: processes that each get a copy of its colour frames)."""
+    a camera file with skew or another lens model (as ``--intrinsics`` is), and a run too long for the free memory (a
+    pool's workers share one copy of the frames: verf.datasets.shared_frames)."""
     path = Path(path)
     if path.is_file() and path.suffix.lower() != ".json":
         raise InvalidInputError(f"dataset {path} is a file: give the dataset's folder (an LLFF or NeX scene, a COLMAP "
@@ -660,7 +659,7 @@ def check_dataset_path(path: Path, options: DatasetOptions | None = None, worker
         camera = Path(options.intrinsics) if options is not None and options.intrinsics else path / "intrinsics.json"
         if camera.is_file():  # the checks of --intrinsics: no skew, no other lens model
             _refuse_other_distortion(camera)
-        _check_tum_memory(path, options or DatasetOptions(), worker_copies)
+        _check_tum_memory(path, options or DatasetOptions())
 
 
 DATASET_MEMORY_SHARE = 0.8
@@ -685,9 +684,9 @@ def _free_memory_bytes() -> int | None:
         return None
 
 
-def _check_tum_memory(path: Path, options: DatasetOptions, worker_copies: int = 0) -> None:
+def _check_tum_memory(path: Path, options: DatasetOptions) -> None:
     """Refuse a TUM RGB-D run too long to hold in this machine's memory, naming the --data.stride that fits: verf holds
-    every frame as float32 colour and depth, and each of ``worker_copies`` processes gets the colour frames again."""
+    every frame as float32 colour and depth."""
     from verf.datasets.tum_rgbd import read_intrinsics, read_list
 
     free = _free_memory_bytes()
@@ -696,7 +695,7 @@ def _check_tum_memory(path: Path, options: DatasetOptions, worker_copies: int = 
     camera, _, _ = read_intrinsics(Path(options.intrinsics) if options.intrinsics else path / "intrinsics.json")
     total = len(read_list(path / "rgb.txt", "colour images")[0])
     pixels = int(camera.width) * int(camera.height)
-    per_frame = pixels * 16 + worker_copies * pixels * 12  # float32 RGB and depth, and RGB in each worker
+    per_frame = pixels * 16  # float32 RGB and depth
 
     def size(n_bytes: float) -> str:
         return f"{n_bytes / 1e9:.1f} GB" if n_bytes >= 1e8 else f"{n_bytes / 1e6:.0f} MB"
@@ -706,19 +705,16 @@ def _check_tum_memory(path: Path, options: DatasetOptions, worker_copies: int = 
 
     if frames(options.stride) * per_frame <= DATASET_MEMORY_SHARE * free:
         return
-    held = "as verf holds them (float32 colour and depth" + (
-        f", the colour again in each of {worker_copies} worker processes)" if worker_copies else ")")
+    held = "as verf holds them (float32 colour and depth)"
     used = "" if options.stride == 1 else f" ({frames(options.stride)} read with --data.stride {options.stride})"
     said = f"{path} holds {total} frames{used}, about {size(frames(options.stride) * per_frame)} {held}, and this " \
            f"machine has {size(free)} free"
     if per_frame > SUGGESTED_MEMORY_SHARE * free:
-        raise InvalidInputError(f"{said}: not even one frame fits; free memory" +
-                                (", or give --workers 1" if worker_copies > 1 else ""))
+        raise InvalidInputError(f"{said}: not even one frame fits; free memory")
     stride = next(s for s in range(options.stride, total + 1) if frames(s) * per_frame <= SUGGESTED_MEMORY_SHARE * free)
     raise InvalidInputError(
         f"{said}: give --data.stride {stride} ({frames(stride)} frames, {size(frames(stride) * per_frame)}), the same to "
-        "every command that reads this folder (its held-out frames are then the same)"
-        + (", or fewer --workers" if worker_copies > 1 else ""))
+        "every command that reads this folder (its held-out frames are then the same)")
 
 
 MAP_CHECK_FILES = ("map_check.json", "map_check.png")

@@ -71,23 +71,27 @@ def test_a_run_too_long_for_the_free_memory_is_refused_with_the_stride_that_fits
     assert main(["map-check", str(run / "map.npz"), str(run), "--max-views", "1", "--out", str(tmp_path / "c")]) == 0
 
 
-def test_the_memory_check_counts_each_worker_and_a_frame_too_large_for_any_stride(tmp_path, capsys, monkeypatch):
-    """evaluate's pool gives each worker the colour frames again (0.57 MB each here): 12 frames fit a 15 MB machine
-    alone (9 MB), not with two workers (23 MB). monitor's workers share one copy (recorded.ArrayImages), so two of
-    them fit. A machine with 0.9 MB free cannot hold one frame, whatever the stride."""
+def test_the_memory_check_counts_one_copy_for_a_pool_and_a_frame_too_large_for_any_stride(tmp_path, capsys,
+                                                                                          monkeypatch):
+    """A pool's workers share one copy of the frames (verf.datasets.shared_frames), so the check counts it once,
+    with any --workers: 12 frames (9 MB) do not fit a 10 MB machine and are refused with the stride that fits, with
+    one worker or two, in evaluate and in monitor; on a 15 MB machine two of monitor's workers go on (to the missing
+    trajectory). A machine with 0.9 MB free cannot hold one frame, whatever the stride."""
     import verf.cli as cli
 
     run = tmp_path / "run"
     assert main(["scene-export", "tiny", str(run), "--format", "tum-rgbd"]) == 0
     capsys.readouterr()
-    monkeypatch.setattr(cli, "_free_memory_bytes", lambda: 15_000_000)
-    assert main(["evaluate", str(tmp_path / "e"), "--dataset", str(run), "--map", str(run / "map.npz"),
-                 "--workers", "2"]) == 1
-    err = capsys.readouterr().err
-    assert "the colour again in each of 2 worker processes" in err and "give --data.stride 4 (3 frames" in err
-    assert "or fewer --workers" in err
+    monkeypatch.setattr(cli, "_free_memory_bytes", lambda: 10_000_000)
     argv = ["monitor", str(tmp_path / "m"), "--dataset", str(run), "--trajectory", str(tmp_path / "est.txt"),
             "--map", str(run / "map.npz"), "--epsilon", "0.05"]
+    for cmd in (["evaluate", str(tmp_path / "e"), "--dataset", str(run), "--map", str(run / "map.npz")], argv):
+        for workers in ("1", "2"):
+            assert main([*cmd, "--workers", workers]) == 1
+            err = capsys.readouterr().err
+            assert "about 9 MB as verf holds them (float32 colour and depth)" in err, err
+            assert "give --data.stride 3 (4 frames, 3 MB)" in err and "worker" not in err
+    monkeypatch.setattr(cli, "_free_memory_bytes", lambda: 15_000_000)
     assert main([*argv, "--workers", "2"]) == 1  # shared: the frames fit; on to the missing trajectory
     err = capsys.readouterr().err
     assert "est.txt" in err and "worker processes" not in err

@@ -12,6 +12,7 @@ import numpy as np
 
 from verf.datasets.base import PosedImages, resize_image
 from verf.datasets.options import DatasetOptions, read_dataset
+from verf.datasets.shared_frames import ArrayImages
 from verf.errors import DatasetError, InvalidInputError
 
 
@@ -73,7 +74,7 @@ def photo_source(dataset: str | Path, map_path: str | Path, sensor_views: Litera
                                "--sensor-views train")
     src = PhotoSource(
         name=ds.name, epsilon=float(epsilon), units=ds.units, views=np.asarray(ds.world_from_cam), map=scene_map,
-        images=list(ds.images), intrinsics=list(ds.intrinsics), sensor_indices=[int(i) for i in views],
+        images=ArrayImages(ds.images), intrinsics=list(ds.intrinsics), sensor_indices=[int(i) for i in views],
         notes=f"{len(ds)} posed photos from {dataset}, map {map_path} (sha256 {file_sha256(map_path)[:16]}), "
               f"{sensor_views} sensor views" + ("" if max_side is None else f", long side at most {max_side} px")
               + ("" if options == DatasetOptions() else f", read with {options}"),

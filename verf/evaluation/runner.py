@@ -412,7 +412,10 @@ def _run_ray(worker: Worker, tests: Sequence[TestCase], workers: int, address: s
     n = workers or max(1, int(ray.cluster_resources().get("CPU", 1)))
     n = min(n, len(tests))
     actor = ray.remote(num_cpus=1)(_RayWorker)
-    ref = ray.put(worker)  # the source travels once to the object store, not once per actor
+    from verf.datasets.shared_frames import frames_by_copy
+
+    with frames_by_copy():  # an actor may run on another node, which cannot map this machine's frames file
+        ref = ray.put(worker)  # the source travels once to the object store, not once per actor
     actors = [actor.remote(ref) for _ in range(n)]
     try:
         yield from ActorPool(actors).map_unordered(lambda a, t: a.run.remote(t), list(tests))

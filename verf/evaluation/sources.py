@@ -6,7 +6,7 @@ Built-in scenes and photo datasets with learned maps plug in through ``EvalSourc
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Protocol, Sequence
 
 import numpy as np
 
@@ -85,7 +85,9 @@ class PhotoSource:
     units: str
     views: np.ndarray
     map: SceneMap
-    images: list  # float32 (H, W, 3) per view, or callables returning one
+    images: Sequence[np.ndarray]
+    """float32 (H, W, 3) per view: a list, or verf.datasets.shared_frames.ArrayImages, which a process pool's workers
+    share instead of each receiving a copy."""
     intrinsics: list[Intrinsics]
     sensor_indices: list[int] = field(default_factory=list)
     notes: str = ""
@@ -94,8 +96,7 @@ class PhotoSource:
         return self.intrinsics[view]
 
     def sensor_image(self, view: int, rng: np.random.Generator) -> np.ndarray:
-        img = self.images[view]
-        return img() if callable(img) else img
+        return self.images[view]
 
     def altitude_of(self, view: int) -> float | None:
         return None

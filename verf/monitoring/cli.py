@@ -233,7 +233,7 @@ def monitor(
                                         "stamps)")
             from verf.cli import check_dataset_path
 
-            check_dataset_path(dataset, data)  # the pool's processes share the frames (recorded.ArrayImages)
+            check_dataset_path(dataset, data)  # the pool's processes share the frames (verf.datasets.shared_frames)
             print(f"reading the dataset {dataset} ...", file=sys.stderr)
             run = dataset_run(dataset, trajectory, eps, map, tolerance, ground_truth, body, frames, data)
         elif images is not None:

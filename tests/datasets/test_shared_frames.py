@@ -1,6 +1,6 @@
-"""A run's in-memory frames (a dataset's undistorted photos, a bag's decoded images) reach monitor's worker
-processes as one shared, read-only file, not as a copy in each worker; the verdicts are the same as with one
-process."""
+"""In-memory frames (a dataset's undistorted photos, a bag's decoded images) reach the worker processes of
+`verf monitor` and `verf evaluate` as one shared, read-only file, not as a copy in each worker; the verdicts are
+the same as with one process."""
 
 import gc
 import json
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 
 from verf.cli import main
-from verf.monitoring import recorded
-from verf.monitoring.recorded import ArrayImages
+from verf.datasets import shared_frames
+from verf.datasets.shared_frames import ArrayImages, frames_by_copy
 from verf.monitoring.tum import read_tum, write_tum
 from verf.scenes import build_scene
 from verf.scenes.export import export_tum_rgbd
@@ -98,9 +98,9 @@ def test_a_file_left_by_a_killed_run_is_removed_by_the_next(own_temp_folder):
     import sys
 
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True)
-    orphan = own_temp_folder / f"verf-frames-{recorded._host()}-{int(dead.stdout)}-abc.bin"
+    orphan = own_temp_folder / f"verf-frames-{shared_frames._host()}-{int(dead.stdout)}-abc.bin"
     orphan.write_bytes(b"x" * 100)
-    mine = own_temp_folder / f"verf-frames-{recorded._host()}-{os.getpid()}-def.bin"  # this process is alive: kept
+    mine = own_temp_folder / f"verf-frames-{shared_frames._host()}-{os.getpid()}-def.bin"  # this process is alive: kept
     mine.write_bytes(b"x")
     pickle.dumps(ArrayImages(_frames(2)))
     assert not orphan.exists() and mine.exists()
@@ -110,13 +110,13 @@ def test_two_workers_decide_as_one(tmp_path, monkeypatch):
     import tempfile
 
     written = []
-    real_write = recorded._write_frames
+    real_write = shared_frames._write_frames
 
     def counted(images):
         written.append(len(images))
         return real_write(images)
 
-    monkeypatch.setattr(recorded, "_write_frames", counted)
+    monkeypatch.setattr(shared_frames, "_write_frames", counted)
     room = build_scene("room")
     tum = export_tum_rgbd(room, tmp_path / "tum", n_frames=8, seed=0)
     gt = read_tum(tum / "groundtruth.txt")
@@ -139,3 +139,43 @@ def test_two_workers_decide_as_one(tmp_path, monkeypatch):
     assert written == [8]  # the two-worker run wrote its 8 frames once; the one-process run, never
     gc.collect()
     assert not list(Path(tempfile.gettempdir()).glob("verf-frames-*"))  # and removed them
+
+
+def test_evaluate_workers_share_the_photos_and_decide_as_one(tmp_path, monkeypatch):
+    """`verf evaluate --dataset` with two workers: the photos are written once for the pool, and every test's
+    verdict is the one a single process gives."""
+    import tempfile
+
+    written = []
+    real_write = shared_frames._write_frames
+
+    def counted(images):
+        written.append(len(images))
+        return real_write(images)
+
+    monkeypatch.setattr(shared_frames, "_write_frames", counted)
+    run = tmp_path / "run"
+    assert main(["scene-export", "tiny", str(run), "--format", "tum-rgbd"]) == 0
+    tables = {}
+    for w in (1, 2):
+        out = tmp_path / f"e{w}"
+        assert main(["evaluate", str(out), "--dataset", str(run), "--map", str(run / "map.npz"), "--n-tests", "4",
+                     "--variants", "translation", "--methods", "verf-light", "verf-pnp", "--workers", str(w)]) == 0
+        rows = json.loads((out / "results.json").read_text())["variants"]["translation"]["rows"]
+        tables[w] = [(r["test"], [(r[f"{m}.verified"], r[f"{m}.confidence"]) for m in ("verf-light", "verf-pnp")])
+                     for r in rows]
+    assert len(tables[1]) == 4 and tables[1] == tables[2]
+    assert written == [12]  # the exported run's 12 frames, once, for the two-worker run only
+    gc.collect()
+    assert not list(Path(tempfile.gettempdir()).glob("verf-frames-*"))
+
+
+def test_frames_go_by_copy_to_workers_that_may_be_elsewhere(own_temp_folder):
+    """A Ray cluster's actors may run on other machines, which cannot map this one's file (verf.evaluation.runner)."""
+    frames = _frames(3)
+    with frames_by_copy():
+        state = ArrayImages(frames).__getstate__()
+    assert "images" in state and not list(own_temp_folder.glob("verf-frames-*"))
+    images = ArrayImages(frames)  # the file lives as long as the object that wrote it
+    np.testing.assert_array_equal(pickle.loads(pickle.dumps(images)).load(2), frames[2])
+    assert len(list(own_temp_folder.glob("verf-frames-*"))) == 1  # outside it, shared again
