@@ -50,3 +50,44 @@ def test_the_command_line_prints_verf_warnings_as_one_plain_line():
     assert line == "verf: warning: run: dropped 3 of 20 colour frames\n"
     other = _format_warning(UserWarning("x"), UserWarning, "/usr/lib/python3/site-packages/torch/nn.py", 3)
     assert other.startswith("/usr/lib/python3/site-packages/torch/nn.py:3: UserWarning")
+
+
+SHARED_FERN = Path(__file__).resolve().parents[3] / "shared" / "data" / "llff" / "fern"
+
+
+def _strided_formats(tmp_path):
+    """(folder, its image files in the reader's order) for a COLMAP model that verf wrote and a copy of LLFF fern."""
+    import shutil
+
+    from verf.scenes import build_scene
+    from verf.scenes.export import export_colmap
+
+    colmap = export_colmap(build_scene("tiny"), tmp_path / "colmap", n_images=7, n_points=100)
+    out = [(colmap, sorted((colmap / "images").iterdir()))]
+    if SHARED_FERN.is_dir():
+        fern = tmp_path / "fern"
+        shutil.copytree(SHARED_FERN, fern)
+        out.append((fern, sorted((fern / "images_8").iterdir())))
+    return out
+
+
+def test_every_format_reads_only_the_frames_at_the_stride(tmp_path):
+    """--data.stride picks the frames before any image is read, in every format, not only a TUM folder's: the
+    strided read is the full read's every 3rd frame, and an unreadable photo between them is never opened."""
+    import numpy as np
+
+    from verf.errors import DatasetError
+
+    for folder, files in _strided_formats(tmp_path):
+        full = read_dataset(folder)
+        ds = read_dataset(folder, DatasetOptions(stride=3))
+        assert ds.image_names == full.image_names[::3] and len(ds) == len(files[::3])
+        np.testing.assert_allclose(ds.world_from_cam, np.asarray(full.world_from_cam)[::3])
+        np.testing.assert_array_equal(ds.images[1], full.images[3])
+        if full.near_far is not None:
+            np.testing.assert_allclose(ds.near_far, np.asarray(full.near_far)[::3])
+        assert ds.intrinsics == full.intrinsics[::3] and getattr(ds, "scale", 1.0) == getattr(full, "scale", 1.0)
+        files[1].write_bytes(b"not an image")  # skipped at stride 3
+        assert read_dataset(folder, DatasetOptions(stride=3)).image_names == ds.image_names
+        with pytest.raises(DatasetError, match=files[1].name):
+            read_dataset(folder)

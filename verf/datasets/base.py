@@ -143,6 +143,14 @@ class PosedImages:
         return idx[idx % HOLD_OUT_EVERY != 0]
 
 
+def every(n: int, stride: int) -> list[int]:
+    """The indices of every ``stride``-th of ``n`` frames, from the first: the frames a dataset is read with
+    (``--data.stride``). A reader picks them before it reads any image, so a long capture need not fit in memory."""
+    if isinstance(stride, bool) or int(stride) != stride or stride < 1:
+        raise InvalidInputError(f"stride must be a whole number >= 1, got {stride!r}")
+    return list(range(0, n, int(stride)))
+
+
 def list_images(folder: Path) -> list[Path]:
     """Image files directly in ``folder``, sorted by name. Raises DatasetError if there are none."""
     if not folder.is_dir():

@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from verf.camera import Intrinsics
-from verf.datasets.base import PosedImages, read_image
+from verf.datasets.base import PosedImages, every, read_image
 from verf.datasets.llff import COLMAP_TO_OPENCV_PIXEL
 from verf.errors import DatasetError, InvalidInputError
 
@@ -205,17 +205,19 @@ def _scene_name(model_dir: Path) -> str:
     return model_dir.name
 
 
-def load_colmap(path: str | Path, images_dir: str | Path | None = None) -> PosedImages:
+def load_colmap(path: str | Path, images_dir: str | Path | None = None, stride: int = 1) -> PosedImages:
     """Load a COLMAP model with its images (see the module docstring for frames, pixels and camera models).
 
     ``path`` is a model folder (``sparse/0``, binary or text) or a scene folder with ``sparse/0``;
     ``images_dir`` is where the image names of the model are found (default: ``images/`` beside the
-    model, :func:`default_images_dir`).
+    model, :func:`default_images_dir`); with ``stride``, only every stride-th registered image (by name) is read.
     """
     from verf.datasets.transforms_json import undistort
 
     rec, model_dir = read_model(path)
     names, poses, cams = _registered(rec, model_dir)
+    keep = every(len(names), stride)
+    names, poses, cams = [names[i] for i in keep], poses[keep], [cams[i] for i in keep]
     img_dir = Path(images_dir) if images_dir is not None else default_images_dir(model_dir)
     if not img_dir.is_dir():
         raise DatasetError(

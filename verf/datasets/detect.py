@@ -58,13 +58,13 @@ def load_dataset(path: str | Path, **kwargs: Any) -> PosedImages:
     if fmt == "inria_cameras":
         from verf.datasets.inria_cameras import load_inria_cameras
 
-        return load_inria_cameras(path, **{k: v for k, v in kwargs.items() if k == "images_dir"})
+        return load_inria_cameras(path, **{k: v for k, v in kwargs.items() if k in ("images_dir", "stride")})
     if fmt == "llff":
         return load_llff(path, **kwargs)
     if fmt == "colmap":
         from verf.datasets.colmap import load_colmap
 
-        return load_colmap(path, **{k: v for k, v in kwargs.items() if k == "images_dir"})
+        return load_colmap(path, **{k: v for k, v in kwargs.items() if k in ("images_dir", "stride")})
     if fmt == "tum_rgbd":
         from verf.datasets.tum_rgbd import load_tum_rgbd
 

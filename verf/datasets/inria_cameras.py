@@ -30,7 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from verf.camera import Intrinsics
-from verf.datasets.base import IMAGE_SUFFIXES, PosedImages
+from verf.datasets.base import IMAGE_SUFFIXES, PosedImages, every
 from verf.errors import DatasetError, InvalidInputError
 from verf.io import read_image
 from verf.poses import check_pose
@@ -76,8 +76,9 @@ def _find_image(folder: Path, name: str) -> Path | None:
     return None
 
 
-def load_inria_cameras(path: str | Path, images_dir: str | Path | None = None) -> PosedImages:
-    """A ``cameras.json`` (file or its folder) and its images -> :class:`PosedImages` (OpenCV frame)."""
+def load_inria_cameras(path: str | Path, images_dir: str | Path | None = None, stride: int = 1) -> PosedImages:
+    """A ``cameras.json`` (file or its folder) and its images -> :class:`PosedImages` (OpenCV frame); with ``stride``,
+    only every stride-th camera that has its image is read."""
     p = Path(path)
     if p.is_dir():
         p = p / "cameras.json"
@@ -92,7 +93,7 @@ def load_inria_cameras(path: str | Path, images_dir: str | Path | None = None) -
     if images_dir is None:
         images_dir = p.parent / "images" if (p.parent / "images").is_dir() else p.parent
     folder = Path(images_dir)
-    images, intrinsics, poses, names, missing = [], [], [], [], []
+    present, missing = [], []
     for i, e in enumerate(sorted(entries, key=lambda e: (e.get("id", 0), str(e.get("img_name", ""))))):
         where = f"{p} camera {i} ({e.get('img_name', '?')})"
         name = e.get("img_name")
@@ -104,6 +105,9 @@ def load_inria_cameras(path: str | Path, images_dir: str | Path | None = None) -
         if f is None:
             missing.append(name)
             continue
+        present.append((K, T, f))
+    images, intrinsics, poses, names = [], [], [], []
+    for K, T, f in (present[i] for i in every(len(present), stride)):
         img = read_image(f)
         if img.shape[:2] != K.shape:
             K = K.scaled(img.shape[1], img.shape[0])

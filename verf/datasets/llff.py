@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from verf.camera import Intrinsics
-from verf.datasets.base import PosedImages, list_images, load_npy, read_image, resize_image
+from verf.datasets.base import PosedImages, every, list_images, load_npy, read_image, resize_image
 from verf.errors import DatasetError, InvalidInputError
 from verf.poses import llff_to_opencv
 
@@ -99,8 +99,9 @@ def _check_scene_dir(scene_dir: Path) -> Path:
     return scene_dir
 
 
-def load_llff(scene_dir: str | Path, factor: int = 8) -> PosedImages:
-    """Load an LLFF scene: ``poses_bounds.npy`` with ``images_{factor}/`` (``images/`` when factor is 1).
+def load_llff(scene_dir: str | Path, factor: int = 8, stride: int = 1) -> PosedImages:
+    """Load an LLFF scene: ``poses_bounds.npy`` with ``images_{factor}/`` (``images/`` when factor is 1); with
+    ``stride``, only every stride-th photo is read (the scale still comes from every photo's bounds).
 
     Intrinsics are LLFF's full-resolution ``f`` with the principal point at the
     image centre, scaled to the size of the images found. Frames: OpenCV
@@ -118,6 +119,9 @@ def load_llff(scene_dir: str | Path, factor: int = 8) -> PosedImages:
         )
     files = list_images(image_dir)
     _check_count(len(files), len(c2w), image_dir, poses_file)
+    s = nerf_scale(bounds)
+    keep = every(len(files), stride)
+    files, c2w, hwf, bounds = [files[i] for i in keep], c2w[keep], hwf[keep], bounds[keep]
     images = _load_images(files)
     h, w = images[0].shape[:2]
     intrinsics = []
@@ -130,7 +134,6 @@ def load_llff(scene_dir: str | Path, factor: int = 8) -> PosedImages:
         cx, cy = float(W) / 2 + COLMAP_TO_OPENCV_PIXEL, float(H) / 2 + COLMAP_TO_OPENCV_PIXEL
         full = Intrinsics(float(f), float(f), cx, cy, int(W), int(H))
         intrinsics.append(full.scaled(w, h))
-    s = nerf_scale(bounds)
     return PosedImages(
         name=scene_dir.name,
         images=images,
@@ -143,7 +146,7 @@ def load_llff(scene_dir: str | Path, factor: int = 8) -> PosedImages:
     )
 
 
-def load_nex(scene_dir: str | Path, target_width: int | None = 504) -> PosedImages:
+def load_nex(scene_dir: str | Path, target_width: int | None = 504, stride: int = 1) -> PosedImages:
     """Load an LLFF scene with the NeX re-calibration.
 
     Needs ``images_nex/``, ``nex_poses_bounds_in_llff_frame.npy`` (N, 14: 3x4
@@ -152,7 +155,8 @@ def load_nex(scene_dir: str | Path, target_width: int | None = 504) -> PosedImag
     ``images_nex`` size) and the original ``poses_bounds.npy``, whose near bounds
     fix the NeRF scale so that units match :func:`load_llff` (data README).
     Images are resized to ``target_width`` (height keeps the aspect ratio;
-    None keeps the NeX size) and the intrinsics are scaled with them.
+    None keeps the NeX size) and the intrinsics are scaled with them. With ``stride``, only every stride-th photo
+    is read.
 
     ``near_far`` are the original LLFF bounds of the same photos (row i is the
     same photo in both files), in the same units. The NeX file's own bounds come
@@ -189,9 +193,11 @@ def load_nex(scene_dir: str | Path, target_width: int | None = 504) -> PosedImag
     size = None
     if target_width is not None:
         size = (int(target_width), int(round(H * target_width / W)))
+    s = nerf_scale(llff_bounds)
+    keep = every(len(files), stride)
+    files, arr, llff_bounds = [files[i] for i in keep], arr[keep], llff_bounds[keep]
     images = _load_images(files, size, expected_hw=(int(H), int(W)))
     h, w = images[0].shape[:2]
-    s = nerf_scale(llff_bounds)
     return PosedImages(
         name=scene_dir.name,
         images=images,

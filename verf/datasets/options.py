@@ -10,7 +10,7 @@ frames differently, a map records the names of the frames it was fitted on, and 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -25,9 +25,8 @@ class DatasetOptions:
     """How the dataset is read (every format unless a field says otherwise)."""
 
     stride: int = 1
-    """Use every stride-th frame (1: all). A TUM RGB-D folder reads only those frames, so a long run need not be
-    loaded whole; other formats pick them after reading. The held-out rule (index % 8 == 0) applies to the frames
-    used."""
+    """Use every stride-th frame (1: all). Only those frames are read, so a long run need not fit in memory. The
+    held-out rule (index % 8 == 0) applies to the frames used."""
     skip_unmatched: bool = True
     """TUM RGB-D: drop colour frames with no depth image or no ground-truth pose within --data.max-time-diff (a
     motion-capture gap, a tracker that started late), with one warning that counts them, as TUM's associate.py drops
@@ -78,22 +77,8 @@ def read_dataset(path: str | Path, options: DatasetOptions = DatasetOptions()) -
         raise InvalidInputError(f"{', '.join(given)} only apply to a TUM RGB-D folder; {path} is read as {fmt}")
     if options.images is not None and fmt not in ("colmap", "inria_cameras"):
         raise InvalidInputError(f"--data.images is for a COLMAP model or an INRIA cameras.json; {path} is read as {fmt}")
-    ds = load_dataset(path, **({} if options.images is None else {"images_dir": options.images}))
-    return every_nth(ds, int(options.stride))
+    return load_dataset(path, stride=int(options.stride),
+                        **({} if options.images is None else {"images_dir": options.images}))
 
 
-def every_nth(ds: PosedImages, stride: int) -> PosedImages:
-    """Every ``stride``-th frame of ``ds`` (all of its per-frame fields; the capture's points are kept)."""
-    if stride == 1:
-        return ds
-    keep = list(range(0, len(ds), stride))
-
-    def pick(x):
-        return None if x is None else [x[i] for i in keep] if isinstance(x, list) else np.asarray(x)[keep]
-
-    return replace(ds, images=pick(ds.images), intrinsics=pick(ds.intrinsics),
-                   world_from_cam=np.asarray(ds.world_from_cam)[keep], near_far=pick(ds.near_far),
-                   image_names=pick(ds.image_names), depths=pick(ds.depths), timestamps=pick(ds.timestamps))
-
-
-__all__ = ["DatasetOptions", "read_dataset", "every_nth"]
+__all__ = ["DatasetOptions", "read_dataset"]

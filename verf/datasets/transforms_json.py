@@ -26,7 +26,7 @@ import cv2
 import numpy as np
 
 from verf.camera import Intrinsics
-from verf.datasets.base import PosedImages, read_image, resize_image
+from verf.datasets.base import PosedImages, every, read_image, resize_image
 from verf.datasets.llff import COLMAP_TO_OPENCV_PIXEL
 from verf.errors import DatasetError, InvalidInputError
 from verf.poses import check_pose, nearest_rotation, opengl_to_opencv
@@ -123,12 +123,13 @@ def _pose(frame: dict, index: int, path: Path) -> np.ndarray:
         raise DatasetError(f"{e} (scaled or mirrored transform_matrix is not supported)") from None
 
 
-def load_transforms_json(path_or_dir: str | Path, downscale: float = 1.0) -> PosedImages:
+def load_transforms_json(path_or_dir: str | Path, downscale: float = 1.0, stride: int = 1) -> PosedImages:
     """Load a ``transforms.json`` capture (file, or a folder holding one).
 
     Frames whose image file is missing are skipped with a warning that says how
     many. Images are undistorted at their stored size, then shrunk by
-    ``downscale`` (2 halves width and height); intrinsics are scaled with them.
+    ``downscale`` (2 halves width and height); intrinsics are scaled with them. With ``stride``, only every
+    stride-th frame that has its image is read.
     """
     path = Path(path_or_dir)
     if path.is_dir():
@@ -138,7 +139,7 @@ def load_transforms_json(path_or_dir: str | Path, downscale: float = 1.0) -> Pos
     shared = {k: data[k] for k in _CAMERA_KEYS if k in data}
     if downscale <= 0:
         raise DatasetError(f"downscale must be positive, got {downscale}")
-    images, intrinsics, poses, names, missing = [], [], [], [], []
+    present, missing = [], []
     for i, frame in enumerate(data["frames"]):
         file_path = frame.get("file_path") if isinstance(frame, dict) else None
         if not isinstance(file_path, str):
@@ -147,7 +148,9 @@ def load_transforms_json(path_or_dir: str | Path, downscale: float = 1.0) -> Pos
         if image_file is None:
             missing.append(file_path)
             continue
-        T = _pose(frame, i, path)
+        present.append((frame, image_file, _pose(frame, i, path)))
+    images, intrinsics, poses, names = [], [], [], []
+    for frame, image_file, T in (present[i] for i in every(len(present), stride)):
         img = read_image(image_file)
         params = {**shared, **{k: frame[k] for k in _CAMERA_KEYS if k in frame}}
         K, dist, fisheye = _camera(params, img.shape[1], img.shape[0])
