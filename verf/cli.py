@@ -577,36 +577,8 @@ def read_camera(spec: str):
     intr = read_intrinsics(spec)  # the pinhole, and a file that is not a JSON object of it, refused as before
     if not Path(spec).is_file():
         return intr, np.zeros(5)
-    _refuse_other_distortion(Path(spec))
-    _, distortion, _depth_scale = read_camera_file(Path(spec))
+    _, distortion, _depth_scale = read_camera_file(Path(spec))  # refuses skew and other lens models
     return intr, distortion
-
-
-OTHER_DISTORTION_KEYS = ("k4", "k5", "k6", "s1", "s2", "s3", "s4", "tauX", "tauY", "d", "D", "dist", "distortion",
-                         "distortion_coefficients", "dist_coeffs", "distortion_coeffs", "K1", "K2", "K3", "P1", "P2")
-"""Keys of other camera files (OpenCV's 8- and 12-coefficient and fisheye models, ROS CameraInfo's D) that verf does
-not read: a file with any of them is refused rather than read as an undistorted pinhole."""
-PINHOLE_MODELS = ("pinhole", "opencv", "plumb_bob", "radtan", "radial-tangential", "brown")
-"""Camera or distortion model names that mean verf's pinhole with OpenCV k1 k2 p1 p2 k3; a file naming another model
-(fisheye, equidistant, ...) is refused."""
-
-
-def _refuse_other_distortion(path: Path) -> None:
-    from verf.io import parse_json, read_text
-
-    data = parse_json(read_text(path, "intrinsics"), f"intrinsics file {path}")
-    other = [k for k in OTHER_DISTORTION_KEYS if isinstance(data, dict) and k in data]
-    if isinstance(data, dict):
-        other += [f"{k}: {data[k]!r}" for k in ("camera_model", "distortion_model", "model")
-                  if k in data and str(data[k]).lower() not in PINHOLE_MODELS]
-        skew = next((k for k in ("skew", "s") if data.get(k) not in (None, 0, 0.0)), None)
-        if skew is not None:
-            raise InvalidInputError(f"{path}: {skew} {data[skew]!r}: verf's pinhole has no skew (its pixels' axes are "
-                                    "perpendicular); resample the images onto a camera without skew first")
-    if other:
-        raise InvalidInputError(f"{path}: {', '.join(other)} not read; verf takes a pinhole (fx fy cx cy width height) "
-                                "with OpenCV's k1 k2 p1 p2 k3 (0 where absent): undistort the images with the other "
-                                "model first, or give its first five coefficients as k1 k2 p1 p2 k3")
 
 
 def _map_suffixes() -> dict[str, tuple[str, ...]]:
@@ -636,85 +608,17 @@ def check_dataset_path(path: Path, options: DatasetOptions | None = None) -> Non
     """A dataset is a folder (LLFF, NeX, COLMAP model, TUM RGB-D) or a transforms.json: any other file is refused by
     name here, where the readers would say only that no dataset exists at the path. A TUM RGB-D folder without its
     camera (a sequence as the benchmark publishes it) is refused with the file to write, before the frames load; so is
-    a camera file with skew or another lens model (as ``--intrinsics`` is), and a run too long for the free memory (a
-    pool's workers share one copy of the frames: verf.datasets.shared_frames)."""
+    a camera file with skew or another lens model (as ``--intrinsics`` is), and a run too long for the free memory
+    (``verf.datasets.tum_rgbd.check_folder``, which its reader runs too)."""
     path = Path(path)
     if path.is_file() and path.suffix.lower() != ".json":
         raise InvalidInputError(f"dataset {path} is a file: give the dataset's folder (an LLFF or NeX scene, a COLMAP "
                                 "model, a TUM RGB-D folder) or its transforms.json")
-    from verf.datasets.tum_rgbd import is_tum_rgbd_dir
+    from verf.datasets.tum_rgbd import check_folder, is_tum_rgbd_dir
 
-    if is_tum_rgbd_dir(path) and (options is None or options.intrinsics is None) and \
-            not (path / "intrinsics.json").exists():
-        from verf.datasets.tum_calibration import benchmark_setup, published_intrinsics
-
-        published = published_intrinsics(path)
-        hint = (f"; the TUM RGB-D benchmark publishes {benchmark_setup(path)}'s colour camera as {json.dumps(published)}"
-                f", which is that file's text" if published else
-                "; a benchmark sequence's camera is on the benchmark's page, per Kinect setup (Freiburg 1, 2, 3)")
-        raise InvalidInputError(f"{path} is a TUM RGB-D folder without its camera: write {path / 'intrinsics.json'} "
-                                "(fx fy cx cy width height, and OpenCV's k1 k2 p1 p2 k3 for a lens with distortion) "
-                                f"or give --data.intrinsics FILE{hint}")
     if is_tum_rgbd_dir(path):
-        camera = Path(options.intrinsics) if options is not None and options.intrinsics else path / "intrinsics.json"
-        if camera.is_file():  # the checks of --intrinsics: no skew, no other lens model
-            _refuse_other_distortion(camera)
-        _check_tum_memory(path, options or DatasetOptions())
-
-
-DATASET_MEMORY_SHARE = 0.8
-"""A TUM RGB-D run whose frames, as verf holds them (float32 colour and depth), would fill more than this share of
-the memory free now is refused before it loads, with the --data.stride that fits: otherwise the system kills the
-command for memory part way through, with no message (a 3,000-frame Kinect run is about 15 GB)."""
-SUGGESTED_MEMORY_SHARE = 0.4
-"""The share of free memory the suggested --data.stride leaves the frames: the fit or the checks need the rest."""
-
-
-def _free_memory_bytes() -> int | None:
-    """Memory the system can give this process now (Linux: MemAvailable; elsewhere the free pages; None: unknown)."""
-    try:
-        for line in Path("/proc/meminfo").read_text().splitlines():
-            if line.startswith("MemAvailable:"):
-                return int(line.split()[1]) * 1024
-    except (OSError, ValueError, IndexError):
-        pass
-    try:
-        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-    except (ValueError, OSError, AttributeError):
-        return None
-
-
-def _check_tum_memory(path: Path, options: DatasetOptions) -> None:
-    """Refuse a TUM RGB-D run too long to hold in this machine's memory, naming the --data.stride that fits: verf holds
-    every frame as float32 colour and depth."""
-    from verf.datasets.tum_rgbd import read_intrinsics, read_list
-
-    free = _free_memory_bytes()
-    if free is None:
-        return
-    camera, _, _ = read_intrinsics(Path(options.intrinsics) if options.intrinsics else path / "intrinsics.json")
-    total = len(read_list(path / "rgb.txt", "colour images")[0])
-    pixels = int(camera.width) * int(camera.height)
-    per_frame = pixels * 16  # float32 RGB and depth
-
-    def size(n_bytes: float) -> str:
-        return f"{n_bytes / 1e9:.1f} GB" if n_bytes >= 1e8 else f"{n_bytes / 1e6:.0f} MB"
-
-    def frames(stride: int) -> int:
-        return -(-total // stride)
-
-    if frames(options.stride) * per_frame <= DATASET_MEMORY_SHARE * free:
-        return
-    held = "as verf holds them (float32 colour and depth)"
-    used = "" if options.stride == 1 else f" ({frames(options.stride)} read with --data.stride {options.stride})"
-    said = f"{path} holds {total} frames{used}, about {size(frames(options.stride) * per_frame)} {held}, and this " \
-           f"machine has {size(free)} free"
-    if per_frame > SUGGESTED_MEMORY_SHARE * free:
-        raise InvalidInputError(f"{said}: not even one frame fits; free memory")
-    stride = next(s for s in range(options.stride, total + 1) if frames(s) * per_frame <= SUGGESTED_MEMORY_SHARE * free)
-    raise InvalidInputError(
-        f"{said}: give --data.stride {stride} ({frames(stride)} frames, {size(frames(stride) * per_frame)}), the same to "
-        "every command that reads this folder (its held-out frames are then the same)")
+        options = options or DatasetOptions()
+        check_folder(path, options.intrinsics, options.stride)
 
 
 MAP_CHECK_FILES = ("map_check.json", "map_check.png")

@@ -56,18 +56,18 @@ def test_a_sequence_without_its_camera_is_refused_with_the_file_to_write(tmp_pat
 def test_a_run_too_long_for_the_free_memory_is_refused_with_the_stride_that_fits(tmp_path, capsys, monkeypatch):
     """The frames of the exported tiny run (12 at 252x189, 0.76 MB each as float32 colour and depth) against a
     machine with 5 MB free: refused before loading, with the stride that leaves them 40 % of it; that stride runs."""
-    import verf.cli as cli
+    from verf.datasets import tum_rgbd
 
     run = tmp_path / "run"
     assert main(["scene-export", "tiny", str(run), "--format", "tum-rgbd"]) == 0
     capsys.readouterr()
-    monkeypatch.setattr(cli, "_free_memory_bytes", lambda: 5_000_000)
+    monkeypatch.setattr(tum_rgbd, "free_memory_bytes", lambda: 5_000_000)
     assert main(["map-check", str(run / "map.npz"), str(run), "--max-views", "1"]) == 1
     err = capsys.readouterr().err
     assert "holds 12 frames, about 9 MB" in err and "has 5 MB free: give --data.stride 6 (2 frames, 2 MB)" in err
     assert not (run / "map").exists()
     assert main(["map-check", str(run / "map.npz"), str(run), "--max-views", "1", "--data.stride", "6"]) == 0
-    monkeypatch.setattr(cli, "_free_memory_bytes", lambda: None)  # unknown: not refused
+    monkeypatch.setattr(tum_rgbd, "free_memory_bytes", lambda: None)  # unknown: not refused
     assert main(["map-check", str(run / "map.npz"), str(run), "--max-views", "1", "--out", str(tmp_path / "c")]) == 0
 
 
@@ -77,12 +77,12 @@ def test_the_memory_check_counts_one_copy_for_a_pool_and_a_frame_too_large_for_a
     with any --workers: 12 frames (9 MB) do not fit a 10 MB machine and are refused with the stride that fits, with
     one worker or two, in evaluate and in monitor; on a 15 MB machine two of monitor's workers go on (to the missing
     trajectory). A machine with 0.9 MB free cannot hold one frame, whatever the stride."""
-    import verf.cli as cli
+    from verf.datasets import tum_rgbd
 
     run = tmp_path / "run"
     assert main(["scene-export", "tiny", str(run), "--format", "tum-rgbd"]) == 0
     capsys.readouterr()
-    monkeypatch.setattr(cli, "_free_memory_bytes", lambda: 10_000_000)
+    monkeypatch.setattr(tum_rgbd, "free_memory_bytes", lambda: 10_000_000)
     argv = ["monitor", str(tmp_path / "m"), "--dataset", str(run), "--trajectory", str(tmp_path / "est.txt"),
             "--map", str(run / "map.npz"), "--epsilon", "0.05"]
     for cmd in (["evaluate", str(tmp_path / "e"), "--dataset", str(run), "--map", str(run / "map.npz")], argv):
@@ -91,11 +91,11 @@ def test_the_memory_check_counts_one_copy_for_a_pool_and_a_frame_too_large_for_a
             err = capsys.readouterr().err
             assert "about 9 MB as verf holds them (float32 colour and depth)" in err, err
             assert "give --data.stride 3 (4 frames, 3 MB)" in err and "worker" not in err
-    monkeypatch.setattr(cli, "_free_memory_bytes", lambda: 15_000_000)
+    monkeypatch.setattr(tum_rgbd, "free_memory_bytes", lambda: 15_000_000)
     assert main([*argv, "--workers", "2"]) == 1  # shared: the frames fit; on to the missing trajectory
     err = capsys.readouterr().err
     assert "est.txt" in err and "worker processes" not in err
-    monkeypatch.setattr(cli, "_free_memory_bytes", lambda: 900_000)
+    monkeypatch.setattr(tum_rgbd, "free_memory_bytes", lambda: 900_000)
     assert main(["map-check", str(run / "map.npz"), str(run), "--data.stride", "12"]) == 1
     assert "not even one frame fits" in capsys.readouterr().err
 
@@ -120,3 +120,26 @@ def test_a_tum_camera_with_skew_or_another_lens_is_refused_as_intrinsics_is(tmp_
     assert main(["map-check", str(run / "map.npz"), str(run), "--max-views", "1", "--data.intrinsics", str(other)]) == 1
     assert said in capsys.readouterr().err
     assert main(["map-check", str(run / "map.npz"), str(run), "--max-views", "1"]) == 0  # the clean file is read
+
+
+def test_the_reader_itself_refuses_what_the_commands_refuse(tmp_path, monkeypatch):
+    """A library user who calls the TUM reader gets the same refusals as the commands: the missing camera with the
+    file to write, a camera with skew, and a run too long for the free memory with the stride that fits."""
+    from verf.datasets import tum_rgbd
+    from verf.datasets.options import DatasetOptions, read_dataset
+    from verf.errors import DatasetError
+
+    run = tmp_path / "rgbd_dataset_freiburg1_desk"
+    assert main(["scene-export", "tiny", str(run), "--format", "tum-rgbd"]) == 0
+    camera = json.loads((run / "intrinsics.json").read_text())
+    (run / "intrinsics.json").write_text(json.dumps({**camera, "skew": 0.4}))
+    with pytest.raises(DatasetError, match="skew 0.4: verf's pinhole has no skew"):
+        tum_rgbd.load_tum_rgbd(run)
+    (run / "intrinsics.json").unlink()
+    with pytest.raises(DatasetError, match="without its camera: write .*intrinsics.json.*freiburg1.s colour camera"):
+        read_dataset(run)
+    (run / "intrinsics.json").write_text(json.dumps(camera))
+    monkeypatch.setattr(tum_rgbd, "free_memory_bytes", lambda: 10_000_000)
+    with pytest.raises(DatasetError, match="give --data.stride 3"):
+        tum_rgbd.load_tum_rgbd(run)
+    assert len(read_dataset(run, DatasetOptions(stride=3))) == 4

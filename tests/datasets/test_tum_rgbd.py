@@ -212,7 +212,7 @@ def test_frames_with_no_depth_within_tolerance_are_counted(tmp_path):
 def test_missing_and_malformed_files(tmp_path):
     write_folder(tmp_path, n=3)
     (tmp_path / "intrinsics.json").rename(tmp_path / "cam.json")
-    with pytest.raises(DatasetError, match=r"missing intrinsics.*fx, fy, cx, cy, width, height.*intrinsics\.json"):
+    with pytest.raises(DatasetError, match=r"TUM RGB-D folder without its camera: write .*intrinsics\.json \(fx fy cx cy width height"):
         load_tum_rgbd(tmp_path)
     (tmp_path / "cam.json").write_text(json.dumps({**K, "k1": "big"}))
     with pytest.raises(DatasetError, match="k1 must be a finite number"):

@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import warnings
 from pathlib import Path
 
@@ -96,6 +97,31 @@ def read_list(path: Path, what: str) -> tuple[np.ndarray, list[str]]:
     return ts, [names[i] for i in order]
 
 
+OTHER_DISTORTION_KEYS = ("k4", "k5", "k6", "s1", "s2", "s3", "s4", "tauX", "tauY", "d", "D", "dist", "distortion",
+                         "distortion_coefficients", "dist_coeffs", "distortion_coeffs", "K1", "K2", "K3", "P1", "P2")
+"""Keys of other camera files (OpenCV's 8- and 12-coefficient and fisheye models, ROS CameraInfo's D) that verf does
+not read: a file with any of them is refused rather than read as an undistorted pinhole."""
+PINHOLE_MODELS = ("pinhole", "opencv", "plumb_bob", "radtan", "radial-tangential", "brown")
+"""Camera or distortion model names that mean verf's pinhole with OpenCV k1 k2 p1 p2 k3; a file naming another model
+(fisheye, equidistant, ...) is refused."""
+
+
+def _refuse_other_lens(path: Path, data) -> None:
+    """A camera file with skew or another lens model is refused, never read as verf's pinhole."""
+    other = [k for k in OTHER_DISTORTION_KEYS if isinstance(data, dict) and k in data]
+    if isinstance(data, dict):
+        other += [f"{k}: {data[k]!r}" for k in ("camera_model", "distortion_model", "model")
+                  if k in data and str(data[k]).lower() not in PINHOLE_MODELS]
+        skew = next((k for k in ("skew", "s") if data.get(k) not in (None, 0, 0.0)), None)
+        if skew is not None:
+            raise DatasetError(f"{path}: {skew} {data[skew]!r}: verf's pinhole has no skew (its pixels' axes are "
+                                    "perpendicular); resample the images onto a camera without skew first")
+    if other:
+        raise DatasetError(f"{path}: {', '.join(other)} not read; verf takes a pinhole (fx fy cx cy width height) "
+                                "with OpenCV's k1 k2 p1 p2 k3 (0 where absent): undistort the images with the other "
+                                "model first, or give its first five coefficients as k1 k2 p1 p2 k3")
+
+
 def read_intrinsics(path: Path) -> tuple[Intrinsics, np.ndarray, float | None]:
     """(pinhole intrinsics, OpenCV distortion (k1, k2, p1, p2, k3), depth scale or None) from a JSON file."""
     require_file(path, "intrinsics (JSON with fx, fy, cx, cy, width, height, optionally k1 k2 p1 p2 k3, depth_scale)")
@@ -103,6 +129,7 @@ def read_intrinsics(path: Path) -> tuple[Intrinsics, np.ndarray, float | None]:
         data = json.loads(path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
         raise DatasetError(f"cannot parse {path} as JSON: {e}") from None
+    _refuse_other_lens(path, data)
     try:
         K = Intrinsics.from_dict(data)
     except InvalidInputError as e:
@@ -118,6 +145,78 @@ def read_intrinsics(path: Path) -> tuple[Intrinsics, np.ndarray, float | None]:
                               or not math.isfinite(scale) or scale <= 0):
         raise DatasetError(f"{path}: depth_scale must be a positive number (units per metre), got {scale!r}")
     return K, dist, None if scale is None else float(scale)
+
+
+DATASET_MEMORY_SHARE = 0.8
+"""A TUM RGB-D run whose frames, as verf holds them (float32 colour and depth), would fill more than this share of
+the memory free now is refused before it loads, with the --data.stride that fits: otherwise the system kills the
+command for memory part way through, with no message (a 3,000-frame Kinect run is about 15 GB)."""
+SUGGESTED_MEMORY_SHARE = 0.4
+"""The share of free memory the suggested --data.stride leaves the frames: the fit or the checks need the rest."""
+
+
+def free_memory_bytes() -> int | None:
+    """Memory the system can give this process now (Linux: MemAvailable; elsewhere the free pages; None: unknown)."""
+    try:
+        for line in Path("/proc/meminfo").read_text().splitlines():
+            if line.startswith("MemAvailable:"):
+                return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def _check_memory(path: Path, camera: Intrinsics, stride: int) -> None:
+    """Refuse a TUM RGB-D run too long to hold in this machine's memory, naming the --data.stride that fits: verf holds
+    every frame as float32 colour and depth."""
+    free = free_memory_bytes()
+    if free is None:
+        return
+    total = len(read_list(path / "rgb.txt", "colour images")[0])
+    pixels = int(camera.width) * int(camera.height)
+    per_frame = pixels * 16  # float32 RGB and depth
+
+    def size(n_bytes: float) -> str:
+        return f"{n_bytes / 1e9:.1f} GB" if n_bytes >= 1e8 else f"{n_bytes / 1e6:.0f} MB"
+
+    def frames(stride: int) -> int:
+        return -(-total // stride)
+
+    if frames(stride) * per_frame <= DATASET_MEMORY_SHARE * free:
+        return
+    held = "as verf holds them (float32 colour and depth)"
+    used = "" if stride == 1 else f" ({frames(stride)} read with --data.stride {stride})"
+    said = f"{path} holds {total} frames{used}, about {size(frames(stride) * per_frame)} {held}, and this " \
+           f"machine has {size(free)} free"
+    if per_frame > SUGGESTED_MEMORY_SHARE * free:
+        raise DatasetError(f"{said}: not even one frame fits; free memory")
+    stride = next(s for s in range(stride, total + 1) if frames(s) * per_frame <= SUGGESTED_MEMORY_SHARE * free)
+    raise DatasetError(
+        f"{said}: give --data.stride {stride} ({frames(stride)} frames, {size(frames(stride) * per_frame)}), the same "
+        "to every command that reads this folder (its held-out frames are then the same)")
+
+
+def check_folder(folder: str | Path, intrinsics: str | Path | None = None, stride: int = 1) -> None:
+    """What can be refused before a TUM RGB-D folder's frames load, with what to do: a folder without its camera (a
+    sequence as the benchmark publishes it: the message gives the published calibration where the folder's name
+    says its Kinect), a camera file with skew or another lens model, and a run too long for the free memory.
+    :func:`load_tum_rgbd` runs it first; the commands run it before anything else."""
+    root = Path(folder)
+    if intrinsics is None and not (root / "intrinsics.json").exists():
+        from verf.datasets.tum_calibration import benchmark_setup, published_intrinsics
+
+        published = published_intrinsics(root)
+        hint = (f"; the TUM RGB-D benchmark publishes {benchmark_setup(root)}'s colour camera as "
+                f"{json.dumps(published)}, which is that file's text" if published else
+                "; a benchmark sequence's camera is on the benchmark's page, per Kinect setup (Freiburg 1, 2, 3)")
+        raise DatasetError(f"{root} is a TUM RGB-D folder without its camera: write {root / 'intrinsics.json'} "
+                           "(fx fy cx cy width height, and OpenCV's k1 k2 p1 p2 k3 for a lens with distortion) "
+                           f"or give --data.intrinsics FILE{hint}")
+    camera, _, _ = read_intrinsics(Path(intrinsics) if intrinsics is not None else root / "intrinsics.json")
+    _check_memory(root, camera, stride)
 
 
 def read_depth(path: Path, scale: float) -> np.ndarray:
@@ -203,6 +302,7 @@ def load_tum_rgbd(
     if isinstance(max_time_diff, bool) or not isinstance(max_time_diff, (int, float)) \
             or not math.isfinite(max_time_diff) or max_time_diff < 0:
         raise DatasetError(f"max_time_diff must be a number of seconds >= 0, got {max_time_diff!r}")
+    check_folder(root, intrinsics, stride)
     K, dist, file_scale = read_intrinsics(Path(intrinsics) if intrinsics is not None else root / "intrinsics.json")
     scale = float(depth_scale if depth_scale is not None else file_scale if file_scale is not None else DEPTH_SCALE)
     if not math.isfinite(scale) or scale <= 0:
