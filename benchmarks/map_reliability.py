@@ -5,7 +5,8 @@
     # 2. choose the bounds on those runs and write results/map_reliability.json
     .venv/bin/python benchmarks/map_reliability.py choose [--runs runs/reliability]
     # 3. the same runs with the bounds applied, to refit verf-fused over map quality
-    .venv/bin/python benchmarks/map_reliability.py gated && python -m verf.evaluation.fit_fusion runs/reliability-gated/*
+    .venv/bin/python benchmarks/map_reliability.py gated && python -m verf.evaluation.fit_fusion runs/reliability-gated/NAME...
+    #    (NAME: the built-in scenes and their bad maps only, as benchmarks/REGENERATE.md lists them)
     # 4. verf-fused-safe's bound on VERF-PnP's confidence, on the same gated runs with the refitted calibration
     .venv/bin/python benchmarks/map_reliability.py safe
 
@@ -268,8 +269,12 @@ def safe(args) -> None:
                                  "kept_safe_pnp_confidence": FusedConfig().safe_pnp_confidence,
                                  "why_kept": "where the rule leaves a choice (the same false-accept rate over a range), "
                                              "the default keeps a margin against offsets measured short on scenes "
-                                             "the settings were not chosen on (issue 19: 1.5-3 % short, accepts at "
-                                             "1.0-1.1 epsilon); its cost on these runs is in the grid",
+                                             "the settings were not chosen on (issue 19: 1.5-3 % short with one pass, "
+                                             "accepts at 1.0-1.1 epsilon): the smallest value on the grid whose "
+                                             "bound (offset <= epsilon - z(c) 0.1 epsilon) covers the largest median "
+                                             "shortfall VERF-PnP's second pass left near epsilon on a development "
+                                             "source (3.8 %, room-mesh-jitter; archive/pnp_refine_r15.json); its "
+                                             "cost on these runs is in the grid",
                                  "calibration": cal.to_json(),
                                  "rule": "smallest value with pooled false-accept rate <= 1 % and no accept at >= 1.25 "
                                          "epsilon, on the gated seed-1 development runs", "grid": table}

@@ -11,8 +11,9 @@ The paired A/B of VERF-PnP's second pass (``PnPMonitorConfig.refine_band``). For
 in the band, again at pass 1's corrected pose (pass 2). The refined offset is the distance from the estimate to pass
 2's corrected pose, and its confidence uses pass 1's sigma. Where pass 2 does not verify, pass 1's verdict stands. The
 verdict records pass 1's confidence, offset and time (``extras["pass_2"]``), so both arms come from one check. Both
-are scored at VERF-PnP's cut-off (0.5) and at the safe operating point's bound on VERF-PnP (0.8), on the same seeded
-tests, with McNemar's test.
+are scored at VERF-PnP's cut-off (0.5) and at the safe operating point's bound on VERF-PnP
+(``FusedConfig.safe_pnp_confidence``: 0.8 when pnp_refine_r15.json was measured, 0.7 since), on the same seeded tests,
+with McNemar's test.
 
     .venv/bin/python benchmarks/pnp_refine.py room terrain llff:fern:runs/maps/fern.pt \
         llff:fortress:runs/maps/fortress.pt room:mesh-jitter llff:horns:runs/maps/horns.pt --n-tests 200 --seed 1
@@ -37,7 +38,13 @@ from map_reliability import _source  # noqa: E402  (the sources of the bad-map a
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = Path(__file__).parent / "results"
 RUNS = ROOT / "runs" / "pnp_refine"
-CUTOFFS = {"verf-pnp (0.5)": 0.5, "safe bound (0.8)": 0.8}
+
+
+def _cutoffs() -> dict[str, float]:
+    from verf.monitors.fused import FusedConfig
+
+    safe = FusedConfig().safe_pnp_confidence
+    return {"verf-pnp (0.5)": 0.5, f"safe bound ({safe:g})": safe}
 
 
 def _row(test, pnp, src, seed: int) -> dict:
@@ -105,7 +112,7 @@ def score(rows: list[dict]) -> dict:
         "tests": len(near),
         "pass 1": float(np.median([r["offset_1"] / r["error_over_epsilon"] for r in near])) if near else None,
         "pass 2": float(np.median([r["offset_2"] / r["error_over_epsilon"] for r in near])) if near else None}
-    for name, cut in CUTOFFS.items():
+    for name, cut in _cutoffs().items():
         cell = {}
         right = {}
         for arm, key in (("pass 1", "confidence_1"), ("pass 2", "confidence_2")):

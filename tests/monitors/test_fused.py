@@ -23,8 +23,12 @@ def test_shipped_calibration_is_fitted_on_built_in_scenes_only():
     cal = FusionCalibration.load()
     assert len(cal.weights) == len(FEATURES) and all(math.isfinite(w) for w in cal.weights)
     # built-in scenes and their bad maps only: never a photo dataset
-    assert all(s.split("-mesh")[0].split("-mpi")[0] in {"room", "room-far", "terrain", "tiny"} for s in cal.fitted_on)
-    assert any("mesh" in s or "mpi" in s for s in cal.fitted_on), cal.fitted_on  # over map quality (issue 19)
+    from verf.evaluation.bad_maps import BAD_MAPS
+    from verf.scenes import SCENES
+
+    built_in = set(SCENES) | {f"{scene}-{bad}" for scene in SCENES for bad in BAD_MAPS}
+    assert set(cal.fitted_on) <= built_in, set(cal.fitted_on) - built_in
+    assert set(cal.fitted_on) & {f"room-{bad}" for bad in BAD_MAPS}, cal.fitted_on  # over map quality (issue 19)
     assert 0.0 < cal.conformal_threshold <= 1.0 and cal.alpha == 0.01
 
 

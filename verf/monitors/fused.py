@@ -95,13 +95,15 @@ class FusedConfig:
     conformal threshold (false-accept rate at most alpha on frames like the calibration scenes); safe: accept only
     when the monitors are confident the error is below epsilon (see ``safe_pnp_confidence``): a call too close to
     make is a reject, and the verdict says so. ``verf check`` and ``verf monitor`` default to safe."""
-    safe_pnp_confidence: float = 0.8
+    safe_pnp_confidence: float = 0.7
     """With operating_point=safe, accept only when the fused probability is above the conformal threshold, both
     monitors verified and accepted, and VERF-PnP's P(|offset| < epsilon) is at least this (its one-sided bound: with
-    its sigma of 0.1 epsilon, 0.8 asks for an offset of at most 0.92 epsilon). On the development sources, good and
-    bad maps, every value from 0.5 to 0.95 left the same pooled false-accept rate (0.2 %; benchmarks/
-    map_reliability.py safe, results/map_reliability.json); 0.8 keeps a margin against offsets measured a few
-    percent short on scenes the settings were not chosen on, at 1.25 points of pooled accuracy there."""
+    its sigma of 0.1 epsilon, 0.7 asks for an offset of at most 0.948 epsilon). On the development sources, good and
+    bad maps, every value from 0.5 to 0.95 left the same pooled false-accept rate (none; benchmarks/
+    map_reliability.py safe, results/map_reliability.json). 0.7 is a margin of 5 % of epsilon against an offset
+    measured short: it covers the largest median shortfall near epsilon that VERF-PnP's second pass left on a
+    development source (3.8 %, the room's jittered mesh; 1.1 % on LLFF fern; docs/design.md, "Short offsets near
+    epsilon"), at 0.6 points of pooled accuracy there against 0.5."""
     calibration: str | None = None
     """A calibration file from `python -m verf.evaluation.fit_fusion` (None: the one shipped with verf)."""
     light: LightConfig = field(default_factory=LightConfig)
