@@ -511,6 +511,9 @@ ARCHIVE_NOTES = {  # file stem (prefix) -> what it measured, one line
     "mpi_settings": "MPI fit settings chosen on the validation split",
     "mutation_check": "mutation check of the test suite",
     "pnp_bias": "where VERF-PnP's offset bias comes from (LLFF fern)",
+    "pnp_refine_r15": "round 15's paired A/B of VERF-PnP's second pass (pass 1 and pass 2 from one check, seed 1, "
+                      "6 sources): false accepts at the 0.5 cut-off 27 -> 12, offsets near epsilon no longer short; "
+                      "adopted in round 16, whose other changes (readers, shared frames) it did not run on",
     "run_tables": "scene tables with the round-6 monitors",
     "scene_": "built-in scene tables (before the sensor gate)",
 }
