@@ -52,7 +52,6 @@ def test_the_command_line_prints_verf_warnings_as_one_plain_line():
     assert other.startswith("/usr/lib/python3/site-packages/torch/nn.py:3: UserWarning")
 
 
-SHARED_FERN = Path(__file__).resolve().parents[3] / "shared" / "data" / "llff" / "fern"
 
 
 def _strided_formats(tmp_path):
@@ -62,11 +61,14 @@ def _strided_formats(tmp_path):
     from verf.scenes import build_scene
     from verf.scenes.export import export_colmap
 
+    from helpers import shared_data_dir
+
     colmap = export_colmap(build_scene("tiny"), tmp_path / "colmap", n_images=7, n_points=100)
     out = [(colmap, sorted((colmap / "images").iterdir()))]
-    if SHARED_FERN.is_dir():
+    shared = shared_data_dir()
+    if shared is not None and (shared / "llff" / "fern").is_dir():
         fern = tmp_path / "fern"
-        shutil.copytree(SHARED_FERN, fern)
+        shutil.copytree(shared / "llff" / "fern", fern)
         out.append((fern, sorted((fern / "images_8").iterdir())))
     return out
 

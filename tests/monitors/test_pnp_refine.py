@@ -3,6 +3,7 @@ images of the room (noise, blur, exposure), the refined offset's error is smalle
 
 import numpy as np
 import pytest
+from scipy.special import ndtr
 from helpers import offset_pose, random_unit
 
 from verf import VerfPnP
@@ -36,6 +37,12 @@ def test_second_pass_runs_in_its_band_and_shortens_the_error(room):
         centre = np.asarray(v2.corrected_world_from_cam)[:3, 3]
         assert np.linalg.norm(centre - T[:3, 3]) < 0.2 * EPS  # the second corrected pose is near the truth
         assert v2.times.total > v1.times.total  # a second render and flow
+        # T2 is as uncertain as the second solve along the new offset, and never sharper than one pass
+        std = v2.extras["offset_std"]
+        assert std == max(v1.extras["offset_std"], p2["second_offset_std_over_epsilon"] * EPS)
+        assert v2.confidence == pytest.approx(float(ndtr((EPS - v2.offset_norm) / np.hypot(0.1 * EPS, std))))
+        assert np.asarray(v2.extras["offset_covariance"]).shape == (3, 3)
+        assert v2.correction_accepted is v1.correction_accepted is None  # validate_correction is off by default
     assert np.mean(np.abs(err2)) < np.mean(np.abs(err1)), (err1, err2)
 
 

@@ -216,8 +216,12 @@ def load_colmap(path: str | Path, images_dir: str | Path | None = None, stride: 
 
     rec, model_dir = read_model(path)
     names, poses, cams = _registered(rec, model_dir)
+    xyz, rgb = _points(rec)
+    by_name = {im.name: im for im in rec.images.values()}
+    near_far = _near_far(rec, [by_name[n] for n in names], poses, xyz)  # of every image: the same under any stride
     keep = every(len(names), stride)
     names, poses, cams = [names[i] for i in keep], poses[keep], [cams[i] for i in keep]
+    near_far = None if near_far is None else near_far[keep]
     img_dir = Path(images_dir) if images_dir is not None else default_images_dir(model_dir)
     if not img_dir.is_dir():
         raise DatasetError(
@@ -243,9 +247,6 @@ def load_colmap(path: str | Path, images_dir: str | Path | None = None, stride: 
             K = K.scaled(w, h)  # distortion coefficients act on normalised coordinates: unchanged by a resize
         images.append(undistort(img, K, cam.dist))
         intrinsics.append(K)
-    xyz, rgb = _points(rec)
-    by_name = {im.name: im for im in rec.images.values()}
-    near_far = _near_far(rec, [by_name[n] for n in names], poses, xyz)
     return PosedImages(
         name=_scene_name(model_dir),
         images=images,

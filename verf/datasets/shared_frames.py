@@ -18,6 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
+
 class ArrayImages:
     """Images held in memory: uint8 RGB (decoded bag messages), or float32 RGB in [0, 1] (a dataset reader's
     undistorted images), returned as float32 RGB.

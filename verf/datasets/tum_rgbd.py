@@ -115,11 +115,11 @@ def _refuse_other_lens(path: Path, data) -> None:
         skew = next((k for k in ("skew", "s") if data.get(k) not in (None, 0, 0.0)), None)
         if skew is not None:
             raise DatasetError(f"{path}: {skew} {data[skew]!r}: verf's pinhole has no skew (its pixels' axes are "
-                                    "perpendicular); resample the images onto a camera without skew first")
+                               "perpendicular); resample the images onto a camera without skew first")
     if other:
         raise DatasetError(f"{path}: {', '.join(other)} not read; verf takes a pinhole (fx fy cx cy width height) "
-                                "with OpenCV's k1 k2 p1 p2 k3 (0 where absent): undistort the images with the other "
-                                "model first, or give its first five coefficients as k1 k2 p1 p2 k3")
+                           "with OpenCV's k1 k2 p1 p2 k3 (0 where absent): undistort the images with the other "
+                           "model first, or give its first five coefficients as k1 k2 p1 p2 k3")
 
 
 def read_intrinsics(path: Path) -> tuple[Intrinsics, np.ndarray, float | None]:

@@ -243,7 +243,7 @@ def dataset_run(dataset: Path, trajectory: Path, epsilon: float, map_spec: str, 
     put through ``cam_from_body`` like the estimate) is given. Frame times: a TUM RGB-D folder's rgb.txt time
     stamps; a dataset without time stamps times frame i at i (seconds), in the reader's image order, so the
     trajectory's first column is then the frame index. ``frames``: monitor only the first ``frames`` frames (the
-    reader still loads the whole dataset; ``options.stride`` reads only every stride-th frame of a TUM folder).
+    reader still loads the whole dataset; ``options.stride`` reads only every stride-th frame, in every format).
     """
     from verf.datasets import detect_format
     from verf.datasets.options import read_dataset

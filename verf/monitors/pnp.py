@@ -100,43 +100,63 @@ class VerfPnP(ObservingMonitor):
                 and band[0] <= verdict.offset_norm / verdict.epsilon <= band[1])
 
     def _refine(self, obs: Observation, scene_map, first: Verdict) -> Verdict:
-        """The second pass: VERF-PnP again from the first pass's corrected pose. The offset is then the distance from
-        the estimate to the second corrected pose, with the first pass's uncertainty. Where the second pass does not
-        verify (its map gate included), the first pass's verdict stands, saying so."""
+        """The second pass: VERF-PnP again from the first pass's corrected pose T1. The offset is then the distance
+        from the estimate to the second corrected pose T2. T1 is exact (it is where the map was rendered), so T2 is
+        as uncertain as the second solve, along the new offset's direction; the confidence uses the larger of that
+        and the first pass's uncertainty, never a sharper one than one pass gives. Where the second pass does not
+        verify (its map gate and VERF-Light's check of T2 included), the first pass's verdict stands, saying why."""
         cfg, eps, T_est = self.config, obs.epsilon, obs.world_from_est
         d1 = first.offset_norm
         T1 = np.asarray(first.corrected_world_from_cam, float)
+        record = {"first_offset_over_epsilon": d1 / eps, "first_confidence": first.confidence,
+                  "first_seconds": first.times.total}
         obs2 = self.observe(obs.sensor_image, T1, obs.intrinsics, eps, scene_map)
-        second = None
+        second, why = None, obs2.failure
         if obs2.failure is None:
             sw2 = Stopwatch(start=obs2.times)
             depth2 = map_depth_pose(obs2, scene_map, self.render_flow, cfg.stereo, sw2)
-            _, why = assess(obs2, depth2, cfg.reliability)
-            second = None if why is not None else self._decide(obs2, scene_map, depth2, sw2)
-        times = first.times + (obs2.times if second is None else second.times)
-        if second is None or not second.verified or second.corrected_world_from_cam is None:
-            first.extras["pass_2"] = {"ran": False, "first_offset_over_epsilon": d1 / eps,
-                                      "first_confidence": first.confidence, "first_seconds": first.times.total,
-                                      "why": (obs2.failure if second is None and obs2.failure is not None else
-                                              (second.reason if second is not None else "the map gate at the "
-                                               "corrected pose"))}
+            _, gate_why = assess(obs2, depth2, cfg.reliability)
+            if gate_why is not None:
+                why, times2 = gate_why, sw2.finish()
+            else:
+                second = self._decide(obs2, scene_map, depth2, sw2)
+                times2 = second.times
+                why = (second.reason if not second.verified else None if second.corrected_world_from_cam is not None
+                       else "VERF-Light did not confirm the second corrected pose")
+        else:
+            times2 = obs2.times
+        times = first.times + times2
+        if why is not None or second is None:
+            first.extras["pass_2"] = {"ran": False, **record, "why": why}
             first.times = times
             return first
         T2 = np.asarray(second.corrected_world_from_cam, float)
         offset_world = camera_centre(T2) - camera_centre(T_est)
         d2 = float(np.linalg.norm(offset_world))
-        sigma = math.hypot(cfg.sigma_rel * eps, first.extras["offset_std"])
-        extras = dict(first.extras, pass_2={"ran": True, "first_offset_over_epsilon": d1 / eps,
-                                            "first_confidence": first.confidence, "first_seconds": first.times.total,
-                                            "second_offset_over_epsilon": d2 / eps,
-                                            "residual_over_epsilon": (second.offset_norm or 0.0) / eps,
-                                            "residual_std_over_epsilon": second.extras["offset_std"] / eps})
-        direction = (offset_world / d2).tolist() if d2 > 0 else first.direction_world
-        return decided(self.name, float(ndtr((eps - d2) / sigma)), cfg.cutoff, eps, n_features=first.n_features,
-                       n_inliers=first.n_inliers, n_final=first.n_final, direction_world=direction,
-                       offset_world=offset_world.tolist(), offset_norm=d2,
-                       rotation_error_deg=rotation_angle_deg(invert(T_est)[:3, :3] @ T2[:3, :3]),
-                       corrected_world_from_cam=T2.tolist(), times=times, extras=extras)
+        u = T1[:3, :3].T @ (offset_world / d2) if d2 > 0 else np.zeros(3)
+        cov2 = np.asarray(second.extras["offset_covariance"], float)
+        std2 = float(np.sqrt(max(u @ cov2 @ u, 0.0))) if np.all(np.isfinite(cov2)) else math.inf
+        offset_std = max(first.extras["offset_std"], std2)
+        if not offset_std <= cfg.max_offset_std_rel * eps:
+            first.extras["pass_2"] = {"ran": False, **record, "why": f"the second offset is uncertain by "
+                                      f"{offset_std / eps:.2f} epsilon (1 sigma)"}
+            first.times = times
+            return first
+        sigma = math.hypot(cfg.sigma_rel * eps, offset_std)
+        R = T_est[:3, :3].T @ T1[:3, :3]  # the second camera's axes in the estimate's, where the offset is reported
+        extras = dict(second.extras, stereo_baseline=first.extras["stereo_baseline"], offset_std=offset_std,
+                      offset_covariance=(R @ cov2 @ R.T).tolist(),
+                      pass_2={"ran": True, **record, "second_offset_over_epsilon": d2 / eps,
+                              "second_offset_std_over_epsilon": std2 / eps,
+                              "residual_over_epsilon": (second.offset_norm or 0.0) / eps})
+        verdict = decided(self.name, float(ndtr((eps - d2) / sigma)), cfg.cutoff, eps, n_features=first.n_features,
+                          n_inliers=first.n_inliers, n_final=first.n_final,
+                          direction_world=(offset_world / d2).tolist() if d2 > 0 else first.direction_world,
+                          offset_world=offset_world.tolist(), offset_norm=d2,
+                          rotation_error_deg=rotation_angle_deg(invert(T_est)[:3, :3] @ T2[:3, :3]),
+                          corrected_world_from_cam=T2.tolist(), times=times, extras=extras)
+        verdict.correction_accepted = second.correction_accepted
+        return verdict
 
     def _decide(self, obs: Observation, scene_map, depth, sw: Stopwatch) -> Verdict:
         cfg, eps = self.config, obs.epsilon
@@ -178,7 +198,8 @@ class VerfPnP(ObservingMonitor):
         common = dict(n_features=obs.n_features, n_inliers=n1, n_final=int(sol.inliers.sum()),
                       direction_world=(T_est[:3, :3] @ u).tolist(), offset_world=offset_world.tolist(), offset_norm=d,
                       rotation_error_deg=rotation_angle_deg(sol.R),
-                      extras={"stereo_baseline": baseline, "offset_std": offset_std, "reprojection_sigma_px": sigma_px})
+                      extras={"stereo_baseline": baseline, "offset_std": offset_std, "reprojection_sigma_px": sigma_px,
+                              "offset_covariance": np.asarray(cov, float).tolist()})
         if not offset_std <= cfg.max_offset_std_rel * eps:
             return unverified(self.name, eps, f"cannot verify at this epsilon: the estimated offset is uncertain by "
                               f"{offset_std / eps:.2f} epsilon (1 sigma); at most {cfg.max_offset_std_rel:g} is needed",
