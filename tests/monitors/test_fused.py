@@ -41,6 +41,18 @@ def test_fusion_is_monotone_in_each_monitors_confidence():
     assert lo.confidence < mid.confidence < hi.confidence
 
 
+def test_it_never_accepts_what_neither_monitor_accepted():
+    """The frame of bad_maps (room-mesh-degraded, seed 0, test 32): VERF-Light verified and rejected (0.005), VERF-PnP
+    could not verify, and the estimated rotation of 2.5 deg gave the shipped model a fused score of 0.87."""
+    fused = VerfFused()
+    light = Verdict("verf-light", 0.005, False, EPS, verified=True, rotation_error_deg=2.47)
+    pnp = Verdict("verf-pnp", 0.0, False, EPS, verified=False, reason="cannot verify: PnP RANSAC found no pose")
+    v = fused.combine(light, pnp)
+    assert v.confidence > 0.5 and not v.accepted and v.extras["neither_monitor_accepted"]
+    both = fused.combine(_verdict("verf-light", 0.95), _verdict("verf-pnp", 0.99, offset=0.2 * EPS))
+    assert both.accepted and "neither_monitor_accepted" not in both.extras
+
+
 def test_nothing_verified_is_cannot_verify():
     v = VerfFused().combine(_verdict("verf-light", 0.0, False), _verdict("verf-pnp", 0.0, False))
     assert not v.verified and not v.accepted and "neither monitor" in v.reason

@@ -3,7 +3,7 @@
     python -m verf.evaluation.fit_fusion runs/eval-room runs/eval-terrain [--alpha 0.01] [--out FILE]
 
 Each folder is a `verf evaluate` run with verf-light and verf-pnp (results_*.csv). The fit is a
-logistic regression (scikit-learn, L2, balanced classes) on ``verf.monitors.fused.FEATURES``; the
+logistic regression (scikit-learn, L2) on ``verf.monitors.fused.FEATURES``; the
 conformal threshold is the split-conformal quantile of the fused scores of the over-epsilon
 estimates: half of the rows fit the model, the other half set the threshold. Without --out it
 writes the file that ships with verf. Fit only on scenes you will not score on.
@@ -84,7 +84,9 @@ def fit(folders: list[Path], alpha: float, seed: int = 0) -> FusionCalibration:
     scores = np.array([cal.probability(x) for x in X[cal_idx]])
     # Conditional on a monitor having verified (features 1 and 3 are the verified flags): frames that neither could
     # verify are never accepted, and a bad map gives many of them, which would otherwise lower the threshold and
-    # bound the false-accept rate only on average over frames it never had to decide.
+    # bound the false-accept rate only on average over frames it never had to decide. (Conditioning on a monitor
+    # having accepted, which verf-fused also requires, leaves too few negatives for alpha = 1 %; the requirement
+    # only removes accepts, so the bound still holds.)
     contested = (X[cal_idx, 1] > 0) | (X[cal_idx, 3] > 0)
     threshold = conformal_threshold(scores[~y[cal_idx] & contested], alpha)
     return FusionCalibration(cal.weights, cal.bias, threshold, alpha, cal.fitted_on, len(y))

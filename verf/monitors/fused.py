@@ -158,6 +158,11 @@ class VerfFused:
         # The conformal bound counts scores above the threshold, so it accepts strictly above it.
         accepted = p > self.cutoff if self.config.operating_point in ("conformal", "safe") else p >= self.cutoff
         extras = {}
+        if accepted and not (light.verified and light.accepted) and not (pnp.verified and pnp.accepted):
+            # The fusion weighs the monitors' calls; it never accepts what neither accepted (a logistic model
+            # extrapolates: a bad map's large estimated rotation once scored 0.87 with both monitors against).
+            accepted = False
+            extras["neither_monitor_accepted"] = True
         if self.config.operating_point == "safe":
             why = self._too_close(light, pnp, p)
             if why is not None:
