@@ -497,6 +497,9 @@ ARCHIVE_NOTES = {  # file stem (prefix) -> what it measured, one line
     "flow_settings_ab": "paired A/B of flow settings (200-test evaluate folders)",
     "fused_eval": "verf-fused fitted on the built-in scenes, scored on LLFF",
     "fuzz": "fuzzing of the public boundary (monitors, readers, CLI)",
+    "gaussian_fit_r16": "the CPU-fitted Gaussian maps (fox, fern, horns, room; fitted in rounds 14-15) and round 16's "
+                        "evaluation of them at its final code; archived because the fits ran on the dataset readers "
+                        "before round 16 moved --data.stride into them: fit the maps again to make it current",
     "gaussians/diagnose": "why converted splat maps checked worse than the mesh map (diagnosis)",
     "gaussians/room_splat": "room scene tables with a Gaussian-splat map",
     "gaussians/terrain_splat": "terrain scene tables with a Gaussian-splat map",
