@@ -37,6 +37,20 @@ def own_temp_folder(tmp_path, monkeypatch):
     return folder
 
 
+@pytest.fixture
+def written(monkeypatch):
+    """The frame counts of every shared file written (a spy on the real writer): a run that shares writes once."""
+    counts = []
+    real_write = shared_frames._write_frames
+
+    def counted(images):
+        counts.append(len(images))
+        return real_write(images)
+
+    monkeypatch.setattr(shared_frames, "_write_frames", counted)
+    return counts
+
+
 @pytest.mark.parametrize("dtype", [np.float32, np.uint8])
 def test_pickled_frames_are_a_file_the_workers_map(dtype):
     frames = _frames(dtype=dtype)
@@ -106,17 +120,9 @@ def test_a_file_left_by_a_killed_run_is_removed_by_the_next(own_temp_folder):
     assert not orphan.exists() and mine.exists()
 
 
-def test_two_workers_decide_as_one(tmp_path, monkeypatch):
+def test_two_workers_decide_as_one(tmp_path, written):
     import tempfile
 
-    written = []
-    real_write = shared_frames._write_frames
-
-    def counted(images):
-        written.append(len(images))
-        return real_write(images)
-
-    monkeypatch.setattr(shared_frames, "_write_frames", counted)
     room = build_scene("room")
     tum = export_tum_rgbd(room, tmp_path / "tum", n_frames=8, seed=0)
     gt = read_tum(tum / "groundtruth.txt")
@@ -141,19 +147,11 @@ def test_two_workers_decide_as_one(tmp_path, monkeypatch):
     assert not list(Path(tempfile.gettempdir()).glob("verf-frames-*"))  # and removed them
 
 
-def test_evaluate_workers_share_the_photos_and_decide_as_one(tmp_path, monkeypatch):
+def test_evaluate_workers_share_the_photos_and_decide_as_one(tmp_path, written):
     """`verf evaluate --dataset` with two workers: the photos are written once for the pool, and every test's
     verdict is the one a single process gives."""
     import tempfile
 
-    written = []
-    real_write = shared_frames._write_frames
-
-    def counted(images):
-        written.append(len(images))
-        return real_write(images)
-
-    monkeypatch.setattr(shared_frames, "_write_frames", counted)
     run = tmp_path / "run"
     assert main(["scene-export", "tiny", str(run), "--format", "tum-rgbd"]) == 0
     tables = {}
